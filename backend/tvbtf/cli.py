@@ -1,0 +1,240 @@
+"""The `tvbtf` command line: thin commands over the library (one per pipeline stage or tool).
+
+Bad input ends with one line `tvbtf: error: <file>: <problem>` and exit status 2;
+`--debug` (anywhere on the command line) shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from .format.errors import TvbtfError
+
+app = typer.Typer(
+    name="tvbtf", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+    help="Time-varying BTF packages: build, inspect, decode, convert.",
+)
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 3
+
+
+def _angles(text: str, option: str) -> np.ndarray:
+    from .directions import spherical_to_vectors
+
+    try:
+        theta, phi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise TvbtfError(option, f"{text!r} is not THETA,PHI in degrees (e.g. 30,90)") from None
+    if not (np.isfinite(theta) and np.isfinite(phi)):
+        raise TvbtfError(option, f"{text!r} is not finite")
+    return spherical_to_vectors(theta, phi)[0]
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+@app.command()
+def info(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout."),
+):
+    """Show a package's material, steps, directions, components, size and compression ratio.
+
+    Validates the whole package (manifest, checksums, every factor image) on the way.
+    """
+    from .package import open_package
+
+    with open_package(package) as pkg:
+        pkg.check_all()
+        summary = package_summary(pkg)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    m = summary
+    console.print(f"[bold]{m['material']}[/bold]  ({m['path']})")
+    console.print(f"format version {m['format_version']}, {m['resolution'][0]} x {m['resolution'][1]} texels "
+                  f"over {m['size_mm'][0]:g} x {m['size_mm'][1]:g} mm, channels {' '.join(m['channels'])}, "
+                  f"{m['color_space']} reflectance factor")
+    console.print(f"{len(m['views'])} views x {len(m['lights'])} lights ({m['views_name']} / {m['lights_name']})")
+    table = Table("step", "age", "label", "components per channel")
+    for i, (age, label, comps) in enumerate(zip(m["ages"], m["labels"], m["components_per_step"])):
+        table.add_row(str(i), f"{age:g} {m['age_unit']}", label, " ".join(map(str, comps)))
+    console.print(table)
+    console.print(f"{m['bytes']:,} bytes on disk; encodes {m['hdr_bytes']:,} bytes of float32 HDR data: "
+                  f"compression ratio {m['compression_ratio_hdr']:.1f} : 1")
+
+
+def package_summary(pkg) -> dict:
+    """The figures `tvbtf info --json` reports."""
+    m = pkg.manifest
+    return {
+        "path": str(pkg.path),
+        "format_version": m.format_version,
+        "material": m.material_name,
+        "description": m.material_description,
+        "size_mm": list(m.size_mm),
+        "resolution": list(m.resolution),
+        "color_space": "linear Rec.709",
+        "channels": list(m.channels),
+        "age_unit": m.time_unit,
+        "ages": [s.age for s in m.steps],
+        "labels": [s.label for s in m.steps],
+        "views_name": m.views.name,
+        "lights_name": m.lights.name,
+        "views": np.round(m.views.angles_deg(), 6).tolist(),
+        "lights": np.round(m.lights.angles_deg(), 6).tolist(),
+        "components": m.max_components(),
+        "components_per_step": [[m.factor(s, c).components for c in m.channels] for s in range(len(m.steps))],
+        "bytes": pkg.bytes_on_disk(),
+        "hdr_bytes": m.hdr_bytes(),
+        "compression_ratio_hdr": m.hdr_bytes() / pkg.bytes_on_disk(),
+    }
+
+
+@app.command()
+def decode(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    view: str = typer.Option(..., help="View direction THETA,PHI in degrees (tangent frame)."),
+    light: str = typer.Option(..., help="Light direction THETA,PHI in degrees (tangent frame)."),
+    age: float = typer.Option(..., help="Age in the package's time unit (clamped to the measured range)."),
+    out: Path = typer.Option(..., help="Output image: .exr (linear float) or .png (sRGB preview)."),
+    components: Optional[int] = typer.Option(None, min=1, help="Use only the first C components."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+):
+    """Decode the package's W x H image for one view, light and age (reference decoder)."""
+    from .decode import Decoder
+    from .images import write_image
+    from .package import open_package
+
+    v, l = _angles(view, "--view"), _angles(light, "--light")
+    if not np.isfinite(age):
+        raise TvbtfError("--age", f"{age} is not finite")
+    if out.suffix.lower() not in (".exr", ".png"):
+        raise TvbtfError(out, "output must end in .exr or .png")
+    with open_package(package) as pkg:
+        image = Decoder(pkg, components).decode_image(v, l, age)
+    write_image(out, image, overwrite=overwrite)
+    _console().print(f"wrote {out} ({image.shape[1]} x {image.shape[0]}, max {image.max():.4g})")
+
+
+@app.command("export-btf")
+def export_btf(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    out: Path = typer.Argument(..., help="Output Bonn UBO2014 .btf file (DFMF)."),
+    step: int = typer.Option(0, help="Time step to export (a .btf holds one)."),
+    float32: bool = typer.Option(False, "--float32", help="Store float32 instead of half floats."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+):
+    """Write one time step as a Bonn UBO2014 DFMF .btf (see docs/bonn-btf.md)."""
+    from .interop import export_btf as run
+    from .package import open_package
+
+    with open_package(package) as pkg:
+        run(pkg, step, out, half=not float32, overwrite=overwrite)
+    _console().print(f"wrote {out} ({out.stat().st_size:,} bytes)")
+
+
+@app.command("import-btf")
+def import_btf(
+    btf: Path = typer.Argument(..., help="Bonn UBO2014 DFMF .btf file."),
+    out: Path = typer.Argument(..., help="Output package: a folder, or a .tvbtf zip."),
+    material: Optional[str] = typer.Option(None, help="Material name (default: the file name)."),
+    age: float = typer.Option(0.0, help="Age of the one time step."),
+    unit: str = typer.Option("step", help="Time unit."),
+    label: str = typer.Option("", help="Label of the time step."),
+    components: Optional[int] = typer.Option(None, min=1, help="Keep at most C components per channel."),
+    size_mm: Optional[float] = typer.Option(None, min=0.001, help="Sample width in mm (default: from the header's pixels per mm)."),
+    ignore_rotations: bool = typer.Option(False, help="Import a file with local frame rotations without them."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+):
+    """Convert a Bonn UBO2014 DFMF .btf into a one-step TV-BTF package."""
+    from .interop import import_btf as run
+
+    if not np.isfinite(age):
+        raise TvbtfError("--age", f"{age} is not finite")
+    run(btf, out, material=material, overwrite=overwrite, age=age, unit=unit, label=label,
+        components=components, size_mm=size_mm, ignore_rotations=ignore_rotations)
+    _console().print(f"wrote {out}")
+
+
+@app.command()
+def example(
+    out: Path = typer.Argument(..., help="Output package: a folder, or a .tvbtf zip."),
+    resolution: int = typer.Option(64, min=2, max=1024, help="Texels per side."),
+    steps: int = typer.Option(3, min=1, max=32, help="Number of aging steps."),
+    components: int = typer.Option(16, min=1, max=256, help="PCA components per step and channel."),
+    dome: str = typer.Option("full", help="Direction set: full (151), small (52) or tiny (25)."),
+    seed: int = typer.Option(0, help="Random seed of the material's texture."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+):
+    """Build a package of the analytic rusting-steel material (exact ground truth, no footage needed)."""
+    from rich.progress import Progress
+
+    from .analytic import AnalyticRust, analytic_package_content
+    from .directions import DOME_SUBSETS, dome_subset
+    from .package import write_package
+
+    if dome not in DOME_SUBSETS:
+        raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
+    ages = tuple(float(a) for a in np.round(np.linspace(0.0, 70.0, steps), 3)) if steps > 1 else (0.0,)
+    material = AnalyticRust(resolution, resolution, ages=ages, seed=seed)
+    directions = dome_subset(dome)
+    with Progress(console=_console(), transient=True) as progress:
+        task = progress.add_task("exact PCA per step", total=steps)
+        content = analytic_package_content(material, directions, directions, components,
+                                           progress=lambda: progress.advance(task))
+    write_package(out, content, overwrite=overwrite)
+    _console().print(f"wrote {out}")
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
+    pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
+    try:
+        app(args=argv, prog_name="tvbtf", standalone_mode=True)
+    except SystemExit as e:
+        return int(e.code or 0) if not isinstance(e.code, str) else 1
+    except TvbtfError as e:
+        if debug:
+            raise
+        print(f"tvbtf: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("tvbtf: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        if debug:
+            raise
+        print("tvbtf: error: out of memory (lower --memory-budget or the resolution)", file=sys.stderr)
+        return EXIT_INTERNAL
+    except Exception as e:
+        if debug:
+            raise
+        print(f"tvbtf: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

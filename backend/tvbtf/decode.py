@@ -1,0 +1,113 @@
+"""The reference decoder: the definition of a package's appearance.
+
+decode(package, uv, view_dir, light_dir, age) -> linear RGB reflectance factor, with
+bilinear (wrapping) spatial, barycentric angular (3 view x 3 light taps) and linear
+temporal interpolation, all weights from tvbtf.format.interp. The Blender shaders must
+agree with this function; tests hold them to it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .format.interp import SphericalInterpolator, bilinear_taps, temporal_weights
+from .package import ChannelFactors, Package
+
+_CHUNK = 65536
+
+
+class Decoder:
+    """Evaluates a package at arbitrary queries; keeps the interpolators and loaded factors."""
+
+    def __init__(self, package: Package, components: int | None = None):
+        self.package = package
+        m = package.manifest
+        self.manifest = m
+        self.components = components
+        self.views = SphericalInterpolator(m.views.vectors, m.views.triangles)
+        self.lights = (self.views if m.lights.vectors.shape == m.views.vectors.shape
+                       and np.array_equal(m.lights.vectors, m.views.vectors)
+                       and np.array_equal(m.lights.triangles, m.views.triangles)
+                       else SphericalInterpolator(m.lights.vectors, m.lights.triangles))
+
+    def _factors(self, step: int, channel: int) -> ChannelFactors:
+        f = self.package.factors(step, channel)
+        c = f.components if self.components is None else min(self.components, f.components)
+        if c == f.components:
+            return f
+        return ChannelFactors(f.mean, f.singular_values[:c], f.spatial[:, :, :c], f.angular[:, :, :c])
+
+    def angular_taps(self, view_dir, light_dir) -> tuple[np.ndarray, np.ndarray]:
+        """Flat (view * L + light) indices (N, 9) and weights (N, 9) of the angular interpolation."""
+        vi, vw = self.views.weights(view_dir)
+        li, lw = self.lights.weights(light_dir)
+        n_lights = len(self.manifest.lights)
+        idx = (vi[:, :, None] * n_lights + li[:, None, :]).reshape(-1, 9)
+        w = (vw[:, :, None] * lw[:, None, :]).reshape(-1, 9)
+        return idx, w
+
+    def decode(self, uv, view_dir, light_dir, age) -> np.ndarray:
+        """(N, channels) float32 for N queries; uv (N, 2), view_dir/light_dir (N, 3) in the tangent
+        frame (normalised here), age (N,) or a scalar in the package's time unit."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        n = len(uv)
+        view_dir = np.broadcast_to(np.asarray(view_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
+        light_dir = np.broadcast_to(np.asarray(light_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
+        age = np.broadcast_to(np.asarray(age, dtype=np.float64).reshape(-1), (n,))
+        out = np.empty((n, len(self.manifest.channels)), dtype=np.float32)
+        for s in range(0, n, _CHUNK):
+            e = min(n, s + _CHUNK)
+            out[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e])
+        return out
+
+    def _decode_chunk(self, uv, view_dir, light_dir, age) -> np.ndarray:
+        m = self.manifest
+        sp_idx, sp_w = bilinear_taps(uv, m.width, m.height)
+        ang_idx, ang_w = self.angular_taps(view_dir, light_dir)
+        i0, i1, t = temporal_weights(m.ages, age)
+        out = np.zeros((len(uv), len(m.channels)), dtype=np.float64)
+        for step in np.union1d(i0[t < 1], i1[t > 0]):
+            weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
+            rows = np.flatnonzero(weight > 0)
+            for ch in range(len(m.channels)):
+                f = self._factors(int(step), ch)
+                value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
+                out[rows, ch] += weight[rows] * value
+        return out.astype(np.float32)
+
+    def decode_image(self, view_dir, light_dir, age) -> np.ndarray:
+        """(H, W, channels) float32: the package's image for one view, light and age, at texel centres."""
+        m = self.manifest
+        ang_idx, ang_w = self.angular_taps(np.reshape(view_dir, (1, 3)), np.reshape(light_dir, (1, 3)))
+        i0, i1, t = temporal_weights(m.ages, age)
+        image = np.zeros((m.height, m.width, len(m.channels)), dtype=np.float64)
+        for step, weight in ((int(i0[0]), 1.0 - t[0]), (int(i1[0]), t[0])):
+            if weight == 0:
+                continue
+            for ch in range(len(m.channels)):
+                f = self._factors(step, ch)
+                mean, angular = _angular_interp(f, ang_idx[0], ang_w[0])
+                coeff = f.singular_values * angular
+                image[:, :, ch] += weight * (mean + f.spatial.astype(np.float64) @ coeff)
+        return image.astype(np.float32)
+
+
+def _angular_interp(f: ChannelFactors, idx: np.ndarray, w: np.ndarray):
+    """Interpolated mean (...,) and angular coefficients (..., c) at flat angular indices."""
+    mean = f.mean.reshape(-1).astype(np.float64)[idx]
+    angular = f.angular.reshape(-1, f.components).astype(np.float64)[idx]
+    return (mean * w).sum(axis=-1), np.einsum("...t,...tc->...c", w, angular)
+
+
+def _evaluate(f: ChannelFactors, sp_idx, sp_w, ang_idx, ang_w) -> np.ndarray:
+    # value is bilinear in (spatial, angular) factors, so interpolating each factor and
+    # then multiplying equals the weighted sum of the 4 x 9 reconstructed samples.
+    spatial = f.spatial.reshape(-1, f.components).astype(np.float64)[sp_idx]  # (n, 4, c)
+    spatial = np.einsum("nt,ntc->nc", sp_w, spatial)
+    mean, angular = _angular_interp(f, ang_idx, ang_w)
+    return mean + np.einsum("nc,nc->n", spatial * f.singular_values, angular)
+
+
+def decode(package: Package, uv, view_dir, light_dir, age, components: int | None = None) -> np.ndarray:
+    """Linear RGB (N, channels) float32 reflectance factor of `package` at N queries (see Decoder.decode)."""
+    return Decoder(package, components).decode(uv, view_dir, light_dir, age)

@@ -1,0 +1,495 @@
+"""The TV-BTF manifest (manifest.json): its fields, and the validation every reader applies.
+
+Pure standard library + numpy, shared verbatim with the Blender extension.
+docs/format.md is the prose version of this module; keep the two in step.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import PackageError
+
+FORMAT_NAME = "tvbtf"
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+
+COLOR_SPACE = "linear-rec709"
+VALUE_QUANTITY = "reflectance-factor"
+VALUE_DEFINITION = (
+    "radiance of the sample toward the camera divided by the radiance of a white Lambertian "
+    "reference facing the light at the same distance; the cosine of the light's polar angle is "
+    "included, so a Lambertian sample of albedo rho reads rho * cos(theta_light)"
+)
+FRAME_DEFINITION = (
+    "tangent frame of the sample: x = direction of increasing u (texel column), "
+    "y = direction of increasing v (up in the image, toward texel row 0), z = surface normal; "
+    "directions point away from the surface, azimuth phi measured from x toward y"
+)
+MODEL_TYPE = "pca"
+MODEL_DEFINITION = (
+    "value(x, y, view v, light l) = mean[v, l] + sum_k spatial[y, x, k] * sigma[k] * angular[v, l, k], "
+    "per time step and colour channel"
+)
+PACKING = "rgba-stack"
+ROLES = ("mean", "spatial", "angular")
+
+# Bounds that keep a hostile manifest from asking for absurd allocations.
+MAX_RESOLUTION = 16384
+MAX_TEXELS = 8192 * 8192
+MAX_DIRECTIONS = 4096
+MAX_COMPONENTS = 1024
+MAX_STEPS = 4096
+MAX_CHANNELS = 4
+MAX_TEXT = 4096
+MAX_FILE_BYTES = 64 * 2**30
+UNIT_TOLERANCE = 1e-6
+
+_PATH_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*(/[A-Za-z0-9_][A-Za-z0-9_.-]*)*$")
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+_CHANNEL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,15}$")
+
+
+@dataclass(frozen=True)
+class FileRef:
+    """One EXR file of the package: relative POSIX path, SHA-256 of its bytes, size in bytes."""
+
+    path: str
+    sha256: str
+    bytes: int
+
+
+@dataclass(frozen=True, eq=False)
+class DirectionSet:
+    """Unit vectors (n, 3) in the tangent frame and their spherical triangulation (m, 3).
+
+    The triangles are a consistently oriented (counter-clockwise seen from outside)
+    triangulation of a spherical cap: the decoder interpolates barycentrically over them.
+    """
+
+    name: str
+    vectors: np.ndarray
+    triangles: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.vectors)
+
+    def angles_deg(self) -> np.ndarray:
+        """(n, 2) float64: polar angle theta and azimuth phi in [0, 360), degrees."""
+        v = self.vectors
+        theta = np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0)))
+        phi = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
+        phi[np.hypot(v[:, 0], v[:, 1]) < 1e-12] = 0.0
+        return np.stack([theta, phi], axis=1)
+
+
+@dataclass(frozen=True)
+class TimeStep:
+    age: float
+    label: str
+
+
+@dataclass(frozen=True)
+class FactorEntry:
+    """The PCA factors of one (time step, colour channel)."""
+
+    step: int
+    channel: str
+    components: int
+    singular_values: tuple[float, ...]
+    mean: FileRef
+    spatial: FileRef
+    angular: FileRef
+
+    def files(self) -> tuple[FileRef, FileRef, FileRef]:
+        return (self.mean, self.spatial, self.angular)
+
+
+@dataclass(frozen=True, eq=False)
+class Manifest:
+    material_name: str
+    material_description: str
+    size_mm: tuple[float, float]
+    resolution: tuple[int, int]  # (width, height) in texels
+    views: DirectionSet
+    lights: DirectionSet
+    time_unit: str
+    steps: tuple[TimeStep, ...]
+    channels: tuple[str, ...]
+    factors: tuple[FactorEntry, ...]  # step-major, then channel in `channels` order
+    generator: str = ""
+    format_version: int = FORMAT_VERSION
+    _index: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def width(self) -> int:
+        return self.resolution[0]
+
+    @property
+    def height(self) -> int:
+        return self.resolution[1]
+
+    @property
+    def ages(self) -> np.ndarray:
+        return np.array([s.age for s in self.steps], dtype=np.float64)
+
+    def factor(self, step: int, channel: str | int) -> FactorEntry:
+        if isinstance(channel, int):
+            channel = self.channels[channel]
+        if not self._index:
+            self._index.update({(f.step, f.channel): f for f in self.factors})
+        return self._index[(step, channel)]
+
+    def files(self) -> list[FileRef]:
+        return [ref for entry in self.factors for ref in entry.files()]
+
+    def hdr_bytes(self) -> int:
+        """Bytes of the float32 HDR data the package encodes (all texels, directions, channels, steps)."""
+        return 4 * self.width * self.height * len(self.views) * len(self.lights) * len(self.channels) * len(self.steps)
+
+    def max_components(self) -> int:
+        return max(f.components for f in self.factors)
+
+
+def component_stack_shape(role: str, manifest: Manifest, components: int) -> tuple[int, int, int]:
+    """Expected (rows, columns, components) of a factor before RGBA packing."""
+    if role == "mean":
+        return (len(manifest.views), len(manifest.lights), 1)
+    if role == "spatial":
+        return (manifest.height, manifest.width, components)
+    if role == "angular":
+        return (len(manifest.views), len(manifest.lights), components)
+    raise ValueError(role)
+
+
+def packed_image_size(rows: int, cols: int, components: int) -> tuple[int, int]:
+    """(height, width) of the RGBA image holding a component stack: component k sits in
+    rows [k//4 * rows, (k//4 + 1) * rows) and channel 'RGBA'[k % 4]."""
+    return (rows * ((components + 3) // 4), cols)
+
+
+def pack_components(stack: np.ndarray) -> np.ndarray:
+    """(rows, cols, c) -> (rows * ceil(c/4), cols, 4) RGBA image, unused channels zero."""
+    rows, cols, c = stack.shape
+    blocks = (c + 3) // 4
+    padded = np.zeros((rows, cols, blocks * 4), dtype=stack.dtype)
+    padded[:, :, :c] = stack
+    return padded.reshape(rows, cols, blocks, 4).transpose(2, 0, 1, 3).reshape(blocks * rows, cols, 4)
+
+
+def unpack_components(image: np.ndarray, rows: int, components: int) -> np.ndarray:
+    """Inverse of pack_components: (rows * blocks, cols, 4) -> (rows, cols, components)."""
+    blocks = image.shape[0] // rows
+    cols = image.shape[1]
+    stack = image.reshape(blocks, rows, cols, 4).transpose(1, 2, 0, 3).reshape(rows, cols, blocks * 4)
+    return np.ascontiguousarray(stack[:, :, :components])
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+class _Fields:
+    """Typed access to a JSON object that reports the dotted field path on every error."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, where: str, problem: str):
+        raise PackageError(self.source, f"{where}: {problem}" if where else problem)
+
+    def obj(self, value: Any, where: str, keys: set[str], optional: set[str] = frozenset()) -> dict:
+        if not isinstance(value, dict):
+            self.fail(where, f"must be an object, not {type(value).__name__}")
+        missing = sorted(keys - set(value))
+        if missing:
+            self.fail(_join(where, missing[0]), "missing")
+        extra = sorted(set(value) - keys - set(optional))
+        if extra:
+            self.fail(_join(where, extra[0]), "unknown field")
+        return value
+
+    def text(self, value: Any, where: str, allow_empty: bool = False) -> str:
+        if not isinstance(value, str):
+            self.fail(where, f"must be a string, not {type(value).__name__}")
+        if not value and not allow_empty:
+            self.fail(where, "must not be empty")
+        if len(value) > MAX_TEXT:
+            self.fail(where, f"longer than {MAX_TEXT} characters")
+        return value
+
+    def const(self, value: Any, where: str, expected: str) -> str:
+        if value != expected:
+            self.fail(where, f"must be {expected!r}, not {value!r}")
+        return value
+
+    def integer(self, value: Any, where: str, lo: int, hi: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(where, f"must be an integer, not {type(value).__name__}")
+        if not lo <= value <= hi:
+            self.fail(where, f"{value} is outside [{lo}, {hi}]")
+        return value
+
+    def number(self, value: Any, where: str, positive: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(where, f"must be a number, not {type(value).__name__}")
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(where, f"is not finite ({value})")
+        if positive and value <= 0:
+            self.fail(where, f"must be positive, not {value}")
+        return value
+
+    def array(self, value: Any, where: str, max_len: int, min_len: int = 0) -> list:
+        if not isinstance(value, list):
+            self.fail(where, f"must be a list, not {type(value).__name__}")
+        if not min_len <= len(value) <= max_len:
+            self.fail(where, f"has {len(value)} entries, expected {min_len} to {max_len}")
+        return value
+
+
+def _join(where: str, key: Any) -> str:
+    if isinstance(key, int):
+        return f"{where}[{key}]"
+    return f"{where}.{key}" if where else str(key)
+
+
+def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
+    """Validate a decoded manifest.json and return it as a Manifest; raises PackageError
+    naming `source` and the offending field."""
+    f = _Fields(source)
+    if not isinstance(data, dict):
+        f.fail("", "manifest must be a JSON object")
+    if data.get("format") != FORMAT_NAME:
+        f.fail("format", f"must be {FORMAT_NAME!r}: this is not a TV-BTF manifest")
+    version = data.get("format_version")
+    f.integer(version, "format_version", 1, 1_000_000)
+    if version > FORMAT_VERSION:
+        f.fail("format_version", f"package is format version {version}, newer than this reader "
+                                 f"understands ({FORMAT_VERSION}); update tvbtf")
+    top = {"format", "format_version", "generator", "material", "sample", "color_space", "value",
+           "frame", "views", "lights", "time", "channels", "model", "factors"}
+    f.obj(data, "", top)
+    generator = f.text(data["generator"], "generator", allow_empty=True)
+
+    material = f.obj(data["material"], "material", {"name", "description"})
+    name = f.text(material["name"], "material.name")
+    description = f.text(material["description"], "material.description", allow_empty=True)
+
+    sample = f.obj(data["sample"], "sample", {"size_mm", "resolution"})
+    size = f.array(sample["size_mm"], "sample.size_mm", 2, 2)
+    size_mm = tuple(f.number(v, f"sample.size_mm[{i}]", positive=True) for i, v in enumerate(size))
+    res = f.array(sample["resolution"], "sample.resolution", 2, 2)
+    resolution = tuple(f.integer(v, f"sample.resolution[{i}]", 1, MAX_RESOLUTION) for i, v in enumerate(res))
+    if resolution[0] * resolution[1] > MAX_TEXELS:
+        f.fail("sample.resolution", f"{resolution[0]} x {resolution[1]} texels exceeds the limit of {MAX_TEXELS}")
+
+    f.const(data["color_space"], "color_space", COLOR_SPACE)
+    value = f.obj(data["value"], "value", {"quantity", "cosine", "definition"})
+    f.const(value["quantity"], "value.quantity", VALUE_QUANTITY)
+    f.const(value["cosine"], "value.cosine", "included")
+    f.text(value["definition"], "value.definition")
+    f.text(data["frame"], "frame")
+
+    views = _parse_directions(f, data["views"], "views")
+    lights = _parse_directions(f, data["lights"], "lights")
+
+    time = f.obj(data["time"], "time", {"unit", "steps"})
+    unit = f.text(time["unit"], "time.unit")
+    raw_steps = f.array(time["steps"], "time.steps", MAX_STEPS, 1)
+    steps = []
+    for i, s in enumerate(raw_steps):
+        where = f"time.steps[{i}]"
+        f.obj(s, where, {"age", "label"})
+        age = f.number(s["age"], f"{where}.age")
+        if steps and age <= steps[-1].age:
+            f.fail(f"{where}.age", f"ages must be strictly ascending ({age} follows {steps[-1].age})")
+        steps.append(TimeStep(age, f.text(s["label"], f"{where}.label", allow_empty=True)))
+
+    raw_channels = f.array(data["channels"], "channels", MAX_CHANNELS, 1)
+    channels = []
+    for i, c in enumerate(raw_channels):
+        c = f.text(c, f"channels[{i}]")
+        if not _CHANNEL_RE.match(c):
+            f.fail(f"channels[{i}]", f"{c!r} is not a valid channel name")
+        if c in channels:
+            f.fail(f"channels[{i}]", f"duplicate channel {c!r}")
+        channels.append(c)
+
+    model = f.obj(data["model"], "model", {"type", "definition", "packing"})
+    f.const(model["type"], "model.type", MODEL_TYPE)
+    f.const(model["packing"], "model.packing", PACKING)
+    f.text(model["definition"], "model.definition")
+
+    raw_factors = f.array(data["factors"], "factors", MAX_STEPS * MAX_CHANNELS)
+    expected = [(s, c) for s in range(len(steps)) for c in channels]
+    if len(raw_factors) != len(expected):
+        f.fail("factors", f"has {len(raw_factors)} entries, expected one per step and channel ({len(expected)})")
+    factors = []
+    seen_paths: dict[str, str] = {}
+    for i, (entry, (step, channel)) in enumerate(zip(raw_factors, expected)):
+        where = f"factors[{i}]"
+        f.obj(entry, where, {"step", "channel", "components", "singular_values", *ROLES})
+        if entry["step"] != step or entry["channel"] != channel:
+            f.fail(where, f"expected step {step} channel {channel!r} here (step-major, channels in order), "
+                          f"found step {entry['step']!r} channel {entry['channel']!r}")
+        comps = f.integer(entry["components"], f"{where}.components", 1, MAX_COMPONENTS)
+        sv_raw = f.array(entry["singular_values"], f"{where}.singular_values", MAX_COMPONENTS)
+        if len(sv_raw) != comps:
+            f.fail(f"{where}.singular_values", f"has {len(sv_raw)} values for {comps} components")
+        sv = tuple(f.number(v, f"{where}.singular_values[{k}]") for k, v in enumerate(sv_raw))
+        for k, s in enumerate(sv):
+            if s < 0:
+                f.fail(f"{where}.singular_values[{k}]", f"is negative ({s})")
+            if k and s > sv[k - 1]:
+                f.fail(f"{where}.singular_values[{k}]", f"singular values must not increase ({s} > {sv[k - 1]})")
+        refs = {}
+        for role in ROLES:
+            refs[role] = _parse_file(f, entry[role], f"{where}.{role}")
+            other = seen_paths.setdefault(refs[role].path, f"{where}.{role}")
+            if other != f"{where}.{role}":
+                f.fail(f"{where}.{role}.path", f"{refs[role].path!r} is already used by {other}")
+        factors.append(FactorEntry(step, channel, comps, sv, refs["mean"], refs["spatial"], refs["angular"]))
+
+    return Manifest(
+        material_name=name, material_description=description, size_mm=size_mm, resolution=resolution,
+        views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
+        factors=tuple(factors), generator=generator, format_version=version,
+    )
+
+
+def _parse_file(f: _Fields, value: Any, where: str) -> FileRef:
+    f.obj(value, where, {"path", "sha256", "bytes"})
+    path = f.text(value["path"], f"{where}.path")
+    check_member_path(path, f.source, f"{where}.path")
+    if not path.endswith(".exr"):
+        f.fail(f"{where}.path", f"{path!r} is not an .exr file")
+    digest = f.text(value["sha256"], f"{where}.sha256")
+    if not _SHA_RE.match(digest):
+        f.fail(f"{where}.sha256", "must be 64 lowercase hexadecimal digits")
+    size = f.integer(value["bytes"], f"{where}.bytes", 1, MAX_FILE_BYTES)
+    return FileRef(path, digest, size)
+
+
+def check_member_path(path: str, source: str, where: str = "path") -> str:
+    """Refuse anything but a plain relative POSIX path inside the package."""
+    if "\\" in path or path.startswith("/") or re.match(r"^[A-Za-z]:", path):
+        raise PackageError(source, f"{where}: {path!r} is not a relative POSIX path")
+    if any(part in ("", ".", "..") for part in path.split("/")):
+        raise PackageError(source, f"{where}: {path!r} leaves the package or has empty components")
+    if not _PATH_RE.match(path):
+        raise PackageError(source, f"{where}: {path!r} has characters outside [A-Za-z0-9_.-/]")
+    return path
+
+
+def _parse_directions(f: _Fields, value: Any, where: str) -> DirectionSet:
+    f.obj(value, where, {"name", "vectors", "triangles"})
+    name = f.text(value["name"], f"{where}.name")
+    raw = f.array(value["vectors"], f"{where}.vectors", MAX_DIRECTIONS, 3)
+    vectors = np.empty((len(raw), 3), dtype=np.float64)
+    for i, v in enumerate(raw):
+        f.array(v, f"{where}.vectors[{i}]", 3, 3)
+        vectors[i] = [f.number(c, f"{where}.vectors[{i}][{j}]") for j, c in enumerate(v)]
+        length = float(np.linalg.norm(vectors[i]))
+        if abs(length - 1.0) > UNIT_TOLERANCE:
+            f.fail(f"{where}.vectors[{i}]", f"is not a unit vector (length {length:.9g})")
+        if vectors[i, 2] <= 0:
+            f.fail(f"{where}.vectors[{i}]", "points below the sample's tangent plane (z <= 0)")
+    dots = vectors @ vectors.T - np.eye(len(vectors)) * 4.0
+    i, j = np.unravel_index(np.argmax(dots), dots.shape)
+    if dots[i, j] > 1.0 - 1e-9:
+        f.fail(f"{where}.vectors[{max(i, j)}]", f"duplicates {where}.vectors[{min(i, j)}]")
+    raw_tri = f.array(value["triangles"], f"{where}.triangles", 2 * MAX_DIRECTIONS, 1)
+    triangles = np.empty((len(raw_tri), 3), dtype=np.int64)
+    for t, tri in enumerate(raw_tri):
+        f.array(tri, f"{where}.triangles[{t}]", 3, 3)
+        triangles[t] = [f.integer(k, f"{where}.triangles[{t}][{j}]", 0, len(vectors) - 1) for j, k in enumerate(tri)]
+    problem = triangulation_problem(vectors, triangles)
+    if problem:
+        f.fail(f"{where}.triangles", problem)
+    return DirectionSet(name, vectors, triangles)
+
+
+def triangulation_problem(vectors: np.ndarray, triangles: np.ndarray) -> str | None:
+    """Why `triangles` is not a consistently oriented triangulation of a spherical cap, or None."""
+    n = len(vectors)
+    for t, (a, b, c) in enumerate(triangles):
+        if len({a, b, c}) < 3:
+            return f"triangle {t} repeats a vertex"
+    det = np.einsum("ij,ij->i", vectors[triangles[:, 0]], np.cross(vectors[triangles[:, 1]], vectors[triangles[:, 2]]))
+    bad = np.flatnonzero(det <= 1e-9)
+    if bad.size:
+        return f"triangle {bad[0]} is degenerate or not counter-clockwise seen from outside"
+    used = np.zeros(n, dtype=bool)
+    used[triangles.ravel()] = True
+    if not used.all():
+        return f"direction {np.flatnonzero(~used)[0]} is in no triangle"
+    directed: set[tuple[int, int]] = set()
+    for a, b, c in triangles.tolist():
+        for e in ((a, b), (b, c), (c, a)):
+            if e in directed:
+                return f"edge {e} is used twice in the same direction (overlapping or flipped triangles)"
+            directed.add(e)
+    boundary = [e for e in directed if (e[1], e[0]) not in directed]
+    if not boundary:
+        return "covers a closed surface; a cap with a boundary (the lowest ring) is required"
+    nxt = {}
+    for a, b in boundary:
+        if a in nxt:
+            return f"boundary touches itself at direction {a}"
+        nxt[a] = b
+    start = boundary[0][0]
+    walk, v = 0, start
+    while True:
+        v = nxt.get(v)
+        walk += 1
+        if v is None or walk > len(boundary):
+            return "boundary is not a closed loop"
+        if v == start:
+            break
+    if walk != len(boundary):
+        return "boundary has more than one loop (the set has holes)"
+    edges = (len(directed) + len(boundary)) // 2
+    if n - edges + len(triangles) != 1:
+        return "is not a single disc (Euler characteristic != 1)"
+    return None
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def manifest_to_dict(m: Manifest) -> dict:
+    """The JSON object for a Manifest (inverse of parse_manifest)."""
+
+    def dirs(d: DirectionSet) -> dict:
+        return {"name": d.name, "vectors": [[float(c) for c in v] for v in d.vectors],
+                "triangles": [[int(k) for k in t] for t in d.triangles]}
+
+    def ref(r: FileRef) -> dict:
+        return {"path": r.path, "sha256": r.sha256, "bytes": r.bytes}
+
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "generator": m.generator,
+        "material": {"name": m.material_name, "description": m.material_description},
+        "sample": {"size_mm": [float(s) for s in m.size_mm], "resolution": [int(r) for r in m.resolution]},
+        "color_space": COLOR_SPACE,
+        "value": {"quantity": VALUE_QUANTITY, "cosine": "included", "definition": VALUE_DEFINITION},
+        "frame": FRAME_DEFINITION,
+        "views": dirs(m.views),
+        "lights": dirs(m.lights),
+        "time": {"unit": m.time_unit, "steps": [{"age": float(s.age), "label": s.label} for s in m.steps]},
+        "channels": list(m.channels),
+        "model": {"type": MODEL_TYPE, "definition": MODEL_DEFINITION, "packing": PACKING},
+        "factors": [
+            {"step": e.step, "channel": e.channel, "components": e.components,
+             "singular_values": [float(s) for s in e.singular_values],
+             "mean": ref(e.mean), "spatial": ref(e.spatial), "angular": ref(e.angular)}
+            for e in m.factors
+        ],
+    }

@@ -1,0 +1,147 @@
+"""Conversion between TV-BTF packages and Bonn UBO2014 DFMF `.btf` files.
+
+Export writes one time step; the package's mean becomes one extra component (angular
+factor = mean, spatial factor = 1), so the Bonn reconstruction sum_k U * SxV equals the
+package's exactly (up to the scalar precision). Import folds the file's linear colour
+model and, where needed, the light cosine into the factors and re-orthogonalises them
+(QR + a small SVD), which is exact: no component is dropped unless asked for.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_file
+from .directions import direction_set, spherical_to_vectors
+from .format.bonn import BonnBTF, BonnChannel, read_bonn, write_bonn
+from .format.errors import PackageError
+from .format.schema import TimeStep
+from .package import ChannelFactors, Package, PackageContent, write_package
+
+HALF_MAX = 65504.0
+
+
+def package_to_bonn(package: Package, step: int) -> BonnBTF:
+    m = package.manifest
+    if not 0 <= step < len(m.steps):
+        raise PackageError(package.path, f"has no step {step} (steps 0 to {len(m.steps) - 1})")
+    if tuple(m.channels) != ("R", "G", "B"):
+        raise PackageError(package.path, f"has channels {m.channels}; Bonn export needs R, G, B")
+    channels = []
+    for ch in range(3):
+        f = package.factors(step, ch)
+        c = f.components
+        angular = f.angular.reshape(-1, c)
+        # File texel rows count from the bottom of the image (as btf-extractor shows them).
+        spatial = f.spatial[::-1].reshape(-1, c).astype(np.float64) * f.singular_values
+        U = np.concatenate([angular, f.mean.reshape(-1, 1)], axis=1).astype(np.float32)
+        SxV = np.concatenate([spatial, np.ones((spatial.shape[0], 1))], axis=1).astype(np.float32)
+        mean_norm = float(np.linalg.norm(f.mean) * np.sqrt(spatial.shape[0]))
+        S = np.concatenate([f.singular_values, [mean_norm]]).astype(np.float32)
+        channels.append(BonnChannel(S=S, U=U, SxV=SxV))
+    angles = lambda d: np.radians(d.angles_deg()).astype(np.float32)
+    return BonnBTF(
+        views=angles(m.views), lights=angles(m.lights), width=m.width, height=m.height, channels=channels,
+        cosine_flag=1, pixels_per_mm=float(m.width / m.size_mm[0]),
+        measurement_setup=f"tvbtf: {m.material_name}"[:79],
+        light_source=f"step {step}: age {m.steps[step].age:g} {m.time_unit} {m.steps[step].label}"[:79],
+        xml="",
+    )
+
+
+def export_btf(package: Package, step: int, dest: str | os.PathLike, half: bool = True,
+               overwrite: bool = False) -> Path:
+    """Write step `step` of `package` as a Bonn DFMF .btf (half floats unless `half` is False)."""
+    btf = package_to_bonn(package, step)
+    if half:
+        peak = max(float(np.abs(a).max()) for ch in btf.channels for a in (ch.U, ch.SxV))
+        if peak > HALF_MAX:
+            raise PackageError(package.path, f"has factor values up to {peak:.4g}, beyond half-float range; "
+                                             "export with --float32")
+    with atomic_file(dest, overwrite=overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            write_bonn(f, btf, scalar_size=2 if half else 4)
+    return Path(dest)
+
+
+def bonn_to_content(btf: BonnBTF, source: str, material: str, age: float = 0.0, unit: str = "step",
+                    label: str = "", components: int | None = None, size_mm: float | None = None,
+                    ignore_rotations: bool = False) -> PackageContent:
+    """The package content equal to a Bonn file's reconstruction (one time step)."""
+    if btf.rotations is not None and len(btf.rotations) and not ignore_rotations:
+        eye = np.broadcast_to(np.eye(3, dtype=np.float32), btf.rotations.shape)
+        if not np.allclose(btf.rotations, eye, atol=1e-6):
+            raise PackageError(source, f"stores {len(btf.rotations)} local frame rotations, which a TV-BTF "
+                                       "package cannot represent; pass --ignore-rotations to import without them")
+    A, b = btf.color_map(source)
+    views = _directions(btf.views, source, "view")
+    lights = _directions(btf.lights, source, "light")
+    w, h = btf.width, btf.height
+    n_v, n_l = len(views), len(lights)
+    cos_light = np.tile(lights.vectors[:, 2], n_v)  # row v * L + l
+    rows = []
+    for j in range(3):
+        lefts, rights, mean = [], [], np.full(n_v * n_l, b[j])
+        for i, ch in enumerate(btf.channels):
+            if A[j, i] == 0:
+                continue
+            U = ch.U.astype(np.float64) * A[j, i]
+            SxV = ch.SxV.astype(np.float64)
+            col_mean = SxV.mean(axis=0)
+            mean += U @ col_mean
+            lefts.append(U)
+            rights.append(SxV - col_mean)
+        if btf.cosine_flag == 0:  # data without the light cosine: put it in, as packages define
+            mean = mean * cos_light
+            lefts = [L * cos_light[:, None] for L in lefts]
+        angular, sigma, spatial = _thin_svd(np.concatenate(lefts, axis=1), np.concatenate(rights, axis=1), components)
+        spatial = spatial.reshape(h, w, -1)[::-1]  # file rows count from the bottom
+        rows.append(ChannelFactors(
+            mean=mean.reshape(n_v, n_l).astype(np.float32), singular_values=sigma,
+            spatial=np.ascontiguousarray(spatial, dtype=np.float32),
+            angular=angular.reshape(n_v, n_l, -1).astype(np.float32),
+        ))
+    width_mm = size_mm if size_mm else (w / btf.pixels_per_mm if btf.pixels_per_mm > 0 else float(w))
+    return PackageContent(
+        material_name=material, size_mm=(width_mm, width_mm * h / w), views=views, lights=lights,
+        time_unit=unit, steps=[TimeStep(float(age), label)], factors=[rows],
+        material_description=" / ".join(s for s in (btf.measurement_setup, btf.image_sensor, btf.light_source) if s),
+    )
+
+
+def _thin_svd(left: np.ndarray, right: np.ndarray, components: int | None):
+    """SVD of left @ right.T from its factors: (U, sigma, V) with orthonormal U, V, sigma sorted."""
+    ql, rl = np.linalg.qr(left)
+    qr, rr = np.linalg.qr(right)
+    p, sigma, qt = np.linalg.svd(rl @ rr.T)
+    keep = int(np.sum(sigma > sigma[0] * 1e-7)) if sigma[0] > 0 else 1
+    if components:
+        keep = min(keep, components)
+    keep = max(keep, 1)
+    U = ql @ p[:, :keep]
+    V = qr @ qt[:keep].T
+    # Fix signs (largest spatial entry positive) so repeated imports give identical bytes.
+    flip = np.sign(V[np.argmax(np.abs(V), axis=0), np.arange(keep)])
+    flip[flip == 0] = 1
+    return U * flip, sigma[:keep], V * flip
+
+
+def _directions(angles: np.ndarray, source: str, what: str):
+    vectors = spherical_to_vectors(np.degrees(angles[:, 0]), np.degrees(angles[:, 1]))
+    if (vectors[:, 2] <= 0).any():
+        raise PackageError(source, f"has a {what} direction at or below the horizon (theta >= 90 degrees)")
+    try:
+        return direction_set(f"bonn-{what}s-{len(vectors)}", vectors)
+    except ValueError as e:
+        raise PackageError(source, f"{what} directions: {e}") from None
+
+
+def import_btf(src: str | os.PathLike, dest: str | os.PathLike, material: str | None = None,
+               overwrite: bool = False, **options) -> Path:
+    src = os.fspath(src)
+    btf = read_bonn(src)
+    content = bonn_to_content(btf, src, material or Path(src).stem, **options)
+    return write_package(dest, content, overwrite=overwrite)
