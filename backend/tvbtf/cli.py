@@ -63,7 +63,7 @@ def info(
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = Console(soft_wrap=True)
     m = summary
     console.print(f"[bold]{m['material']}[/bold]  ({m['path']})")
     console.print(f"format version {m['format_version']}, {m['resolution'][0]} x {m['resolution'][1]} texels "
@@ -168,6 +168,19 @@ def import_btf(
         raise TvbtfError("--age", f"{age} is not finite")
     run(btf, out, material=material, overwrite=overwrite, age=age, unit=unit, label=label,
         components=components, size_mm=size_mm, ignore_rotations=ignore_rotations)
+    _console().print(f"wrote {out}")
+
+
+@app.command()
+def convert(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    out: Path = typer.Argument(..., help="Output: a .tvbtf zip, or a folder for any other name."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+):
+    """Copy a package between folder and .tvbtf zip forms (validated, byte for byte)."""
+    from .package import copy_package
+
+    copy_package(package, out, overwrite=overwrite)
     _console().print(f"wrote {out}")
 
 

@@ -21,7 +21,7 @@ from . import __version__
 from .atomic import atomic_dir, atomic_file, check_destination, os_error
 from .images import read_rgba, write_rgba
 from .format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
-from .format.errors import PackageError
+from .format.errors import PackageError, TvbtfError
 from .format.schema import (
     MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep,
     component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
@@ -86,18 +86,24 @@ def write_package(dest: str | os.PathLike, content: PackageContent, overwrite: b
     renamed into place, so a package that is written can always be read back.
     """
     dest = Path(dest)
+    _materialize(dest, overwrite, lambda folder: _write_files(folder, content, dest, half))
+    return dest
+
+
+def _materialize(dest: Path, overwrite: bool, fill) -> None:
+    """Run fill(folder) on an empty staging folder, then make it `dest` atomically:
+    renamed into place for a folder package, zipped for a `.tvbtf`."""
     if dest.suffix != PACKAGE_SUFFIX:
         with atomic_dir(dest, overwrite=overwrite) as tmp:
-            _write_files(tmp, content, dest, half)
-        return dest
+            fill(tmp)
+        return
     check_destination(dest, overwrite)
     try:
         with tempfile.TemporaryDirectory(prefix=f".{dest.name}.", suffix=".staging", dir=dest.parent) as tmp:
-            _write_files(Path(tmp), content, dest, half)
+            fill(Path(tmp))
             _zip_folder(Path(tmp), dest, overwrite)
     except OSError as e:
         raise os_error(dest, e) from None
-    return dest
 
 
 def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) -> None:
@@ -196,7 +202,10 @@ class Package:
             data = self.source.read_bytes(ref.path, ref.bytes)
             if hashlib.sha256(data).hexdigest() != ref.sha256:
                 raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
-            image = read_rgba(data, where, packed_image_size(rows, cols, comps))
+            try:
+                image = read_rgba(data, where, packed_image_size(rows, cols, comps))
+            except TvbtfError as e:
+                raise PackageError(e.source, e.problem) from None
             stack = unpack_components(image, rows, comps)
             if not np.isfinite(stack).all():
                 bad = np.argwhere(~np.isfinite(stack))[0]
@@ -239,3 +248,21 @@ def open_package(path: str | os.PathLike, verify: bool = True) -> Package:
     except BaseException:
         source.close()
         raise
+
+
+def copy_package(src: str | os.PathLike, dest: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Copy a package between folder and `.tvbtf` zip forms, byte for byte, after full validation."""
+    dest = Path(dest)
+    with open_package(src) as pkg:
+        pkg.check_all()
+
+        def fill(folder: Path) -> None:
+            for name in sorted(pkg.source.names()):
+                target = folder / name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with pkg.source.open(name) as fin, open(target, "wb") as fout:
+                    for block in iter(lambda: fin.read(1 << 20), b""):
+                        fout.write(block)
+
+        _materialize(dest, overwrite, fill)
+    return dest
