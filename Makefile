@@ -1,0 +1,41 @@
+# The two entry points of the project (see README.md). Each sets up .venv itself.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO := out/demo
+
+.PHONY: demo test bench extension clean
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet -r requirements.lock
+	$(BIN)/pip install --quiet --no-deps -e .
+	touch $(STAMP)
+
+# The main job: build a package, inspect it, decode views at several ages, export to Bonn .btf.
+demo: $(STAMP)
+	mkdir -p $(DEMO)
+	$(BIN)/tvbtf example $(DEMO)/analytic-rust.tvbtf --resolution 64 --steps 3 --components 16 --dome full --overwrite
+	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf
+	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf --json > $(DEMO)/info.json
+	for age in 0 20 35 50 70; do \
+	  $(BIN)/tvbtf decode $(DEMO)/analytic-rust.tvbtf --view 30,90 --light 45,270 --age $$age \
+	    --out $(DEMO)/age-$$age.png --overwrite || exit 1; \
+	done
+	$(BIN)/tvbtf export-btf $(DEMO)/analytic-rust.tvbtf $(DEMO)/analytic-rust-step2.btf --step 2 --overwrite
+	@echo "demo output in $(DEMO)/"
+
+# The whole test suite, then the Blender extension validated and zipped.
+test: $(STAMP)
+	$(BIN)/python -m pytest
+	$(BIN)/python tools/build_extension.py
+
+extension: $(STAMP)
+	$(BIN)/python tools/build_extension.py
+
+bench: $(STAMP)
+	for b in bench/*.py; do $(BIN)/python $$b --quick || exit 1; done
+
+clean:
+	rm -rf $(VENV) build out .pytest_cache
