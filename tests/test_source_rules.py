@@ -1,4 +1,4 @@
-"""Rules the source keeps: no pickle, no eval/exec, no allow_pickle (a package must never run code)."""
+"""Rules the source keeps: nothing that loads or runs code from data (a package must never run code)."""
 
 import re
 from pathlib import Path
