@@ -12,35 +12,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "backend"))
 
-from tvbtf.analytic import AnalyticRust, analytic_package_content  # noqa: E402
+from tvbtf.analytic import AnalyticRust, analytic_package_content, random_content  # noqa: E402
 from tvbtf.directions import dome_subset  # noqa: E402
-from tvbtf.format.schema import TimeStep  # noqa: E402
-from tvbtf.package import ChannelFactors, PackageContent, write_package  # noqa: E402
-
-
-def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), components=5, seed=1):
-    """Package content with random orthonormal factors: every entry matters, nothing is smooth."""
-    rng = np.random.default_rng(seed)
-    d = dome_subset(dome)
-    n = len(d)
-    factors = []
-    for _ in steps:
-        row = []
-        for _ in range(3):
-            spatial = np.linalg.qr(rng.standard_normal((width * height, components)))[0]
-            angular = np.linalg.qr(rng.standard_normal((n * n, components)))[0]
-            sigma = np.sort(rng.uniform(1, 20, components))[::-1]
-            row.append(ChannelFactors(
-                mean=rng.uniform(0.05, 0.6, (n, n)).astype(np.float32),
-                singular_values=sigma,
-                spatial=spatial.reshape(height, width, components).astype(np.float32),
-                angular=angular.reshape(n, n, components).astype(np.float32),
-            ))
-        factors.append(row)
-    return PackageContent(
-        material_name="random-test", size_mm=(30.0, 25.0), views=d, lights=d, time_unit="min",
-        steps=[TimeStep(a, f"{a:g} min") for a in steps], factors=factors,
-    )
+from tvbtf.package import write_package  # noqa: E402
 
 
 @pytest.fixture(scope="session")

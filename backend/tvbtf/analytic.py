@@ -105,3 +105,32 @@ def analytic_package_content(material: AnalyticRust, views, lights, components: 
         time_unit=material.unit, steps=[TimeStep(float(a), f"{a:g} {material.unit}") for a in material.ages],
         factors=factors, material_description="analytic rusting steel (tvbtf.analytic): exact ground truth",
     )
+
+
+def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), components=5, seed=1):
+    """Package content with random orthonormal factors: every entry matters, nothing is smooth."""
+    from .directions import dome_subset
+    from .format.schema import TimeStep
+    from .package import ChannelFactors, PackageContent
+
+    rng = np.random.default_rng(seed)
+    d = dome_subset(dome)
+    n = len(d)
+    factors = []
+    for _ in steps:
+        row = []
+        for _ in range(3):
+            spatial = np.linalg.qr(rng.standard_normal((width * height, components)))[0]
+            angular = np.linalg.qr(rng.standard_normal((n * n, components)))[0]
+            sigma = np.sort(rng.uniform(1, 20, components))[::-1]
+            row.append(ChannelFactors(
+                mean=rng.uniform(0.05, 0.6, (n, n)).astype(np.float32),
+                singular_values=sigma,
+                spatial=spatial.reshape(height, width, components).astype(np.float32),
+                angular=angular.reshape(n, n, components).astype(np.float32),
+            ))
+        factors.append(row)
+    return PackageContent(
+        material_name="random-test", size_mm=(30.0, 25.0), views=d, lights=d, time_unit="min",
+        steps=[TimeStep(a, f"{a:g} min") for a in steps], factors=factors,
+    )
