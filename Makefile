@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf
 	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf --json > $(DEMO)/info.json
 	for age in 0 20 35 50 70; do \
-	  $(BIN)/tvbtf decode $(DEMO)/analytic-rust.tvbtf --view 30,90 --light 45,270 --age $$age \
+	  $(BIN)/tvbtf decode $(DEMO)/analytic-rust.tvbtf --view 30,90 --light 45,0 --age $$age \
 	    --out $(DEMO)/age-$$age.png --overwrite || exit 1; \
 	done
 	$(BIN)/tvbtf export-btf $(DEMO)/analytic-rust.tvbtf $(DEMO)/analytic-rust-step2.btf --step 2 --overwrite
