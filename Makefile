@@ -16,14 +16,14 @@ $(STAMP): pyproject.toml requirements.lock
 # The main job: build a package, inspect it, decode views at several ages, export to Bonn .btf.
 demo: $(STAMP)
 	mkdir -p $(DEMO)
-	$(BIN)/tvbtf example $(DEMO)/analytic-rust.tvbtf --resolution 64 --steps 3 --components 16 --dome full --overwrite
-	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf
-	$(BIN)/tvbtf info $(DEMO)/analytic-rust.tvbtf --json > $(DEMO)/info.json
-	for age in 0 20 35 50 70; do \
-	  $(BIN)/tvbtf decode $(DEMO)/analytic-rust.tvbtf --view 30,90 --light 45,0 --age $$age \
+	$(BIN)/tvbtf synth $(DEMO)/rust.tvbtf --material rust --resolution 64 --components 16 --dome full --overwrite
+	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
+	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf --json > $(DEMO)/info.json
+	for age in 0 10 25 40 70; do \
+	  $(BIN)/tvbtf decode $(DEMO)/rust.tvbtf --view 30,90 --light 45,0 --age $$age \
 	    --out $(DEMO)/age-$$age.png --overwrite || exit 1; \
 	done
-	$(BIN)/tvbtf export-btf $(DEMO)/analytic-rust.tvbtf $(DEMO)/analytic-rust-step2.btf --step 2 --overwrite
+	$(BIN)/tvbtf export-btf $(DEMO)/rust.tvbtf $(DEMO)/rust-step2.btf --step 2 --overwrite
 	@echo "demo output in $(DEMO)/"
 
 # The whole test suite, then the Blender extension validated and zipped.

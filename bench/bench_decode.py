@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.analytic import random_content  # noqa: E402
+from tvbtf.synth import random_content  # noqa: E402
 from tvbtf.decode import Decoder  # noqa: E402
 from tvbtf.format.interp import bilinear_taps, temporal_weights  # noqa: E402
 from tvbtf.package import open_package, write_package  # noqa: E402

@@ -12,7 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "backend"))
 
-from tvbtf.analytic import AnalyticRust, analytic_package_content, random_content  # noqa: E402
+from tvbtf.materials import Rust  # noqa: E402
+from tvbtf.synth import random_content, synth_content  # noqa: E402
 from tvbtf.directions import dome_subset  # noqa: E402
 from tvbtf.package import write_package  # noqa: E402
 
@@ -29,16 +30,20 @@ def random_zip(tmp_path_factory) -> Path:
     return write_package(path, random_content())
 
 
-@pytest.fixture(scope="session")
-def analytic_material() -> AnalyticRust:
-    return AnalyticRust(width=8, height=8, ages=(0.0, 35.0, 70.0), seed=3)
+RUST_AGES = (0.0, 35.0, 70.0)
 
 
 @pytest.fixture(scope="session")
-def analytic_package(tmp_path_factory, analytic_material) -> Path:
+def rust_material() -> Rust:
+    return Rust(resolution=8, seed=3, ages=RUST_AGES)
+
+
+@pytest.fixture(scope="session")
+def rust_package(tmp_path_factory, rust_material) -> Path:
+    """The rust model on the tiny dome, 8 x 8 texels, all 64 components: exact but for float32."""
     d = dome_subset("tiny")
-    content = analytic_package_content(analytic_material, d, d, components=12)
-    return write_package(tmp_path_factory.mktemp("pkg") / "analytic.tvbtf", content)
+    content = synth_content(rust_material, RUST_AGES, d, d, components=64)
+    return write_package(tmp_path_factory.mktemp("pkg") / "rust.tvbtf", content)
 
 
 @pytest.fixture()

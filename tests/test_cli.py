@@ -12,7 +12,7 @@ from tvbtf.directions import spherical_to_vectors
 from tvbtf.images import read_rgb_exr
 from tvbtf.package import open_package
 
-COMMANDS = ["info", "decode", "export-btf", "import-btf", "convert", "example"]
+COMMANDS = ["info", "decode", "export-btf", "import-btf", "convert", "synth"]
 
 
 def test_every_command_has_help(tvbtf_cli):
@@ -54,11 +54,21 @@ def test_decode_writes_the_decoders_image(tvbtf_cli, random_zip, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_example_builds_a_package_info_can_read(tvbtf_cli, tmp_path):
+def test_synth_builds_a_package_info_can_read(tvbtf_cli, tmp_path):
     out = tmp_path / "ex.tvbtf"
-    tvbtf_cli("example", out, "--dome", "tiny", "--resolution", "8", "--steps", "2", "--components", "4", check=True)
+    tvbtf_cli("synth", out, "--material", "rust", "--dome", "tiny", "--resolution", "8", "--components", "4", check=True)
     info = json.loads(tvbtf_cli("info", out, "--json", check=True).stdout)
-    assert info["material"] == "analytic-rust" and info["ages"] == [0.0, 70.0] and info["components"] == 4
+    assert info["material"] == "rust" and info["ages"] == [0.0, 10.0, 40.0, 70.0] and info["components"] == 4
+    assert info["age_unit"] == "min"
+
+
+def test_synth_lambert_reads_albedo_times_cosine(tvbtf_cli, tmp_path):
+    out = tmp_path / "l.tvbtf"
+    tvbtf_cli("synth", out, "--material", "lambert", "--albedo", "0.3", "--dome", "small", "--resolution", "4",
+              "--components", "1", check=True)
+    img = tmp_path / "l.exr"
+    tvbtf_cli("decode", out, "--view", "37.5,30", "--light", "60,15", "--age", "0", "--out", img, check=True)
+    np.testing.assert_allclose(read_rgb_exr(img), 0.3 * np.cos(np.radians(60)), rtol=1e-6)
 
 
 def test_bonn_round_trip_through_the_cli(tvbtf_cli, random_zip, tmp_path):
@@ -77,7 +87,8 @@ def test_bonn_round_trip_through_the_cli(tvbtf_cli, random_zip, tmp_path):
     (["decode", "PKG", "--view", "30,0", "--light", "0,0", "--age", "nan", "--out", "OUT.exr"], "--age: nan is not finite"),
     (["export-btf", "PKG", "OUT.btf", "--step", "7"], "has no step 7"),
     (["import-btf", "PKG", "OUT"], "not a Bonn DFMF"),
-    (["example", "OUT", "--dome", "huge"], "'huge' is not one of"),
+    (["synth", "OUT", "--dome", "huge"], "'huge' is not one of"),
+    (["synth", "OUT", "--material", "wood"], "'wood' is not one of"),
     (["convert", "PKG", "NOWHERE/x.tvbtf"], "output folder does not exist"),
 ])
 def test_bad_input_gives_one_line_and_exit_2(tvbtf_cli, random_zip, tmp_path, args, needle):

@@ -1,4 +1,4 @@
-"""The reference decoder: exact at samples, continuous between them, and the analytic truth."""
+"""The reference decoder: exact at samples, continuous between them, true to the material model."""
 
 import numpy as np
 import pytest
@@ -96,14 +96,17 @@ def test_zero_length_directions_are_treated_as_the_normal(pkg):
     np.testing.assert_allclose(got, want)
 
 
-def test_package_of_the_analytic_material_matches_its_formula(analytic_package, analytic_material):
-    """End to end: formula -> exact PCA (12 components) -> EXR -> zip -> decoder."""
-    with open_package(analytic_package) as pkg:
+def test_package_of_a_material_model_matches_the_model(rust_package, rust_material):
+    """End to end: material model -> PCA (all components) -> EXR -> zip -> decoder, at measured samples."""
+    from tvbtf.synth import material_btf
+
+    with open_package(rust_package) as pkg:
         m = pkg.manifest
-        truth = analytic_material.reflectance(m.ages[1], m.views.vectors, m.lights.vectors)
-        got = np.stack([Decoder(pkg).decode_image(m.views.vectors[v], m.lights.vectors[l], m.ages[1])
+        truth = material_btf(rust_material, m.ages[1], m.views, m.lights)  # (3, H, W, V, L)
+        dec = Decoder(pkg)
+        got = np.stack([dec.decode_image(m.views.vectors[v], m.lights.vectors[l], m.ages[1])
                         for v in range(len(m.views)) for l in range(len(m.lights))])
     want = truth.transpose(3, 4, 1, 2, 0).reshape(got.shape)
     rel = np.linalg.norm(got - want) / np.linalg.norm(want)
-    # The material is nearly rank 12 over an 8 x 8 texture; what is left is float32 rounding.
+    # Full rank (64 of 64 components): what is left is float32 rounding.
     assert rel < 1e-5, rel

@@ -15,7 +15,7 @@ from tvbtf.format.bonn import BonnBTF, BonnChannel, parse_bonn, read_bonn, write
 from tvbtf.format.errors import PackageError
 from tvbtf.interop import bonn_to_content, export_btf, import_btf, package_to_bonn
 from tvbtf.package import copy_package, open_package, write_package
-from tvbtf.analytic import random_content
+from tvbtf.synth import random_content
 
 
 def _files(path: Path) -> dict[str, bytes]:

@@ -185,31 +185,44 @@ def convert(
 
 
 @app.command()
-def example(
+def synth(
     out: Path = typer.Argument(..., help="Output package: a folder, or a .tvbtf zip."),
-    resolution: int = typer.Option(64, min=2, max=1024, help="Texels per side."),
-    steps: int = typer.Option(3, min=1, max=32, help="Number of aging steps."),
-    components: int = typer.Option(16, min=1, max=256, help="PCA components per step and channel."),
+    material: str = typer.Option("rust", help="Material model: lambert, ggx, rust or carpaint."),
     dome: str = typer.Option("full", help="Direction set: full (151), small (52) or tiny (25)."),
-    seed: int = typer.Option(0, help="Random seed of the material's texture."),
+    resolution: int = typer.Option(64, min=2, max=1024, help="Texels per side of the sample."),
+    steps: Optional[int] = typer.Option(None, min=1, max=64,
+                                        help="Aging steps (default: the material's own: rust 4, carpaint 5, others 1)."),
+    components: int = typer.Option(16, min=1, max=1024, help="PCA components per step and channel (exact truncated SVD)."),
+    albedo: float = typer.Option(0.5, min=0.0, max=1.0, help="Albedo of lambert and ggx."),
+    roughness: float = typer.Option(0.3, min=0.001, max=1.0, help="GGX roughness (alpha) of ggx."),
+    size_mm: float = typer.Option(50.0, min=0.1, help="Physical size of the sample in mm."),
+    seed: int = typer.Option(0, help="Random seed of the material's texture and aging."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
-    """Build a package of the analytic rusting-steel material (exact ground truth, no footage needed)."""
+    """Build a package straight from a material model at the dome's directions (no footage).
+
+    A lambert of albedo A reads A * cos(theta_light) exactly; rust and carpaint age over their
+    default steps. Compressed by exact PCA, fine at small sizes.
+    """
     from rich.progress import Progress
 
-    from .analytic import AnalyticRust, analytic_package_content
     from .directions import DOME_SUBSETS, dome_subset
+    from .materials import MATERIALS, make_material, material_ages
     from .package import write_package
+    from .synth import synth_content
 
+    if material not in MATERIALS:
+        raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
     if dome not in DOME_SUBSETS:
         raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
-    ages = tuple(float(a) for a in np.round(np.linspace(0.0, 70.0, steps), 3)) if steps > 1 else (0.0,)
-    material = AnalyticRust(resolution, resolution, ages=ages, seed=seed)
+    ages = material_ages(material, steps)
+    model = make_material(material, resolution, seed=seed, size_mm=size_mm, albedo=albedo, roughness=roughness,
+                          ages=ages)
     directions = dome_subset(dome)
     with Progress(console=_console(), transient=True) as progress:
-        task = progress.add_task("exact PCA per step", total=steps)
-        content = analytic_package_content(material, directions, directions, components,
-                                           progress=lambda: progress.advance(task))
+        task = progress.add_task(f"{material}: BTF and exact PCA per step", total=len(ages))
+        content = synth_content(model, ages, directions, directions, components,
+                                progress=lambda: progress.advance(task))
     write_package(out, content, overwrite=overwrite)
     _console().print(f"wrote {out}")
 

@@ -1,0 +1,71 @@
+"""Packages and BTF tensors straight from a material model (no footage): `tvbtf synth`.
+
+Reference materials with exact ground truth for tests, render calibration and users who
+want a known material: the BTF is evaluated at the dome's (nominal) directions and
+compressed by exact PCA per step and channel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .format.schema import DirectionSet, TimeStep
+from .materials import Material, reflectance, shadow_map
+from .package import ChannelFactors, PackageContent
+
+
+def material_btf(material: Material, age: float, views: DirectionSet, lights: DirectionSet) -> np.ndarray:
+    """(3, H, W, V, L) float32 reflectance factor of `material` at `age` on the direction sets."""
+    state = material.state(age)
+    shadows = np.stack([shadow_map(state, l) for l in lights.vectors])
+    r = material.resolution
+    out = np.empty((3, r, r, len(views), len(lights)), dtype=np.float32)
+    for v, view in enumerate(views.vectors):
+        out[:, :, :, v, :] = reflectance(state, view, lights.vectors, shadows).transpose(3, 1, 2, 0)
+    return out
+
+
+def synth_content(material: Material, ages, views: DirectionSet, lights: DirectionSet, components: int,
+                  progress=None) -> PackageContent:
+    """PackageContent of `material` at `ages`, exact rank-`components` PCA per step and channel."""
+    from .compress import factorize_dense
+
+    factors = []
+    for age in ages:
+        btf = material_btf(material, age, views, lights)
+        factors.append([factorize_dense(channel, components) for channel in btf])
+        del btf
+        if progress:
+            progress()
+    return PackageContent(
+        material_name=material.name, size_mm=(material.size_mm, material.size_mm), views=views, lights=lights,
+        time_unit=material.unit, steps=[TimeStep(float(a), f"{a:g} {material.unit}") for a in ages],
+        factors=factors, material_description=f"{material.description()} (tvbtf synth, seed {material.seed})",
+    )
+
+
+def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), components=5, seed=1):
+    """Package content with random orthonormal factors: every entry matters, nothing is smooth."""
+    from .directions import dome_subset
+
+    rng = np.random.default_rng(seed)
+    d = dome_subset(dome)
+    n = len(d)
+    factors = []
+    for _ in steps:
+        row = []
+        for _ in range(3):
+            spatial = np.linalg.qr(rng.standard_normal((width * height, components)))[0]
+            angular = np.linalg.qr(rng.standard_normal((n * n, components)))[0]
+            sigma = np.sort(rng.uniform(1, 20, components))[::-1]
+            row.append(ChannelFactors(
+                mean=rng.uniform(0.05, 0.6, (n, n)).astype(np.float32),
+                singular_values=sigma,
+                spatial=spatial.reshape(height, width, components).astype(np.float32),
+                angular=angular.reshape(n, n, components).astype(np.float32),
+            ))
+        factors.append(row)
+    return PackageContent(
+        material_name="random-test", size_mm=(30.0, 25.0), views=d, lights=d, time_unit="min",
+        steps=[TimeStep(a, f"{a:g} min") for a in steps], factors=factors,
+    )
