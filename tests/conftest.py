@@ -60,3 +60,13 @@ def tvbtf_cli():
         return proc
 
     return run
+
+
+@pytest.fixture(scope="session")
+def sim_footage(tmp_path_factory) -> Path:
+    """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws."""
+    from tvbtf.simulate import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("sim") / "footage"
+    simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0))
+    return out

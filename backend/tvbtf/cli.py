@@ -227,6 +227,75 @@ def synth(
     _console().print(f"wrote {out}")
 
 
+@app.command()
+def simulate(
+    out: Path = typer.Argument(..., help="Output footage folder (created; an unfinished one is resumed)."),
+    material: str = typer.Option("rust", help="Material: rust (4 steps: 0/10/40/70 min) or carpaint (5 steps), "
+                                              "or lambert / ggx (no aging)."),
+    dome: str = typer.Option("tiny", help="Dome: full (151 cameras and flashes), small (52) or tiny (25)."),
+    steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps [default: the material's own]."),
+    resolution: int = typer.Option(32, min=4, max=1024, help="Texels per side of the sample's ground truth."),
+    exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot (ISO and flash power double each)."),
+    raw: str = typer.Option("dng", help="Raw file type: dng (Bayer RGGB, 16-bit), png, tiff (16-bit mosaic) or exr."),
+    seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
+    image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT [default: max(320, 6R) x 3/4 of it]."),
+    holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
+    holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),
+    sample_shift: float = typer.Option(0.3, min=0.0, help="Sample shift inside the holder after aging, mm."),
+    sample_rotation: float = typer.Option(0.3, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
+    poses: int = typer.Option(8, min=3, max=50, help="LED-target poses per camera and zoom step."),
+    zoom_steps: str = typer.Option("1", help="Calibration zoom steps as focal multipliers, ending at the measurement "
+                                             "zoom 1, e.g. 0.4,0.7,1."),
+    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    overwrite: bool = typer.Option(False, help="Replace finished footage in OUT."),
+):
+    """Simulate dome footage of an aging material, with ground truth (see docs/footage-format.md).
+
+    Writes LED-target calibration shots and, per aging step, one raw shot per (light, camera,
+    exposure), plus ground_truth/ (true calibration, holder poses, BTF per step). Streams to
+    disk with bounded memory and runs on all cores.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .directions import DOME_SUBSETS
+    from .footage import RAW_FORMATS
+    from .materials import MATERIALS
+    from .simulate import SimConfig, simulate as run
+
+    if material not in MATERIALS:
+        raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
+    if dome not in DOME_SUBSETS:
+        raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
+    if raw not in RAW_FORMATS:
+        raise TvbtfError("--raw", f"{raw!r} is not one of {', '.join(RAW_FORMATS)}")
+    width = height = None
+    if image_size:
+        try:
+            width, height = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            raise TvbtfError("--image-size", f"{image_size!r} is not WIDTHxHEIGHT") from None
+        if not (64 <= width <= 8192 and 64 <= height <= 8192):
+            raise TvbtfError("--image-size", f"{image_size} is outside 64..8192 per side")
+    try:
+        zooms = tuple(float(z) for z in zoom_steps.split(","))
+    except ValueError:
+        raise TvbtfError("--zoom-steps", f"{zoom_steps!r} is not a comma-separated list of numbers") from None
+    if zooms[-1] != 1.0 or any(not 0.1 <= z <= 1.0 for z in zooms) or list(zooms) != sorted(set(zooms)):
+        raise TvbtfError("--zoom-steps", f"{zoom_steps!r} must increase strictly within [0.1, 1] and end at 1")
+    config = SimConfig(material=material, dome=dome, steps=steps, resolution=resolution, exposures=exposures, raw=raw,
+                       seed=seed, image_width=width, image_height=height, holder_shift_mm=holder_shift,
+                       holder_rotation_deg=holder_rotation, sample_shift_mm=sample_shift,
+                       sample_rotation_deg=sample_rotation, calibration_poses=poses, zoom_steps=zooms, workers=workers)
+    columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("camera tasks"),
+               TimeRemainingColumn())
+    with Progress(*columns, console=_console(), transient=True) as progress:
+        task = progress.add_task("simulate", total=None)
+        footage = run(out, config, progress=lambda done, total: progress.update(task, completed=done, total=total),
+                      overwrite=overwrite)
+    _console().print(f"wrote {out}: {len(footage.cameras)} cameras, {len(footage.steps)} steps, "
+                     f"{footage.shots_per_step()} shots per step")
+
+
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass

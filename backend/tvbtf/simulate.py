@@ -1,0 +1,605 @@
+"""The dome simulator: physically based footage of an aging material, with ground truth.
+
+It shoots what the dome would: every camera under every flash at every exposure level and
+aging step, plus LED-target calibration shots, as Bayer raws with black level, shot and read
+noise and clipping. The scene is the sample holder (sample window, ArUco corner markers,
+Lambertian reflectance targets, grey frame) lying at a slightly different pose each step,
+with the sample itself slightly moved in the holder after each aging step.
+
+Rendering model (docs/footage-format.md, "The simulator"): a pixel sees the holder plane
+through its true, distorted camera; the sample's radiance is the material's reflectance
+factor for the shot's (view, light) directions, bilinear between texel centres, times the
+flash's irradiance at that point (inverse square, its tint and power) over pi; Lambertian
+parts read albedo * cos(theta_light) likewise. Pixels integrate supersamples.
+
+Every shot is seeded by (seed, step, light, camera, exposure), so the output is the same
+bytes whatever the number of workers or the order, and an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import __version__
+from .atomic import atomic_file, fsync_tree
+from .directions import dome_subset
+from .footage import (
+    FOOTAGE_NAME, CalibrationShot, Camera, Exposure, Flash, Footage, Holder, LedTarget, Sensor, Step, write_raw,
+)
+from .format.errors import TvbtfError
+from .geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel_rays, project, rotation_about, \
+    small_rotation
+from .materials import make_material, material_ages, reflectance, shadow_map
+
+TRUTH_DIR = "ground_truth"
+PROGRESS_DIR = ".simulation"
+# Electrons a white Lambertian facing its flash at the dome radius collects at exposure level 0;
+# with a 40,000 e- full well this leaves 6 stops of headroom for highlights at the lowest level.
+ELECTRONS_WHITE = 600.0
+FULL_WELL = 40000.0
+READ_NOISE_E = 3.0
+ADC_NOISE_DN = 0.8
+LED_ELECTRONS = 22000.0
+
+
+@dataclass
+class SimConfig:
+    """Options of `tvbtf simulate` (see its --help)."""
+
+    material: str = "rust"
+    dome: str = "tiny"
+    steps: int | None = None
+    resolution: int = 32
+    exposures: int = 4
+    raw: str = "dng"
+    seed: int = 0
+    image_width: int | None = None
+    image_height: int | None = None
+    holder_shift_mm: float = 0.5
+    holder_rotation_deg: float = 0.5
+    sample_shift_mm: float = 0.3
+    sample_rotation_deg: float = 0.3
+    calibration_poses: int = 8
+    zoom_steps: tuple[float, ...] = (1.0,)
+    supersample: int = 2
+    workers: int = 0  # 0: all cores
+
+    def image_size(self) -> tuple[int, int]:
+        w = self.image_width or max(320, 6 * self.resolution)
+        h = self.image_height or (w * 3 // 4)
+        return w + (w % 2), h + (h % 2)
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+
+@dataclass
+class CameraTruth:
+    K: list  # 3 x 3, at the measurement zoom
+    dist: list  # k1, k2, p1, p2, k3
+    R: list  # world -> camera
+    t: list  # metres
+    gain_rgb: list
+    zoom_K: list = field(default_factory=list)  # per zoom step
+    zoom_dist: list = field(default_factory=list)
+
+
+@dataclass
+class Truth:
+    cameras: list[CameraTruth]
+    flash_position_m: list
+    flash_tint_rgb: list
+    flash_power: list
+    holder_R: list  # per step, holder -> world rotation
+    holder_t_m: list  # per step, holder origin in world (m)
+    sample_angle_deg: list  # per step, sample rotation inside the holder
+    sample_shift_mm: list  # per step, sample shift inside the holder (holder frame)
+    board_R: list = field(default_factory=list)  # [camera][zoom][pose] board -> world
+    board_t_m: list = field(default_factory=list)
+    exposure_jitter_sigma: float = 0.02
+
+
+def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
+    """The nominal footage description and the true dome, both determined by the seed."""
+    rng = np.random.default_rng([config.seed, 11])
+    dirs = dome_subset(config.dome)
+    angles = dirs.angles_deg()
+    width, height = config.image_size()
+    holder = Holder()
+    radius = 0.65
+    # Focal length so that the whole holder fits 90 % of the image height from the zenith.
+    f_nom = 0.9 * height * radius / (holder.extent_mm / 1000.0)
+    centre = ((width - 1) / 2.0, (height - 1) / 2.0)
+    cameras, flashes, truths = [], [], []
+    zooms = tuple(config.zoom_steps)
+    for i, d in enumerate(dirs.vectors):
+        pos = radius * d
+        R_nom = look_at(pos)
+        cameras.append(Camera(i, (float(angles[i, 0]), float(angles[i, 1])), tuple(pos.tolist()), R_nom.tolist(),
+                              f_nom * zooms[-1], centre, flash=i))
+        flashes.append(Flash(i, tuple(pos.tolist())))
+        true_pos = pos + rng.normal(0, 0.0015, 3)
+        R = small_rotation(rng, np.radians(0.3)) @ look_at(true_pos)
+        t = -R @ true_pos
+        f_true = f_nom * (1 + rng.normal(0, 0.01))
+        c_true = np.array(centre) + rng.normal(0, 4.0, 2)
+        dist = np.array([rng.normal(-0.25, 0.08), rng.normal(0.0, 0.1), rng.normal(0, 3e-4), rng.normal(0, 3e-4), 0.0])
+        zoom_K, zoom_dist = [], []
+        for z in zooms:
+            # Each zoom step has its own optics: focal scales, the principal point wanders and the
+            # distortion (in normalised coordinates) grows as the field of view widens.
+            fz = f_true * z * (1 + rng.normal(0, 0.003))
+            cz = c_true + rng.normal(0, 1.5, 2) * (z != zooms[-1])
+            dz = dist * np.array([1 / z ** 2, 1 / z ** 4, 1 / z, 1 / z, 0.0])
+            zoom_K.append(intrinsics(fz, cz).tolist())
+            zoom_dist.append(dz.tolist())
+        gain = rng.uniform(0.85, 1.15) * (1 + rng.normal(0, 0.03, 3))
+        truths.append(CameraTruth(zoom_K[-1], zoom_dist[-1], R.tolist(), t.tolist(), gain.tolist(), zoom_K, zoom_dist))
+    ages = material_ages(config.material, config.steps)
+    holder_R, holder_t, s_angle, s_shift = [], [], [], []
+    for s in range(len(ages)):
+        angle = rng.normal(0, np.radians(config.holder_rotation_deg))
+        holder_R.append(rotation_about((0, 0, 1), angle).tolist())
+        holder_t.append((np.append(rng.normal(0, config.holder_shift_mm / np.sqrt(2), 2), 0.0) / 1000).tolist())
+        if s == 0:  # the sample frame is defined by where the sample lies at step 0
+            s_angle.append(0.0)
+            s_shift.append([0.0, 0.0])
+        else:
+            s_angle.append(float(rng.normal(0, config.sample_rotation_deg)))
+            s_shift.append(rng.normal(0, config.sample_shift_mm / np.sqrt(2), 2).tolist())
+    truth = Truth(
+        cameras=truths, flash_position_m=[list(f.position_m) for f in flashes],
+        flash_tint_rgb=(1 + rng.normal(0, 0.04, (len(flashes), 3))).tolist(),
+        flash_power=rng.uniform(0.9, 1.1, len(flashes)).tolist(),
+        holder_R=holder_R, holder_t_m=holder_t, sample_angle_deg=s_angle, sample_shift_mm=s_shift,
+    )
+    truth.board_R, truth.board_t_m = _board_poses(config, cameras, truth, rng)
+    exposures = [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(config.exposures)]
+    unit = make_material(config.material, 4).unit
+    footage = Footage(
+        sensor=Sensor(width, height), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
+        calibration=[CalibrationShot(c, p, z, "") for c in range(len(cameras)) for z in range(len(zooms))
+                     for p in range(config.calibration_poses)],
+        exposures=exposures, time_unit=unit, steps=[Step(float(a), f"{a:g} {unit}") for a in ages],
+        raw_format=config.raw, dome_radius_m=radius, zoom_steps=list(zooms), measurement_zoom=len(zooms) - 1,
+        generator=f"tvbtf {__version__} simulate (material {config.material}, seed {config.seed})",
+    )
+    for shot in footage.calibration:
+        shot.file = footage.calibration_name(shot.camera, shot.pose, shot.zoom)
+    return footage, truth
+
+
+def _board_poses(config: SimConfig, cameras: list[Camera], truth: Truth, rng):
+    """Poses of the LED board per camera, zoom and pose: tilted toward the camera and varied, so
+    that Zhang's method sees several orientations, and never seen flatter than 55 degrees."""
+    all_R, all_t = [], []
+    led = LedTarget()
+    width, height = config.image_size()
+    for cam, ct in zip(cameras, truth.cameras):
+        view = np.asarray(cam.position_m) / np.linalg.norm(cam.position_m)
+        theta = np.degrees(np.arccos(view[2]))
+        toward = np.cross([0, 0, 1.0], view)
+        per_zoom_R, per_zoom_t = [], []
+        for z in range(len(config.zoom_steps)):
+            Rs, ts = [], []
+            while len(Rs) < config.calibration_poses:
+                R = rotation_about((0, 0, 1), np.radians(rng.uniform(-15, 15)))
+                if np.linalg.norm(toward) > 1e-9:
+                    R = rotation_about(toward, np.radians(max(0.0, theta - 20.0))) @ R
+                axis = rng.normal(size=3)
+                axis[2] = 0
+                R = rotation_about(axis, np.radians(rng.uniform(12, 35))) @ R
+                normal = R @ np.array([0, 0, 1.0])
+                if normal @ view < np.cos(np.radians(55)):
+                    continue
+                t = np.append(rng.normal(0, 0.003, 2), rng.normal(0, 0.002))
+                # the whole grid, with a margin of a few LED radii, must be in the picture
+                px = project(led.points_mm() / 1000.0 @ R.T + t, np.array(ct.R), np.array(ct.t),
+                             np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z]))
+                margin = 8.0
+                if (px < margin).any() or (px[:, 0] > width - 1 - margin).any() or (px[:, 1] > height - 1 - margin).any():
+                    continue
+                Rs.append(R.tolist())
+                ts.append(t.tolist())
+            per_zoom_R.append(Rs)
+            per_zoom_t.append(ts)
+        all_R.append(per_zoom_R)
+        all_t.append(per_zoom_t)
+    return all_R, all_t
+
+
+# ----------------------------------------------------------------------------- scene
+
+
+def _supersample_grid(width: int, height: int, s: int) -> np.ndarray:
+    """(H * s * W * s, 2) sub-pixel positions, pixel-major (all s*s samples of a pixel together)."""
+    offs = (np.arange(s) + 0.5) / s - 0.5
+    ys, xs = np.mgrid[0:height, 0:width]
+    oy, ox = np.meshgrid(offs, offs, indexing="ij")
+    px = xs[:, :, None, None] + ox[None, None]
+    py = ys[:, :, None, None] + oy[None, None]
+    return np.stack([px.ravel(), py.ravel()], axis=1)
+
+
+class HolderScene:
+    """Albedo of the holder (frame, markers, targets) and where the sample window is, in holder mm."""
+
+    def __init__(self, holder: Holder):
+        import cv2
+
+        self.holder = holder
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, holder.marker_dictionary))
+        bits = dictionary.markerSize + 2
+        self.patterns = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, bits) > 0 for m in holder.markers}
+        self.bits = bits
+
+    def albedo(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lambertian albedo (N,) of holder points and a mask (N,) of points in the sample window."""
+        h = self.holder
+        x, y = xy_mm[:, 0], xy_mm[:, 1]
+        half = h.extent_mm / 2
+        albedo = np.where((np.abs(x) <= half) & (np.abs(y) <= half), h.frame_albedo, 0.0)
+        for m in h.markers:
+            size = h.marker_size_mm
+            u = (x - (m.centre_mm[0] - size / 2)) / size * self.bits
+            v = ((m.centre_mm[1] + size / 2) - y) / size * self.bits
+            inside = (u >= 0) & (u < self.bits) & (v >= 0) & (v < self.bits)
+            cell = self.patterns[m.id][np.clip(v.astype(int), 0, self.bits - 1), np.clip(u.astype(int), 0, self.bits - 1)]
+            albedo = np.where(inside, np.where(cell, h.marker_white, h.marker_black), albedo)
+        for t in h.targets:
+            half_t = h.target_size_mm / 2
+            inside = (np.abs(x - t.centre_mm[0]) <= half_t) & (np.abs(y - t.centre_mm[1]) <= half_t)
+            albedo = np.where(inside, t.albedo, albedo)
+        window = (np.abs(x) <= h.sample_mm[0] / 2) & (np.abs(y) <= h.sample_mm[1] / 2)
+        return np.where(window, 0.0, albedo), window
+
+
+@dataclass
+class StepGeometry:
+    holder_R: np.ndarray
+    holder_t: np.ndarray  # m
+    sample_R2: np.ndarray  # 2 x 2, sample -> holder in-plane rotation
+    sample_shift: np.ndarray  # mm
+
+    def sample_frame_rotation(self) -> np.ndarray:
+        """Sample -> world rotation (3 x 3)."""
+        c, s = self.sample_R2[0, 0], self.sample_R2[1, 0]
+        return self.holder_R @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+    def sample_centre_world(self) -> np.ndarray:
+        return self.holder_R @ (np.append(self.sample_shift, 0.0) / 1000.0) + self.holder_t
+
+    def to_sample_dir(self, world_point: np.ndarray) -> np.ndarray:
+        """Unit direction from the sample centre to a world point, in the sample's tangent frame."""
+        d = self.sample_frame_rotation().T @ (np.asarray(world_point) - self.sample_centre_world())
+        return d / np.linalg.norm(d)
+
+
+def step_geometry(truth: Truth, step: int) -> StepGeometry:
+    a = np.radians(truth.sample_angle_deg[step])
+    return StepGeometry(np.array(truth.holder_R[step]), np.array(truth.holder_t_m[step]),
+                        np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]),
+                        np.array(truth.sample_shift_mm[step]))
+
+
+class CameraView:
+    """What one camera sees of the holder at one step: per-pixel holder points, albedo, and the
+    sparse map from the sample's texel image to the (supersample-averaged) pixels."""
+
+    def __init__(self, footage: Footage, truth: Truth, cam: int, geo: StepGeometry, scene: HolderScene,
+                 resolution: int, supersample: int):
+        ct = truth.cameras[cam]
+        self.K, self.dist = np.array(ct.K), np.array(ct.dist)
+        self.R, self.t = np.array(ct.R), np.array(ct.t)
+        w, h = footage.sensor.width, footage.sensor.height
+        s = supersample
+        sub = _supersample_grid(w, h, s)
+        origin, dirs = pixel_rays(sub, self.R, self.t, self.K, self.dist)
+        normal = geo.holder_R[:, 2]
+        points, hit = intersect_plane(origin, dirs, geo.holder_t, normal)
+        holder_mm = ((points - geo.holder_t) @ geo.holder_R)[:, :2] * 1000.0
+        holder_mm[~hit] = 1e6
+        albedo, window = scene.albedo(holder_mm)
+        n_pix = w * h
+        group = s * s
+        self.albedo = albedo.reshape(n_pix, group).mean(axis=1)
+        # Geometric light factors are smooth: evaluate them at pixel centres.
+        centres = points.reshape(n_pix, group, 3).mean(axis=1)
+        self.points = centres
+        self.normal = normal
+        self.origin = origin
+        # Texel coordinates of supersamples in the window (sample frame, wrapping material).
+        rows_sub = np.flatnonzero(window & hit)
+        q = (holder_mm[rows_sub] - geo.sample_shift) @ geo.sample_R2  # holder -> sample (R^T applied)
+        size = footage.holder.sample_mm[0]
+        texel = size / resolution
+        col = (q[:, 0] + size / 2) / texel - 0.5
+        row = (size / 2 - q[:, 1]) / texel - 0.5
+        c0, r0 = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
+        fc, fr = col - c0, row - r0
+        idx, wts = [], []
+        for dr, dc, wt in ((0, 0, (1 - fc) * (1 - fr)), (0, 1, fc * (1 - fr)), (1, 0, (1 - fc) * fr), (1, 1, fc * fr)):
+            idx.append(((r0 + dr) % resolution) * resolution + (c0 + dc) % resolution)
+            wts.append(wt / group)
+        pix = np.tile(rows_sub // group, 4)
+        self.sample_map = sp.csr_matrix((np.concatenate(wts), (pix, np.concatenate(idx))),
+                                        shape=(n_pix, resolution * resolution))
+        self.shape = (h, w)
+
+    def radiance(self, flash_pos: np.ndarray, texel_image: np.ndarray) -> np.ndarray:
+        """(H, W, 3) relative radiance (before flash tint/power and camera gain) under one flash.
+
+        Units: a white Lambertian facing the flash at the dome radius reads 1."""
+        to_flash = flash_pos[None, :] - self.points
+        d2 = np.einsum("ij,ij->i", to_flash, to_flash)
+        falloff = (0.65 ** 2) / d2
+        cos_l = np.clip(to_flash @ self.normal / np.sqrt(d2), 0.0, None)
+        lambert = (self.albedo * cos_l * falloff)[:, None]
+        btf = self.sample_map @ texel_image.reshape(-1, 3)
+        return ((lambert + btf * falloff[:, None]).reshape(*self.shape, 3)).astype(np.float64)
+
+
+def mosaic_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) -> (H, W) RGGB Bayer mosaic (R at even row, even column)."""
+    out = np.empty(rgb.shape[:2], dtype=rgb.dtype)
+    out[0::2, 0::2] = rgb[0::2, 0::2, 0]
+    out[0::2, 1::2] = rgb[0::2, 1::2, 1]
+    out[1::2, 0::2] = rgb[1::2, 0::2, 1]
+    out[1::2, 1::2] = rgb[1::2, 1::2, 2]
+    return out
+
+
+def expose(electrons_mean: np.ndarray, iso: float, sensor: Sensor, rng: np.random.Generator) -> np.ndarray:
+    """Sensor: shot noise, read noise, ISO gain, black level, clipping -> uint16 digital numbers."""
+    e = np.clip(electrons_mean, 0.0, 4 * FULL_WELL).astype(np.float32)
+    gain = np.float32((sensor.white_level - sensor.black_level) / FULL_WELL * (iso / 100.0))
+    # Shot noise (Poisson, as a Gaussian of variance e), read noise before the ISO gain and ADC
+    # noise after it are independent: one Gaussian with the summed variance.
+    sigma = np.sqrt((e + READ_NOISE_E ** 2) * gain ** 2 + ADC_NOISE_DN ** 2)
+    dn = sensor.black_level + e * gain + rng.standard_normal(e.shape, dtype=np.float32) * sigma
+    return np.clip(np.rint(dn), 0, sensor.white_level).astype(np.uint16)
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+class _Worker:
+    """Per-process state: the dome, the material, and per-step caches."""
+
+    def __init__(self, config: SimConfig, out: Path):
+        self.config = config
+        self.out = out
+        self.footage, self.truth = build_dome(config)
+        self.footage.root = out
+        self.scene = HolderScene(self.footage.holder)
+        ages = [s.age for s in self.footage.steps]
+        self.material = make_material(config.material, config.resolution, seed=config.seed, ages=ages)
+        self._step = None
+
+    def _prepare_step(self, step: int):
+        if self._step == step:
+            return
+        self._step = step
+        self.geo = step_geometry(self.truth, step)
+        self.state = self.material.state(self.footage.steps[step].age)
+        self.light_dirs = np.stack([self.geo.to_sample_dir(f) for f in self.truth.flash_position_m])
+        self.shadows = np.stack([shadow_map(self.state, l) for l in self.light_dirs])
+
+    def step_camera(self, step: int, cam: int) -> int:
+        """Render every light and exposure for one camera at one step; write shots and truth."""
+        self._prepare_step(step)
+        f, t, cfg = self.footage, self.truth, self.config
+        view = CameraView(f, t, cam, self.geo, self.scene, cfg.resolution, cfg.supersample)
+        view_dir = self.geo.to_sample_dir(camera_centre(view.R, view.t))
+        images = reflectance(self.state, view_dir, self.light_dirs, self.shadows)  # (L, R, R, 3)
+        truth_path = self.out / TRUTH_DIR / f"btf_S{step:02d}.npy"
+        gt = np.load(truth_path, mmap_mode="r+")
+        gt[cam] = images
+        gt.flush()
+        del gt
+        gain = np.array(t.cameras[cam].gain_rgb)
+        factors = np.empty((len(f.flashes), len(f.exposures)), dtype=np.float64)
+        written = 0
+        for light in range(len(f.flashes)):
+            flash = np.array(t.flash_position_m[light])
+            rel = view.radiance(flash, images[light])
+            rel *= np.array(t.flash_tint_rgb[light]) * t.flash_power[light] * gain
+            mosaic = mosaic_rgb(rel)
+            for e, exp in enumerate(f.exposures):
+                rng = np.random.default_rng([cfg.seed, 23, step, light, cam, e])
+                jitter = 1.0 if e == 0 else 1.0 + rng.normal(0, t.exposure_jitter_sigma)
+                factors[light, e] = exp.nominal_factor * jitter
+                dn = expose(mosaic * ELECTRONS_WHITE * exp.flash_power * jitter, exp.iso, f.sensor, rng)
+                path = f.shot_path(step, light, cam, e)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.partial")
+                write_raw(tmp, dn, f.sensor, f.raw_format)
+                os.replace(tmp, path)
+                written += 1
+        exposure = np.load(self.out / TRUTH_DIR / f"exposure_S{step:02d}.npy", mmap_mode="r+")
+        exposure[cam] = factors
+        exposure.flush()
+        del exposure
+        return written
+
+    def calibration_camera(self, cam: int) -> int:
+        """LED-target shots of one camera at every zoom step and pose."""
+        f, t, cfg = self.footage, self.truth, self.config
+        ct = t.cameras[cam]
+        R, tv = np.array(ct.R), np.array(ct.t)
+        s = 2
+        w, h = f.sensor.width, f.sensor.height
+        sub = _supersample_grid(w, h, s)
+        led = f.led_target
+        pts = led.points_mm()
+        written = 0
+        for z in range(len(f.zoom_steps)):
+            K, dist = np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z])
+            origin, dirs = pixel_rays(sub, R, tv, K, dist)
+            for p in range(cfg.calibration_poses):
+                BR, Bt = np.array(t.board_R[cam][z][p]), np.array(t.board_t_m[cam][z][p])
+                hitp, hit = intersect_plane(origin, dirs, Bt, BR[:, 2])
+                xy = ((hitp - Bt) @ BR)[:, :2] * 1000.0
+                c = np.clip(np.round(xy[:, 0] / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
+                r = np.clip(np.round((led.rows - 1) / 2 - xy[:, 1] / led.pitch_mm), 0, led.rows - 1)
+                nearest = pts[(r * led.cols + c).astype(int), :2]
+                on = (np.linalg.norm(xy - nearest, axis=1) <= led.led_radius_mm) & hit
+                lit = on.reshape(h * w, s * s).mean(axis=1).reshape(h, w)
+                rng = np.random.default_rng([cfg.seed, 31, cam, z, p])
+                electrons = (lit * LED_ELECTRONS + 15.0)[:, :, None] * np.array(ct.gain_rgb)
+                dn = expose(mosaic_rgb(electrons), 100.0, f.sensor, rng)
+                path = f.root / f.calibration_name(cam, p, z)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.partial")
+                write_raw(tmp, dn, f.sensor, f.raw_format)
+                os.replace(tmp, path)
+                written += 1
+        return written
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(config: SimConfig, out: str) -> None:
+    global _WORKER
+    _WORKER = _Worker(config, Path(out))
+
+
+def _run_task(task: tuple) -> tuple:
+    kind, *args = task
+    done = Path(_WORKER.out) / PROGRESS_DIR / _task_name(task)
+    if kind == "calibration":
+        n = _WORKER.calibration_camera(*args)
+    else:
+        n = _WORKER.step_camera(*args)
+    done.write_text(str(n))
+    return task, n
+
+
+def _task_name(task: tuple) -> str:
+    return "_".join(str(a) for a in task) + ".done"
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite: bool = False) -> Footage:
+    """Write footage (and ground truth) for `config` into the folder `out`.
+
+    Resumable: finished (step, camera) tasks are recorded under `.simulation/` and skipped on
+    a rerun with the same configuration; `footage.json` is written last, so a folder without
+    it is an unfinished simulation. `progress(done, total)` is called as tasks finish."""
+    out = Path(out)
+    footage, truth = build_dome(config)
+    footage.root = out
+    marker = out / PROGRESS_DIR / "config.json"
+    config_text = json.dumps(asdict(config), sort_keys=True)
+    if (out / FOOTAGE_NAME).exists():
+        if not overwrite:
+            raise TvbtfError(out, "already holds finished footage (use --overwrite to simulate again)")
+        shutil.rmtree(out)
+    if out.exists() and not marker.exists() and any(out.iterdir()):
+        raise TvbtfError(out, "exists and is not an unfinished simulation; choose an empty or new folder")
+    if marker.exists() and marker.read_text() != config_text:
+        raise TvbtfError(out, "holds an unfinished simulation with other options; remove it or use the same options")
+    if not out.parent.is_dir():
+        raise TvbtfError(out.parent, "output folder does not exist")
+    (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
+    (out / TRUTH_DIR).mkdir(exist_ok=True)
+    marker.write_text(config_text)
+    n_views = len(footage.cameras)
+    r = config.resolution
+    for s in range(len(footage.steps)):
+        for name, dtype, shape in ((f"btf_S{s:02d}.npy", np.float32, (n_views, len(footage.flashes), r, r, 3)),
+                                   (f"exposure_S{s:02d}.npy", np.float64,
+                                    (n_views, len(footage.flashes), len(footage.exposures)))):
+            path = out / TRUTH_DIR / name
+            if not path.exists():
+                tmp = path.with_name(path.name + ".partial.npy")
+                arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=shape)
+                arr.flush()
+                del arr
+                os.replace(tmp, path)
+    tasks = [("calibration", c) for c in range(n_views)]
+    tasks += [("step", s, c) for s in range(len(footage.steps)) for c in range(n_views)]
+    todo = [t for t in tasks if not (out / PROGRESS_DIR / _task_name(t)).exists()]
+    done = len(tasks) - len(todo)
+    if progress:
+        progress(done, len(tasks))
+    workers = config.workers or os.cpu_count() or 1
+    if todo:
+        if workers == 1:
+            _init_worker(config, str(out))
+            for t in todo:
+                _run_task(t)
+                done += 1
+                if progress:
+                    progress(done, len(tasks))
+        else:
+            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                     initargs=(config, str(out))) as pool:
+                for _ in pool.map(_run_task, todo):
+                    done += 1
+                    if progress:
+                        progress(done, len(tasks))
+    _write_truth(out, footage, truth, config)
+    fsync_tree(out / TRUTH_DIR)
+    footage.save(out)
+    shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
+    return footage
+
+
+def _write_truth(out: Path, footage: Footage, truth: Truth, config: SimConfig) -> None:
+    doc = {
+        "format": "tvbtf-ground-truth", "format_version": 1, "config": asdict(config),
+        "exposure": {"files": [f"exposure_S{s:02d}.npy" for s in range(len(footage.steps))],
+                     "shape": "(cameras, flashes, exposure levels) float64: true exposure factor of each shot "
+                              "relative to level 0 (nominal factor times the flash's shot-to-shot jitter)"},
+        "btf": {"files": [f"btf_S{s:02d}.npy" for s in range(len(footage.steps))],
+                "shape": "(cameras = views, flashes = lights, rows, columns, RGB) float32 reflectance factor",
+                "frame": "the sample frame of step 0; texel row 0 at the top; value at the true (view, light) "
+                         "directions of that step, from the sample centre"},
+        "electrons_white": ELECTRONS_WHITE, "full_well": FULL_WELL,
+        **asdict(truth),
+        "true_directions": [
+            {"views": [step_geometry(truth, s).to_sample_dir(camera_centre(np.array(c.R), np.array(c.t))).tolist()
+                       for c in truth.cameras],
+             "lights": [step_geometry(truth, s).to_sample_dir(np.array(p)).tolist() for p in truth.flash_position_m]}
+            for s in range(len(footage.steps))],
+    }
+    with atomic_file(out / TRUTH_DIR / "truth.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+
+
+@dataclass
+class GroundTruth:
+    """What `ground_truth/` holds, loaded: the true dome (Truth), BTF and exposure arrays (memory-mapped)."""
+
+    truth: Truth
+    btf: list  # per step: (V, L, R, R, 3) float32
+    exposure: list  # per step: (C, L, E) float64
+    doc: dict
+
+    def geometry(self, step: int) -> StepGeometry:
+        return step_geometry(self.truth, step)
+
+
+def load_ground_truth(footage_dir: str | os.PathLike) -> GroundTruth:
+    folder = Path(footage_dir) / TRUTH_DIR
+    path = folder / "truth.json"
+    if not path.is_file():
+        raise TvbtfError(path, "is missing: this footage has no ground truth (only simulated footage does)")
+    doc = json.loads(path.read_text())
+    fields = {k: doc[k] for k in Truth.__dataclass_fields__ if k != "cameras"}
+    truth = Truth(cameras=[CameraTruth(**c) for c in doc["cameras"]], **fields)
+    btf = [np.load(folder / name, mmap_mode="r") for name in doc["btf"]["files"]]
+    exposure = [np.load(folder / name, mmap_mode="r") for name in doc["exposure"]["files"]]
+    return GroundTruth(truth, btf, exposure, doc)
