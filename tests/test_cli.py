@@ -12,7 +12,7 @@ from tvbtf.directions import spherical_to_vectors
 from tvbtf.images import read_rgb_exr
 from tvbtf.package import open_package
 
-COMMANDS = ["info", "decode", "export-btf", "import-btf", "convert", "synth"]
+COMMANDS = ["info", "decode", "export-btf", "import-btf", "convert", "synth", "simulate"]
 
 
 def test_every_command_has_help(tvbtf_cli):
@@ -89,6 +89,10 @@ def test_bonn_round_trip_through_the_cli(tvbtf_cli, random_zip, tmp_path):
     (["import-btf", "PKG", "OUT"], "not a Bonn DFMF"),
     (["synth", "OUT", "--dome", "huge"], "'huge' is not one of"),
     (["synth", "OUT", "--material", "wood"], "'wood' is not one of"),
+    (["simulate", "OUT", "--image-size", "big"], "--image-size: 'big' is not WIDTHxHEIGHT"),
+    (["simulate", "OUT", "--zoom-steps", "0.5,2"], "--zoom-steps: '0.5,2' must increase strictly"),
+    (["simulate", "OUT", "--raw", "jpg"], "--raw: 'jpg' is not one of"),
+    (["simulate", "PKG"], "exists and is not a folder"),
     (["convert", "PKG", "NOWHERE/x.tvbtf"], "output folder does not exist"),
 ])
 def test_bad_input_gives_one_line_and_exit_2(tvbtf_cli, random_zip, tmp_path, args, needle):

@@ -502,6 +502,8 @@ def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite
     footage.root = out
     marker = out / PROGRESS_DIR / "config.json"
     config_text = json.dumps(asdict(config), sort_keys=True)
+    if out.exists() and not out.is_dir():
+        raise TvbtfError(out, "exists and is not a folder")
     if (out / FOOTAGE_NAME).exists():
         if not overwrite:
             raise TvbtfError(out, "already holds finished footage (use --overwrite to simulate again)")
