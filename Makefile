@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml requirements.lock
 # The main job: build a package, inspect it, decode views at several ages, export to Bonn .btf.
 demo: $(STAMP)
 	mkdir -p $(DEMO)
+	$(BIN)/tvbtf simulate $(DEMO)/footage --material rust --dome tiny --resolution 16 --steps 3 --overwrite
 	$(BIN)/tvbtf synth $(DEMO)/rust.tvbtf --material rust --resolution 64 --components 16 --dome full --overwrite
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf --json > $(DEMO)/info.json
