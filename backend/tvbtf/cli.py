@@ -243,9 +243,9 @@ def simulate(
     holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),
     sample_shift: float = typer.Option(0.3, min=0.0, help="Sample shift inside the holder after aging, mm."),
     sample_rotation: float = typer.Option(0.3, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
-    poses: int = typer.Option(8, min=3, max=50, help="LED-target poses per camera and zoom step."),
-    zoom_steps: str = typer.Option("1", help="Calibration zoom steps as focal multipliers, ending at the measurement "
-                                             "zoom 1, e.g. 0.4,0.7,1."),
+    poses: int = typer.Option(10, min=3, max=50, help="LED-target poses per camera and zoom step."),
+    zoom_steps: str = typer.Option("0.25,1", help="Calibration zoom steps as focal multipliers, ending at the "
+                                                  "measurement zoom 1 (a wide step pins down the principal point)."),
     workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
     overwrite: bool = typer.Option(False, help="Replace finished footage in OUT."),
 ):

@@ -67,8 +67,9 @@ class SimConfig:
     holder_rotation_deg: float = 0.5
     sample_shift_mm: float = 0.3
     sample_rotation_deg: float = 0.3
-    calibration_poses: int = 8
-    zoom_steps: tuple[float, ...] = (1.0,)
+    calibration_poses: int = 10
+    zoom_steps: tuple[float, ...] = (0.25, 1.0)
+    noise_free: bool = False  # for error budgets only: no shot, read or ADC noise
     supersample: int = 2
     workers: int = 0  # 0: all cores
 
@@ -134,11 +135,11 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
         dist = np.array([rng.normal(-0.25, 0.08), rng.normal(0.0, 0.1), rng.normal(0, 3e-4), rng.normal(0, 3e-4), 0.0])
         zoom_K, zoom_dist = [], []
         for z in zooms:
-            # Each zoom step has its own optics: focal scales, the principal point wanders and the
-            # distortion (in normalised coordinates) grows as the field of view widens.
-            fz = f_true * z * (1 + rng.normal(0, 0.003))
-            cz = c_true + rng.normal(0, 1.5, 2) * (z != zooms[-1])
-            dz = dist * np.array([1 / z ** 2, 1 / z ** 4, 1 / z, 1 / z, 0.0])
+            # Each zoom step has its own optics: the focal length scales (not exactly by the nominal
+            # factor), the principal point wanders a little and barrel distortion grows toward wide.
+            fz = f_true * z * (1 + rng.normal(0, 0.003) * (z != zooms[-1]))
+            cz = c_true + rng.normal(0, 0.3, 2) * (z != zooms[-1])
+            dz = dist * np.array([1 + 0.6 * (1 - z), 1.0, 1.0, 1.0, 0.0])
             zoom_K.append(intrinsics(fz, cz).tolist())
             zoom_dist.append(dz.tolist())
         gain = rng.uniform(0.85, 1.15) * (1 + rng.normal(0, 0.03, 3))
@@ -179,7 +180,10 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
 
 def _board_poses(config: SimConfig, cameras: list[Camera], truth: Truth, rng):
     """Poses of the LED board per camera, zoom and pose: tilted toward the camera and varied, so
-    that Zhang's method sees several orientations, and never seen flatter than 55 degrees."""
+    that Zhang's method sees several orientations, and never seen flatter than 55 degrees. At a
+    wide zoom step z the board is held closer (at z times the dome radius from the camera), so it
+    fills the frame as at the measurement zoom but spans a wider angle: the perspective that
+    pins down the principal point, which the calibration then carries to the measurement zoom."""
     all_R, all_t = [], []
     led = LedTarget()
     width, height = config.image_size()
@@ -188,8 +192,10 @@ def _board_poses(config: SimConfig, cameras: list[Camera], truth: Truth, rng):
         theta = np.degrees(np.arccos(view[2]))
         toward = np.cross([0, 0, 1.0], view)
         per_zoom_R, per_zoom_t = [], []
-        for z in range(len(config.zoom_steps)):
+        true_centre = camera_centre(np.array(ct.R), np.array(ct.t))
+        for z, zoom in enumerate(config.zoom_steps):
             Rs, ts = [], []
+            board_centre = true_centre * (1.0 - zoom)
             while len(Rs) < config.calibration_poses:
                 R = rotation_about((0, 0, 1), np.radians(rng.uniform(-15, 15)))
                 if np.linalg.norm(toward) > 1e-9:
@@ -200,7 +206,7 @@ def _board_poses(config: SimConfig, cameras: list[Camera], truth: Truth, rng):
                 normal = R @ np.array([0, 0, 1.0])
                 if normal @ view < np.cos(np.radians(55)):
                     continue
-                t = np.append(rng.normal(0, 0.003, 2), rng.normal(0, 0.002))
+                t = board_centre + np.append(rng.normal(0, 0.003, 2), rng.normal(0, 0.002)) * zoom
                 # the whole grid, with a margin of a few LED radii, must be in the picture
                 px = project(led.points_mm() / 1000.0 @ R.T + t, np.array(ct.R), np.array(ct.t),
                              np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z]))
@@ -357,14 +363,16 @@ def mosaic_rgb(rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-def expose(electrons_mean: np.ndarray, iso: float, sensor: Sensor, rng: np.random.Generator) -> np.ndarray:
+def expose(electrons_mean: np.ndarray, iso: float, sensor: Sensor, rng: np.random.Generator | None) -> np.ndarray:
     """Sensor: shot noise, read noise, ISO gain, black level, clipping -> uint16 digital numbers."""
     e = np.clip(electrons_mean, 0.0, 4 * FULL_WELL).astype(np.float32)
     gain = np.float32((sensor.white_level - sensor.black_level) / FULL_WELL * (iso / 100.0))
     # Shot noise (Poisson, as a Gaussian of variance e), read noise before the ISO gain and ADC
     # noise after it are independent: one Gaussian with the summed variance.
-    sigma = np.sqrt((e + READ_NOISE_E ** 2) * gain ** 2 + ADC_NOISE_DN ** 2)
-    dn = sensor.black_level + e * gain + rng.standard_normal(e.shape, dtype=np.float32) * sigma
+    dn = sensor.black_level + e * gain
+    if rng is not None:  # None: noise-free, for error budgets
+        sigma = np.sqrt((e + READ_NOISE_E ** 2) * gain ** 2 + ADC_NOISE_DN ** 2)
+        dn = dn + rng.standard_normal(e.shape, dtype=np.float32) * sigma
     return np.clip(np.rint(dn), 0, sensor.white_level).astype(np.uint16)
 
 
@@ -417,7 +425,8 @@ class _Worker:
                 rng = np.random.default_rng([cfg.seed, 23, step, light, cam, e])
                 jitter = 1.0 if e == 0 else 1.0 + rng.normal(0, t.exposure_jitter_sigma)
                 factors[light, e] = exp.nominal_factor * jitter
-                dn = expose(mosaic * ELECTRONS_WHITE * exp.flash_power * jitter, exp.iso, f.sensor, rng)
+                dn = expose(mosaic * ELECTRONS_WHITE * exp.flash_power * jitter, exp.iso, f.sensor,
+                            None if cfg.noise_free else rng)
                 path = f.shot_path(step, light, cam, e)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f".{path.name}.partial")
@@ -439,23 +448,29 @@ class _Worker:
         w, h = f.sensor.width, f.sensor.height
         sub = _supersample_grid(w, h, s)
         led = f.led_target
-        pts = led.points_mm()
         written = 0
         for z in range(len(f.zoom_steps)):
             K, dist = np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z])
             origin, dirs = pixel_rays(sub, R, tv, K, dist)
+            dirs32 = dirs.astype(np.float32)
             for p in range(cfg.calibration_poses):
                 BR, Bt = np.array(t.board_R[cam][z][p]), np.array(t.board_t_m[cam][z][p])
-                hitp, hit = intersect_plane(origin, dirs, Bt, BR[:, 2])
-                xy = ((hitp - Bt) @ BR)[:, :2] * 1000.0
-                c = np.clip(np.round(xy[:, 0] / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
-                r = np.clip(np.round((led.rows - 1) / 2 - xy[:, 1] / led.pitch_mm), 0, led.rows - 1)
-                nearest = pts[(r * led.cols + c).astype(int), :2]
-                on = (np.linalg.norm(xy - nearest, axis=1) <= led.led_radius_mm) & hit
+                # Rays in board coordinates (mm): origin o_b + s * d_b meets the board where z_b = 0.
+                o_b = ((origin - Bt) @ BR * 1000.0).astype(np.float32)
+                d_b = dirs32 @ BR.astype(np.float32)
+                s_hit = -o_b[2] / d_b[:, 2]
+                hit = s_hit > 0
+                x = o_b[0] + s_hit * d_b[:, 0]
+                y = o_b[1] + s_hit * d_b[:, 1]
+                c = np.clip(np.rint(x / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
+                r = np.clip(np.rint((led.rows - 1) / 2 - y / led.pitch_mm), 0, led.rows - 1)
+                cx = (c - (led.cols - 1) / 2) * led.pitch_mm
+                cy = ((led.rows - 1) / 2 - r) * led.pitch_mm
+                on = ((x - cx) ** 2 + (y - cy) ** 2 <= led.led_radius_mm ** 2) & hit
                 lit = on.reshape(h * w, s * s).mean(axis=1).reshape(h, w)
                 rng = np.random.default_rng([cfg.seed, 31, cam, z, p])
                 electrons = (lit * LED_ELECTRONS + 15.0)[:, :, None] * np.array(ct.gain_rgb)
-                dn = expose(mosaic_rgb(electrons), 100.0, f.sensor, rng)
+                dn = expose(mosaic_rgb(electrons), 100.0, f.sensor, None if cfg.noise_free else rng)
                 path = f.root / f.calibration_name(cam, p, z)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f".{path.name}.partial")
