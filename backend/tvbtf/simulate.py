@@ -37,6 +37,7 @@ from .footage import (
 from .format.errors import TvbtfError
 from .geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel_rays, project, rotation_about, \
     small_rotation
+from .holder import HolderScene
 from .materials import make_material, material_ages, reflectance, shadow_map
 
 TRUTH_DIR = "ground_truth"
@@ -233,39 +234,6 @@ def _supersample_grid(width: int, height: int, s: int) -> np.ndarray:
     px = xs[:, :, None, None] + ox[None, None]
     py = ys[:, :, None, None] + oy[None, None]
     return np.stack([px.ravel(), py.ravel()], axis=1)
-
-
-class HolderScene:
-    """Albedo of the holder (frame, markers, targets) and where the sample window is, in holder mm."""
-
-    def __init__(self, holder: Holder):
-        import cv2
-
-        self.holder = holder
-        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, holder.marker_dictionary))
-        bits = dictionary.markerSize + 2
-        self.patterns = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, bits) > 0 for m in holder.markers}
-        self.bits = bits
-
-    def albedo(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lambertian albedo (N,) of holder points and a mask (N,) of points in the sample window."""
-        h = self.holder
-        x, y = xy_mm[:, 0], xy_mm[:, 1]
-        half = h.extent_mm / 2
-        albedo = np.where((np.abs(x) <= half) & (np.abs(y) <= half), h.frame_albedo, 0.0)
-        for m in h.markers:
-            size = h.marker_size_mm
-            u = (x - (m.centre_mm[0] - size / 2)) / size * self.bits
-            v = ((m.centre_mm[1] + size / 2) - y) / size * self.bits
-            inside = (u >= 0) & (u < self.bits) & (v >= 0) & (v < self.bits)
-            cell = self.patterns[m.id][np.clip(v.astype(int), 0, self.bits - 1), np.clip(u.astype(int), 0, self.bits - 1)]
-            albedo = np.where(inside, np.where(cell, h.marker_white, h.marker_black), albedo)
-        for t in h.targets:
-            half_t = h.target_size_mm / 2
-            inside = (np.abs(x - t.centre_mm[0]) <= half_t) & (np.abs(y - t.centre_mm[1]) <= half_t)
-            albedo = np.where(inside, t.albedo, albedo)
-        window = (np.abs(x) <= h.sample_mm[0] / 2) & (np.abs(y) <= h.sample_mm[1] / 2)
-        return np.where(window, 0.0, albedo), window
 
 
 @dataclass

@@ -1,0 +1,121 @@
+"""Linear raw decoding and exposure-bracket merging (HDR) in the Bayer domain.
+
+Merging happens per raw pixel, before demosaicing, so that clipping is judged on the values
+the sensor actually recorded; the merged mosaic is then demosaiced once (bilinear, float).
+Units: digital numbers above black at exposure level 0 ("level-0 DN").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .footage import Sensor
+
+# A level is "noise-dominated" for a pixel below this fraction of the range when a longer
+# exposure of the same pixel is unclipped (its relative noise is then at least 4x larger).
+NOISE_FLOOR_FRACTION = 0.01
+# Stay this far below the white level: the top codes are where a real sensor turns nonlinear.
+CLIP_MARGIN_FRACTION = 0.005
+
+
+def bayer_masks(height: int, width: int) -> np.ndarray:
+    """(3, H, W) float32 masks of the R, G, B sites of an RGGB mosaic."""
+    m = np.zeros((3, height, width), np.float32)
+    m[0, 0::2, 0::2] = 1
+    m[1, 0::2, 1::2] = 1
+    m[1, 1::2, 0::2] = 1
+    m[2, 1::2, 1::2] = 1
+    return m
+
+
+_KERNEL_RB = np.array([[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]], np.float32)
+_KERNEL_G = np.array([[0.0, 0.25, 0.0], [0.25, 1.0, 0.25], [0.0, 0.25, 0.0]], np.float32)
+
+
+def demosaic_float(mosaic: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear demosaicing of a float RGGB mosaic: (H, W, 3) image and (H, W, 3) validity.
+
+    `weights` (H, W) in [0, 1] marks usable raw pixels (0: clipped or missing); each output
+    value is the normalised weighted average of the same-colour neighbours, and its validity
+    the fraction of neighbour weight that was usable (1 where none was lost).
+    """
+    h, w = mosaic.shape
+    masks = bayer_masks(h, w)
+    if weights is None:
+        weights = np.ones((h, w), np.float32)
+    out = np.empty((h, w, 3), np.float32)
+    valid = np.empty((h, w, 3), np.float32)
+    for c, kernel in ((0, _KERNEL_RB), (1, _KERNEL_G), (2, _KERNEL_RB)):
+        site = masks[c]
+        num = cv2.filter2D(mosaic * site * weights, -1, kernel, borderType=cv2.BORDER_REFLECT)
+        den = cv2.filter2D(site * weights, -1, kernel, borderType=cv2.BORDER_REFLECT)
+        full = cv2.filter2D(site, -1, kernel, borderType=cv2.BORDER_REFLECT)
+        out[:, :, c] = num / np.maximum(den, 1e-12)
+        valid[:, :, c] = np.where(full > 0, den / full, 0)
+    return out, valid
+
+
+@dataclass
+class MergedShot:
+    """One shot's HDR mosaic in level-0 DN above black, and which raw pixels had any usable level."""
+
+    mosaic: np.ndarray  # (H, W) float32
+    usable: np.ndarray  # (H, W) float32 in {0, 1}
+    factors: np.ndarray  # (E,) exposure factors used (level 0 = 1)
+
+    def demosaic(self) -> tuple[np.ndarray, np.ndarray]:
+        return demosaic_float(self.mosaic, self.usable)
+
+
+def clip_threshold(sensor: Sensor) -> float:
+    """DN above black from which a raw value counts as clipped."""
+    span = sensor.white_level - sensor.black_level
+    return span * (1.0 - CLIP_MARGIN_FRACTION)
+
+
+def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, region: np.ndarray,
+                             nominal: np.ndarray) -> np.ndarray:
+    """Exposure factor of each level relative to level 0, measured on the pixels of `region`
+    (the reflectance targets) where both neighbouring levels are unclipped and above the noise
+    floor, chained level to level. Falls back to the nominal ratio where no pixel qualifies.
+
+    levels: (E) mosaics in DN above black."""
+    clip = clip_threshold(sensor)
+    floor = NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level)
+    factors = np.ones(len(levels))
+    for k in range(1, len(levels)):
+        lo, hi = levels[k - 1][region], levels[k][region]
+        ok = (lo > floor) & (hi < clip) & (lo < clip)
+        if ok.sum() >= 20:
+            factors[k] = factors[k - 1] * float(hi[ok].sum() / lo[ok].sum())
+        else:
+            factors[k] = factors[k - 1] * nominal[k] / nominal[k - 1]
+    return factors
+
+
+def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray) -> MergedShot:
+    """HDR-merge a bracket of mosaics (DN above black, darkest level first).
+
+    Per raw pixel, each unclipped level estimates value / factor; levels are weighted by their
+    factor (the inverse of their variance in level-0 units for shot-noise-limited data), and a
+    level below the noise floor is dropped wherever a longer unclipped level exists. A pixel
+    clipped at every level keeps level 0's (clipped) value and is marked unusable.
+    """
+    clip = clip_threshold(sensor)
+    floor = NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level)
+    num = np.zeros(levels[0].shape, np.float64)
+    den = np.zeros(levels[0].shape, np.float64)
+    unclipped = [lv < clip for lv in levels]
+    longer_ok = np.zeros(levels[0].shape, bool)
+    for k in range(len(levels) - 1, -1, -1):
+        weight = np.where(unclipped[k], factors[k], 0.0)
+        weight = np.where((levels[k] < floor) & longer_ok, 0.0, weight)
+        num += weight * levels[k] / factors[k]
+        den += weight
+        longer_ok |= unclipped[k]
+    usable = den > 0
+    merged = np.where(usable, num / np.where(usable, den, 1.0), levels[0])
+    return MergedShot(merged.astype(np.float32), usable.astype(np.float32), np.asarray(factors, dtype=np.float64))

@@ -1,0 +1,167 @@
+"""The sample holder as the acquisition stages see it: its albedo layout, a rendered template,
+and the alignment of that template to a camera image (ECC), which locates the markers to a
+fraction of a pixel even where they are too small or oblique for ArUco to read.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .footage import Holder
+
+
+class HolderScene:
+    """Albedo of the holder (frame, markers, targets) and where the sample window is, in holder mm."""
+
+    def __init__(self, holder: Holder):
+        import cv2
+
+        self.holder = holder
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, holder.marker_dictionary))
+        bits = dictionary.markerSize + 2
+        self.patterns = {m.id: cv2.aruco.generateImageMarker(dictionary, m.id, bits) > 0 for m in holder.markers}
+        self.bits = bits
+
+    def albedo(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lambertian albedo (N,) of holder points and a mask (N,) of points in the sample window."""
+        h = self.holder
+        x, y = xy_mm[:, 0], xy_mm[:, 1]
+        half = h.extent_mm / 2
+        albedo = np.where((np.abs(x) <= half) & (np.abs(y) <= half), h.frame_albedo, 0.0)
+        for m in h.markers:
+            size = h.marker_size_mm
+            u = (x - (m.centre_mm[0] - size / 2)) / size * self.bits
+            v = ((m.centre_mm[1] + size / 2) - y) / size * self.bits
+            inside = (u >= 0) & (u < self.bits) & (v >= 0) & (v < self.bits)
+            cell = self.patterns[m.id][np.clip(v.astype(int), 0, self.bits - 1), np.clip(u.astype(int), 0, self.bits - 1)]
+            albedo = np.where(inside, np.where(cell, h.marker_white, h.marker_black), albedo)
+        for t in h.targets:
+            half_t = h.target_size_mm / 2
+            inside = (np.abs(x - t.centre_mm[0]) <= half_t) & (np.abs(y - t.centre_mm[1]) <= half_t)
+            albedo = np.where(inside, t.albedo, albedo)
+        window = (np.abs(x) <= h.sample_mm[0] / 2) & (np.abs(y) <= h.sample_mm[1] / 2)
+        return np.where(window, 0.0, albedo), window
+
+
+class HolderTemplate:
+    """The holder's albedo rendered in holder millimetres at `mm_per_px`, with the mask of what
+    alignment may use (everything but the sample window, whose content is unknown)."""
+
+    def __init__(self, holder: Holder, mm_per_px: float, margin_mm: float = 4.0, supersample: int = 3):
+        self.holder = holder
+        self.scale = float(mm_per_px)
+        half = holder.extent_mm / 2 + margin_mm
+        self.origin = np.array([-half, half])  # holder mm of the template's top-left corner
+        n = int(np.ceil(2 * half / self.scale))
+        self.size = (n, n)
+        s = supersample
+        offs = (np.arange(s) + 0.5) / s
+        u = (np.arange(n)[:, None] + offs[None, :]).ravel()
+        xx, yy = np.meshgrid(u, u)
+        pts = np.stack([self.origin[0] + xx.ravel() * self.scale, self.origin[1] - yy.ravel() * self.scale], 1)
+        albedo, window = HolderScene(holder).albedo(pts)
+        # meshgrid of the supersampled axis: row index = y * s + sy, column = x * s + sx
+        self.image = albedo.reshape(n, s, n, s).mean(axis=(1, 3)).astype(np.float32)
+        win = window.reshape(n, s, n, s).any(axis=(1, 3))
+        grow = max(1, int(np.ceil(1.0 / self.scale)))
+        win = cv2.dilate(win.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+        self.mask = (1 - win).astype(np.uint8)
+
+    def to_holder(self) -> np.ndarray:
+        """3 x 3: template pixel (x, y, 1) -> holder mm (X, Y, 1); pixel centres at integers."""
+        s = self.scale
+        return np.array([[s, 0, self.origin[0] + 0.5 * s], [0, -s, self.origin[1] - 0.5 * s], [0, 0, 1.0]])
+
+
+def holder_homography(K: np.ndarray, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
+    """3 x 3: holder mm (X, Y, 1) -> undistorted pixel, for a camera pose relative to the holder."""
+    return K @ np.column_stack([R[:, 0] / 1000.0, R[:, 1] / 1000.0, np.asarray(t_m).reshape(3)])
+
+
+def pose_from_homography(H: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera rotation and translation (m) relative to the holder from a holder-mm homography."""
+    xs = np.linspace(-40, 40, 9)
+    X, Y = np.meshgrid(xs, xs)
+    obj = np.stack([X.ravel() / 1000.0, Y.ravel() / 1000.0, np.zeros(X.size)], 1)
+    img = cv2.perspectiveTransform(np.stack([X.ravel(), Y.ravel()], 1).reshape(-1, 1, 2), H).reshape(-1, 2)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_IPPE)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
+def template_scale(H: np.ndarray) -> float:
+    """mm per template pixel: the image's finest sampling of the holder (at its centre), so the
+    template never throws image detail away; at most 0.5 mm."""
+    Hinv = np.linalg.inv(H)
+    c = H @ np.array([0.0, 0.0, 1.0])
+    c = c[:2] / c[2]
+    def to_mm(p):
+        q = Hinv @ np.array([p[0], p[1], 1.0])
+        return q[:2] / q[2]
+    dx = np.linalg.norm(to_mm(c + [1, 0]) - to_mm(c))
+    dy = np.linalg.norm(to_mm(c + [0, 1]) - to_mm(c))
+    return float(min(0.5, max(0.1, min(dx, dy) * 0.7)))
+
+
+def coarse_shift(image: np.ndarray, H: np.ndarray, holder: Holder, rounds: int = 2) -> np.ndarray:
+    """Correct a predicted homography by an image-space translation found by phase correlation of
+    the rendered holder against the image. Nominal poses can be off by tens of pixels (more at
+    grazing views, in holder millimetres), beyond ECC's basin of convergence."""
+    h, w = image.shape
+    template = HolderTemplate(holder, 1.0)
+    T = template.to_holder()
+    img = image.astype(np.float32)
+    frame = np.float32(holder.frame_albedo)
+    for _ in range(rounds):
+        A = H @ T
+        rendered = cv2.warpPerspective(template.image, A, (w, h), flags=cv2.INTER_LINEAR)
+        # The sample window's content is unknown (and often far brighter than the holder): paint a
+        # generous region around its predicted place with the frame's level in both images, so
+        # that neither the sample nor a shared mask edge decides the shift.
+        window = cv2.warpPerspective((1 - template.mask).astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
+        window = cv2.dilate(window, np.ones((13, 13), np.uint8)) > 0
+        # Both images scaled so their bright end (white marker cells, light targets) matches.
+        level_a = max(float(np.percentile(rendered[~window], 99)), 1e-12)
+        level_b = max(float(np.percentile(img[~window], 99)), 1e-12)
+        a = cv2.GaussianBlur(np.where(window, frame / level_a, rendered / level_a), (5, 5), 0)
+        b = cv2.GaussianBlur(np.where(window, frame / level_a, np.clip(img / level_b, 0, 1.5)), (5, 5), 0)
+        (dx, dy), response = cv2.phaseCorrelate(a, b)
+        if response < 0.03 or np.hypot(dx, dy) > 0.25 * min(w, h):
+            break
+        H = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ H
+        if np.hypot(dx, dy) < 0.5:
+            break
+    return H
+
+
+def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=None,
+                 iterations: int = 100) -> tuple[np.ndarray, float]:
+    """Refine the homography holder mm -> undistorted image pixels by ECC against the holder's
+    rendered albedo. `image` (H, W) float, undistorted, linear; `shading(X, Y)` optionally gives
+    the expected irradiance pattern over the holder (divided out before matching).
+    Returns the refined homography and ECC's correlation coefficient (0 if it failed)."""
+    H_init = coarse_shift(image, H_init, holder)
+    template = HolderTemplate(holder, template_scale(H_init))
+    T = template.to_holder()
+    A = H_init @ T
+    h, w = template.size[1], template.size[0]
+    warped = cv2.warpPerspective(image.astype(np.float32), A, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    if shading is not None:
+        ys, xs = np.mgrid[0:h, 0:w]
+        pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], 0)
+        XY = (T @ pts)[:2]
+        warped = warped / np.maximum(shading(XY[0], XY[1]).reshape(h, w), 1e-6).astype(np.float32)
+    inside = cv2.warpPerspective(np.ones(image.shape, np.uint8), A, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+    mask = (template.mask & inside).astype(np.uint8)
+    W = np.eye(3, dtype=np.float32)
+    rho = 0.0
+    for blur, eps in ((max(5, int(4 / template.scale) | 1), 1e-5), (max(3, int(1.0 / template.scale) | 1), 1e-7)):
+        try:
+            rho, W = cv2.findTransformECC(template.image, warped, W, cv2.MOTION_HOMOGRAPHY,
+                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps),
+                                          mask, blur)
+        except cv2.error:
+            return H_init, 0.0
+    H = A @ W.astype(np.float64) @ np.linalg.inv(T)
+    return H / H[2, 2], float(rho)
