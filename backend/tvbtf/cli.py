@@ -296,6 +296,32 @@ def simulate(
                      f"{footage.shots_per_step()} shots per step")
 
 
+@app.command()
+def calibrate(
+    footage: Path = typer.Argument(..., help="Footage folder (docs/footage-format.md)."),
+    out: Optional[Path] = typer.Option(None, help="Where to write calibration.json [default: FOOTAGE/calibration.json]."),
+    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    skip_bad: bool = typer.Option(False, help="Record cameras that cannot be calibrated instead of stopping."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
+):
+    """Calibrate the dome: intrinsics (Zhang, zoom carry), extrinsics (holder markers), radiometry (targets)."""
+    from rich.progress import Progress
+
+    from .calibrate import calibrate as run, calibration_summary
+    from .footage import load_footage
+
+    n = len(load_footage(footage).cameras)
+    with Progress(console=_console(), transient=True) as progress:
+        task = progress.add_task("calibrating cameras", total=2 * n)
+        cal = run(footage, out, workers=workers, skip_bad=skip_bad, progress=lambda k: progress.advance(task, k))
+    summary = calibration_summary(cal, footage)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+    else:
+        _console().print(f"calibrated {summary['calibrated']} of {summary['cameras']} cameras, mean reprojection "
+                         f"RMS {summary['reprojection_rms_px_mean']:.3f} px; wrote {out or footage / 'calibration.json'}")
+
+
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass

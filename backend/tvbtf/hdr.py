@@ -76,23 +76,26 @@ def clip_threshold(sensor: Sensor) -> float:
     return span * (1.0 - CLIP_MARGIN_FRACTION)
 
 
-def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, region: np.ndarray,
-                             nominal: np.ndarray) -> np.ndarray:
-    """Exposure factor of each level relative to level 0, measured on the pixels of `region`
-    (the reflectance targets) where both neighbouring levels are unclipped and above the noise
-    floor, chained level to level. Falls back to the nominal ratio where no pixel qualifies.
+def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: list[np.ndarray],
+                             nominal: np.ndarray, min_mean_dn: float = 10.0) -> np.ndarray:
+    """Exposure factor of each level relative to level 0, measured on uniform regions (the
+    reflectance targets), chained level to level: ratio of the regions' summed signal.
 
-    levels: (E) mosaics in DN above black."""
+    A region takes part in a pair of levels when it is wholly unclipped in both and its mean in
+    the shorter one is above `min_mean_dn`. The choice is made per region, never per pixel:
+    selecting pixels by their noisy values would bias the ratio. Where no region qualifies the
+    nominal ratio is used. levels: (E) mosaics in DN above black; regions: boolean masks."""
     clip = clip_threshold(sensor)
-    floor = NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level)
     factors = np.ones(len(levels))
     for k in range(1, len(levels)):
-        lo, hi = levels[k - 1][region], levels[k][region]
-        ok = (lo > floor) & (hi < clip) & (lo < clip)
-        if ok.sum() >= 20:
-            factors[k] = factors[k - 1] * float(hi[ok].sum() / lo[ok].sum())
-        else:
-            factors[k] = factors[k - 1] * nominal[k] / nominal[k - 1]
+        lo_sum = hi_sum = 0.0
+        for region in regions:
+            lo, hi = levels[k - 1][region], levels[k][region]
+            if lo.size and hi.max() < clip and lo.max() < clip and lo.mean() > min_mean_dn:
+                lo_sum += float(lo.sum())
+                hi_sum += float(hi.sum())
+        ratio = hi_sum / lo_sum if lo_sum > 0 else nominal[k] / nominal[k - 1]
+        factors[k] = factors[k - 1] * ratio
     return factors
 
 

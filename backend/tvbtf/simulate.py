@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from .geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel
     small_rotation
 from .holder import HolderScene
 from .materials import make_material, material_ages, reflectance, shadow_map
+from .parallel import run_tasks, worker_count
 
 TRUTH_DIR = "ground_truth"
 PROGRESS_DIR = ".simulation"
@@ -519,22 +519,10 @@ def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite
     done = len(tasks) - len(todo)
     if progress:
         progress(done, len(tasks))
-    workers = config.workers or os.cpu_count() or 1
-    if todo:
-        if workers == 1:
-            _init_worker(config, str(out))
-            for t in todo:
-                _run_task(t)
-                done += 1
-                if progress:
-                    progress(done, len(tasks))
-        else:
-            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                                     initargs=(config, str(out))) as pool:
-                for _ in pool.map(_run_task, todo):
-                    done += 1
-                    if progress:
-                        progress(done, len(tasks))
+    for _ in run_tasks(_run_task, todo, worker_count(config.workers), _init_worker, (config, str(out))):
+        done += 1
+        if progress:
+            progress(done, len(tasks))
     _write_truth(out, footage, truth, config)
     fsync_tree(out / TRUTH_DIR)
     footage.save(out)

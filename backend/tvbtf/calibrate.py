@@ -1,0 +1,399 @@
+"""`tvbtf calibrate`: geometric and radiometric calibration of the dome from its footage.
+
+Per camera:
+1. Intrinsics and distortion by Zhang's method (OpenCV calibrateCamera) on the LED-target
+   shots. With several zoom steps the widest is calibrated in full (its wide-angle view of a
+   close board pins down the principal point), then the intrinsics are carried zoom step by
+   zoom step to the measurement zoom: each step starts from the previous one (focal length
+   scaled by the nominal ratio) and re-estimates focal length and distortion with the
+   principal point carried.
+2. Extrinsics in the dome frame, defined as the holder's frame at step 0: the holder's
+   rendered albedo is aligned (ECC) to the undistorted step-0 shot under the camera's own
+   flash, starting from the nominal pose; the pose follows from that homography.
+3. Radiometric factors per camera and flash: every step-0 shot is HDR-merged and the four
+   reflectance targets' readings are fitted by albedo * cos(theta_light) * falloff, so that
+   a Lambertian surface of albedo a reads a (in relative units: a white Lambertian facing the
+   flash at the dome radius reads 1).
+
+The result is `calibration.json` (docs/calibration-format.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import __version__
+from .atomic import atomic_file
+from .detect import detect_led_grid, facing_board_hint
+from .footage import Footage, load_footage, read_raw
+from .format.errors import TvbtfError
+from .geometry import camera_centre
+from .hdr import demosaic_float, measure_exposure_factors, merge_bracket
+from .holder import align_holder, holder_homography, pose_from_homography
+from .parallel import run_tasks, worker_count
+
+CALIBRATION_NAME = "calibration.json"
+MAX_RMS_PX = 0.5
+MIN_POSES = 4
+MIN_ECC = 0.8
+
+
+@dataclass
+class CameraCalibration:
+    id: int
+    K: list
+    dist: list
+    rms_px: float
+    poses_used: int
+    R: list = field(default_factory=list)  # dome (holder at step 0) -> camera
+    t_m: list = field(default_factory=list)
+    holder_ecc: float = 0.0
+    zoom_chain: list = field(default_factory=list)
+    refused: str = ""
+
+    def matrices(self):
+        return np.array(self.K), np.array(self.dist), np.array(self.R), np.array(self.t_m)
+
+    def centre(self) -> np.ndarray:
+        return camera_centre(np.array(self.R), np.array(self.t_m))
+
+
+@dataclass
+class Calibration:
+    cameras: list[CameraCalibration]
+    radiometric: np.ndarray  # (cameras, flashes, 3): level-0 DN above black per unit relative radiance
+    flash_positions_m: np.ndarray  # (flashes, 3) in the dome frame
+    reference_distance_m: float
+    generator: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "format": "tvbtf-calibration", "format_version": 1, "generator": self.generator,
+            "dome_frame": "the sample holder's frame at aging step 0 (metres; z = holder normal)",
+            "reference_distance_m": self.reference_distance_m,
+            "cameras": [c.__dict__ for c in self.cameras],
+            "flash_positions_m": self.flash_positions_m.tolist(),
+            "radiometric": {
+                "meaning": "per camera, flash and RGB channel: raw digital numbers above black, at exposure level 0, "
+                           "that a white Lambertian facing the flash at reference_distance_m would give",
+                "factors": self.radiometric.tolist(),
+            },
+        }
+
+    def save(self, path: Path) -> None:
+        text = json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
+        with atomic_file(path, overwrite=True) as tmp:
+            tmp.write_text(text, encoding="utf-8")
+
+
+def load_calibration(path: str | os.PathLike) -> Calibration:
+    path = Path(path)
+    if not path.is_file():
+        raise TvbtfError(path, "is missing: run `tvbtf calibrate` first")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TvbtfError(path, f"is not valid JSON ({e})") from None
+    if d.get("format") != "tvbtf-calibration":
+        raise TvbtfError(path, "is not a tvbtf calibration file")
+    if d.get("format_version", 0) > 1:
+        raise TvbtfError(path, f"calibration format {d['format_version']} is newer than this reader (1)")
+    cams = [CameraCalibration(**c) for c in d["cameras"]]
+    radiometric = np.asarray(d["radiometric"]["factors"], dtype=np.float64)
+    if radiometric.shape != (len(cams), len(d["flash_positions_m"]), 3) or not np.isfinite(radiometric).all():
+        raise TvbtfError(path, "radiometric.factors has the wrong shape or non-finite values")
+    return Calibration(cams, radiometric, np.asarray(d["flash_positions_m"], dtype=np.float64),
+                       float(d["reference_distance_m"]), d.get("generator", ""))
+
+
+# ----------------------------------------------------------------------------- intrinsics
+
+
+def _grey(mosaic: np.ndarray, footage: Footage) -> np.ndarray:
+    rgb, _ = demosaic_float(mosaic - footage.sensor.black_level)
+    return rgb.mean(axis=2)
+
+
+def calibrate_intrinsics(footage: Footage, cam: int) -> dict:
+    """Zhang's method over the zoom chain for one camera; raises TvbtfError if it cannot."""
+    led = footage.led_target
+    obj = (led.points_mm() / 1000.0).astype(np.float32)
+    size = (footage.sensor.width, footage.sensor.height)
+    camera = footage.cameras[cam]
+    chain = []
+    K_prev = dist_prev = None
+    zoom_prev = None
+    for z, zoom in enumerate(footage.zoom_steps):
+        shots = [s for s in footage.calibration if s.camera == cam and s.zoom == z]
+        points, missing = [], []
+        for shot in shots:
+            grey = _grey(read_raw(footage.root / shot.file, footage.sensor), footage)
+            found = detect_led_grid(grey, led.rows, led.cols, facing_board_hint(camera, led, zoom))
+            if found is None:
+                missing.append(shot.file)
+            else:
+                points.append(found.astype(np.float32).reshape(-1, 1, 2))
+        if len(points) < MIN_POSES:
+            raise TvbtfError(footage.root / (missing[0] if missing else f"calibration/Z{z}"),
+                             f"camera {cam}: the LED target was found in {len(points)} of {len(shots)} shots at "
+                             f"zoom step {z}; at least {MIN_POSES} are needed")
+        flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3 | cv2.CALIB_FIX_ASPECT_RATIO
+        if K_prev is None:
+            K0 = np.array([[camera.focal_px * zoom, 0, camera.principal_px[0]],
+                           [0, camera.focal_px * zoom, camera.principal_px[1]], [0, 0, 1.0]])
+            d0 = np.zeros(5)
+        else:
+            # carry: start from the previous zoom step, principal point held
+            K0 = K_prev.copy()
+            K0[0, 0] *= zoom / zoom_prev
+            K0[1, 1] *= zoom / zoom_prev
+            d0 = dist_prev.copy()
+            flags |= cv2.CALIB_FIX_PRINCIPAL_POINT
+        rms, K, dist, _, _ = cv2.calibrateCamera([obj] * len(points), points, size, K0, d0, flags=flags)
+        dist = np.ravel(dist)[:5]
+        chain.append({"zoom": zoom, "K": K.tolist(), "dist": dist.tolist(), "rms_px": float(rms),
+                      "poses_used": len(points), "poses_missing": missing})
+        K_prev, dist_prev, zoom_prev = K, dist, zoom
+    final = chain[footage.measurement_zoom]
+    if final["rms_px"] > MAX_RMS_PX:
+        raise TvbtfError(footage.root / "calibration", f"camera {cam}: reprojection RMS {final['rms_px']:.3f} px "
+                                                        f"exceeds {MAX_RMS_PX} px (target detection or optics problem)")
+    return {"K": final["K"], "dist": final["dist"], "rms_px": final["rms_px"], "poses_used": final["poses_used"],
+            "zoom_chain": chain}
+
+
+# ----------------------------------------------------------------------------- shots
+
+
+def read_bracket(footage: Footage, step: int, light: int, cam: int) -> list[np.ndarray]:
+    """The exposure bracket of one shot as mosaics in DN above black, darkest first."""
+    levels = []
+    for e in range(len(footage.exposures)):
+        levels.append(read_raw(footage.shot_path(step, light, cam, e), footage.sensor) - footage.sensor.black_level)
+    return levels
+
+
+def target_mask(footage: Footage, H: np.ndarray, K: np.ndarray, dist: np.ndarray, margin_mm: float = 1.5):
+    """Raw-pixel masks (targets, H x W bool) of each reflectance target, shrunk by a margin, and
+    the raw-pixel mask of all of them."""
+    h, w = footage.sensor.height, footage.sensor.width
+    masks = []
+    for t in footage.holder.targets:
+        half = footage.holder.target_size_mm / 2 - margin_mm
+        cx, cy = t.centre_mm
+        corners = np.array([[cx - half, cy + half], [cx + half, cy + half], [cx + half, cy - half], [cx - half, cy - half]])
+        px = distort_pixels(cv2.perspectiveTransform(corners.reshape(-1, 1, 2), H).reshape(-1, 2), K, dist)
+        m = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(m, np.round(px * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+        masks.append(m.astype(bool))
+    return masks
+
+
+def distort_pixels(undistorted_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Map undistorted pixel positions to raw (distorted) pixel positions of the same camera."""
+    n = (undistorted_px - K[:2, 2]) / [K[0, 0], K[1, 1]]
+    pts = np.concatenate([n, np.ones((len(n), 1))], 1)
+    out, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
+    return out.reshape(-1, 2)
+
+
+def shading_function(flash_pos: np.ndarray, holder_R: np.ndarray, holder_t: np.ndarray, reference_m: float):
+    """(X, Y) holder mm -> cos(theta_light) * falloff at those points (relative irradiance)."""
+    def shade(X, Y):
+        P = np.stack([X / 1000.0, Y / 1000.0, np.zeros_like(X)], 1) @ holder_R.T + holder_t
+        v = flash_pos - P
+        d2 = np.sum(v * v, axis=1)
+        return np.clip(v @ holder_R[:, 2] / np.sqrt(d2), 0, None) * reference_m ** 2 / d2
+    return shade
+
+
+def locate_holder(footage: Footage, image: np.ndarray, K: np.ndarray, dist: np.ndarray, H_guess: np.ndarray,
+                  flash_pos: np.ndarray, holder_R=np.eye(3), holder_t=np.zeros(3), where: str = "") -> tuple:
+    """Undistort a (H, W) linear image and align the holder model to it: (H refined, ECC rho)."""
+    und = cv2.undistort(image.astype(np.float32), K, np.asarray(dist, float))
+    H, rho = align_holder(und, H_guess, footage.holder,
+                          shading=shading_function(flash_pos, holder_R, holder_t, footage.dome_radius_m))
+    if rho < MIN_ECC:
+        raise TvbtfError(where or footage.root, f"the holder's markers could not be located (image/model correlation "
+                                                f"{rho:.2f} < {MIN_ECC}): holder out of view, or far from where "
+                                                "the calibration predicts it")
+    return H, rho
+
+
+def hdr_luminance(footage: Footage, levels: list[np.ndarray]) -> np.ndarray:
+    nominal = np.array([e.nominal_factor for e in footage.exposures])
+    merged = merge_bracket(levels, footage.sensor, nominal)
+    rgb, _ = merged.demosaic()
+    return rgb.mean(axis=2)
+
+
+def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.ndarray) -> dict:
+    """Camera pose in the dome frame (holder at step 0), from the step-0 shot under its own flash."""
+    camera = footage.cameras[cam]
+    light = camera.flash
+    image = hdr_luminance(footage, read_bracket(footage, 0, light, cam))
+    R_nom = np.array(camera.rotation)
+    t_nom = -R_nom @ np.array(camera.position_m)
+    where = str(footage.shot_path(0, light, cam, 0))
+    H, rho = locate_holder(footage, image, K, dist, holder_homography(K, R_nom, t_nom),
+                           np.array(footage.flashes[light].position_m), where=where)
+    R, t = pose_from_homography(H, K)
+    return {"R": R.tolist(), "t_m": t.tolist(), "holder_ecc": rho}
+
+
+# ----------------------------------------------------------------------------- radiometry
+
+
+def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.ndarray]):
+    """Per target (T, 3) mean level-0 DN of the HDR-merged shot, and the exposure factors used."""
+    nominal = np.array([e.nominal_factor for e in footage.exposures])
+    factors = measure_exposure_factors(levels, footage.sensor, masks, nominal)
+    merged = merge_bracket(levels, footage.sensor, factors)
+    h, w = merged.mosaic.shape
+    from .hdr import bayer_masks
+    sites = bayer_masks(h, w).astype(bool)
+    out = np.zeros((len(masks), 3))
+    for i, m in enumerate(masks):
+        for c in range(3):
+            sel = m & sites[c] & (merged.usable > 0)
+            out[i, c] = merged.mosaic[sel].mean() if sel.any() else np.nan
+    return out, factors
+
+
+def radiometric_factors(footage: Footage, cam: int, cal: CameraCalibration, flash_positions: np.ndarray,
+                        step: int = 0) -> np.ndarray:
+    """(flashes, 3) factors F so that a Lambertian of albedo a reads F * a * cos * falloff."""
+    K, dist, R, t = cal.matrices()
+    H = holder_homography(K, R, t)
+    masks = target_mask(footage, H, K, dist)
+    albedo = np.array([tg.albedo for tg in footage.holder.targets])
+    centres = np.array([[*tg.centre_mm, 0.0] for tg in footage.holder.targets]) / 1000.0
+    out = np.zeros((len(footage.flashes), 3))
+    for light in range(len(footage.flashes)):
+        readings, _ = target_readings(footage, read_bracket(footage, step, light, cam), masks)
+        v = flash_positions[light] - centres
+        d2 = np.sum(v * v, axis=1)
+        g = albedo * np.clip(v[:, 2] / np.sqrt(d2), 0, None) * footage.dome_radius_m ** 2 / d2
+        ok = np.isfinite(readings).all(axis=1)
+        if ok.sum() < 2:
+            raise TvbtfError(footage.shot_path(step, light, cam, 0), "fewer than two reflectance targets are readable")
+        out[light] = (readings[ok] * g[ok, None]).sum(axis=0) / (g[ok] ** 2).sum()
+    return out
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+_FOOTAGE: Footage | None = None
+
+
+def _init(root: str) -> None:
+    global _FOOTAGE
+    _FOOTAGE = load_footage(root)
+
+
+def _geometric_task(cam: int):
+    try:
+        intr = calibrate_intrinsics(_FOOTAGE, cam)
+        extr = calibrate_extrinsics(_FOOTAGE, cam, np.array(intr["K"]), np.array(intr["dist"]))
+        return CameraCalibration(id=cam, **intr, **extr)
+    except TvbtfError as e:
+        return CameraCalibration(id=cam, K=[], dist=[], rms_px=float("nan"), poses_used=0, refused=str(e))
+
+
+def _radiometric_task(args):
+    cam, cal_dict, flash_positions = args
+    cal = CameraCalibration(**cal_dict)
+    return cam, radiometric_factors(_FOOTAGE, cam, cal, np.asarray(flash_positions))
+
+
+def _map(fn, items, workers: int, root: str, progress=None):
+    results = []
+    for r in run_tasks(fn, items, workers, _init, (root,)):
+        results.append(r)
+        if progress:
+            progress()
+    return results
+
+
+def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = None, workers: int = 0,
+              skip_bad: bool = False, progress=None) -> Calibration:
+    """Calibrate the dome from its footage and write calibration.json (default: into the footage folder)."""
+    footage = load_footage(footage_dir)
+    root = str(footage.root)
+    out = Path(out) if out else footage.root / CALIBRATION_NAME
+    workers = worker_count(workers)
+    n = len(footage.cameras)
+    step = (lambda: progress(1)) if progress else None
+    cams = _map(_geometric_task, list(range(n)), workers, root, step)
+    refused = [c for c in cams if c.refused]
+    if refused and not skip_bad:
+        raise TvbtfError(refused[0].refused.split(": ", 1)[0], refused[0].refused.split(": ", 1)[-1])
+    flash_positions = np.array([f.position_m for f in footage.flashes], dtype=np.float64)
+    for cam in cams:
+        # a flash mounted on a camera sits where that camera's calibration puts it
+        if not cam.refused:
+            flash = footage.cameras[cam.id].flash
+            if np.allclose(footage.flashes[flash].position_m, footage.cameras[cam.id].position_m, atol=1e-6):
+                flash_positions[flash] = cam.centre()
+    radiometric = np.full((n, len(footage.flashes), 3), np.nan)
+    good = [c for c in cams if not c.refused]
+    for cam, factors in _map(_radiometric_task, [(c.id, c.__dict__, flash_positions.tolist()) for c in good],
+                             workers, root, step):
+        radiometric[cam] = factors
+    radiometric = np.nan_to_num(radiometric, nan=0.0)
+    cal = Calibration(cams, radiometric, flash_positions, footage.dome_radius_m, f"tvbtf {__version__} calibrate")
+    cal.save(out)
+    return cal
+
+
+def calibration_summary(cal: Calibration, footage_dir: str | os.PathLike) -> dict:
+    """The figures `tvbtf calibrate --json` prints; against ground truth when the footage has it."""
+    good = [c for c in cal.cameras if not c.refused]
+    summary = {
+        "cameras": len(cal.cameras), "calibrated": len(good),
+        "refused": [{"camera": c.id, "reason": c.refused} for c in cal.cameras if c.refused],
+        "reprojection_rms_px_mean": float(np.mean([c.rms_px for c in good])) if good else None,
+        "reprojection_rms_px_max": float(np.max([c.rms_px for c in good])) if good else None,
+        "holder_ecc_min": float(np.min([c.holder_ecc for c in good])) if good else None,
+    }
+    truth_path = Path(footage_dir) / "ground_truth" / "truth.json"
+    if truth_path.is_file() and good:
+        summary["vs_ground_truth"] = compare_with_truth(cal, footage_dir)
+    return summary
+
+
+def compare_with_truth(cal: Calibration, footage_dir) -> dict:
+    from .simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
+
+    footage = load_footage(footage_dir)
+    gt = load_ground_truth(footage_dir)
+    t = gt.truth
+    geo = gt.geometry(0)
+    f_err, pp_err, rot_err, pos_err, rad_err = [], [], [], [], []
+    dn_per_e = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
+    for c in cal.cameras:
+        if c.refused:
+            continue
+        ct = t.cameras[c.id]
+        K, Kt = np.array(c.K), np.array(ct.K)
+        f_err.append(abs(K[0, 0] / Kt[0, 0] - 1))
+        pp_err.append(float(np.abs(K[:2, 2] - Kt[:2, 2]).max()))
+        # true pose relative to the holder at step 0
+        Rt = np.array(ct.R) @ geo.holder_R
+        tt = np.array(ct.R) @ geo.holder_t + np.array(ct.t)
+        R = np.array(c.R)
+        rot_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1)))))
+        pos_err.append(float(np.linalg.norm(camera_centre(R, c.t_m) - camera_centre(Rt, tt)) * 1000))
+        true_f = (ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
+                  * np.array(t.flash_power)[:, None] * dn_per_e)
+        rad_err.extend(np.abs(cal.radiometric[c.id] / true_f - 1).ravel().tolist())
+    return {"focal_rel_err_max": max(f_err), "principal_point_err_px_max": max(pp_err),
+            "rotation_err_deg_max": max(rot_err), "position_err_mm_max": max(pos_err),
+            "radiometric_rel_err_max": max(rad_err), "radiometric_rel_err_median": float(np.median(rad_err))}
