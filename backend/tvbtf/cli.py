@@ -241,8 +241,9 @@ def simulate(
     image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT [default: max(320, 6R) x 3/4 of it]."),
     holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
     holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),
-    sample_shift: float = typer.Option(0.3, min=0.0, help="Sample shift inside the holder after aging, mm."),
-    sample_rotation: float = typer.Option(0.3, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
+    sample_shift: float = typer.Option(0.0, min=0.0, help="Sample shift inside the holder after aging, mm (a harder "
+                                                         "case: only image registration between steps undoes it)."),
+    sample_rotation: float = typer.Option(0.0, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
     poses: int = typer.Option(10, min=3, max=50, help="LED-target poses per camera and zoom step."),
     zoom_steps: str = typer.Option("0.25,1", help="Calibration zoom steps as focal multipliers, ending at the "
                                                   "measurement zoom 1 (a wide step pins down the principal point)."),
@@ -320,6 +321,67 @@ def calibrate(
     else:
         _console().print(f"calibrated {summary['calibrated']} of {summary['cameras']} cameras, mean reprojection "
                          f"RMS {summary['reprojection_rms_px_mean']:.3f} px; wrote {out or footage / 'calibration.json'}")
+
+
+@app.command()
+def register(
+    footage: Path = typer.Argument(..., help="Footage folder, calibrated."),
+    resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side (the registration works at twice this)."),
+    calibration: Optional[Path] = typer.Option(None, help="calibration.json [default: FOOTAGE/calibration.json]."),
+    out: Optional[Path] = typer.Option(None, help="Where to write registration.json [default: FOOTAGE/]."),
+    as_json: bool = typer.Option(False, "--json", help="Print the transforms (and errors against ground truth)."),
+):
+    """Align every aging step's sample to step 0 (the sample moves in the holder between steps)."""
+    from .rectify import register_steps
+
+    doc = register_steps(footage, calibration, resolution, out)
+    summary = {"steps": doc["steps"]}
+    truth = footage / "ground_truth" / "truth.json"
+    if truth.is_file():
+        from .evaluate import registration_error_texels
+
+        summary["registration_err_px_max"] = registration_error_texels(footage, doc["steps"], resolution)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+    else:
+        for s in doc["steps"]:
+            _console().print(f"step {s['step']}: rotation {s['angle_deg']:+.3f} deg, shift "
+                             f"({s['shift_mm'][0]:+.3f}, {s['shift_mm'][1]:+.3f}) mm, ECC {s['ecc']:.3f}")
+
+
+@app.command()
+def rectify(
+    footage: Path = typer.Argument(..., help="Footage folder, calibrated (and registered)."),
+    out: Path = typer.Argument(..., help="Output rectified dataset folder (an unfinished one is resumed)."),
+    resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side of the rectified sample."),
+    calibration: Optional[Path] = typer.Option(None, help="calibration.json [default: FOOTAGE/calibration.json]."),
+    registration: Optional[Path] = typer.Option(None, help="registration.json [default: FOOTAGE/registration.json]."),
+    no_register: bool = typer.Option(False, help="Rectify in the holder frame, without cross-step registration."),
+    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    skip_bad: bool = typer.Option(False, help="Record unusable shots in the index instead of stopping."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
+):
+    """Rectify every shot: HDR merge, marker-located warp to the sample frame, reflectance units."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .rectify import rectify as run
+
+    columns = (TextColumn("rectifying"), BarColumn(), MofNCompleteColumn(), TextColumn("camera tasks"),
+               TimeRemainingColumn())
+    with Progress(*columns, console=_console(), transient=True) as progress:
+        task = progress.add_task("rectify", total=None)
+        index = run(footage, out, resolution, calibration, registration, not no_register, workers, skip_bad,
+                    progress=lambda done, total: progress.update(task, completed=done, total=total))
+    summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
+               "shots_skipped": index["shots"]["skipped"], "shots_failed": 0}
+    if (footage / "ground_truth" / "truth.json").is_file():
+        from .evaluate import rectified_vs_truth
+
+        summary["vs_ground_truth"] = rectified_vs_truth(out, footage)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+    else:
+        _console().print(f"rectified {summary['shots_done']} of {summary['shots_total']} shots into {out}")
 
 
 @app.callback()

@@ -87,7 +87,10 @@ class Holder:
     """The sample holder in its own frame (mm, origin at the sample centre, +y = up in the
     sample image): the sample window, ArUco corner markers and Lambertian reflectance targets."""
 
-    sample_mm: tuple[float, float] = (50.0, 50.0)
+    sample_mm: tuple[float, float] = (50.0, 50.0)  # the measured region, centred in the window
+    # The frame's opening is wider than the measured region, so that no measured texel sees the
+    # frame through the blur of an oblique camera (a pixel there spans several millimetres).
+    window_mm: tuple[float, float] = (56.0, 56.0)
     extent_mm: float = 92.0  # the frame is a square of this side
     frame_albedo: float = 0.35
     marker_dictionary: str = "DICT_4X4_50"
@@ -344,12 +347,15 @@ def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
         c.fail("holder.marker_dictionary", f"{dictionary!r} is not one of {', '.join(ARUCO_DICTIONARIES)}")
     holder = Holder(
         sample_mm=c.vec(c.get(h, "sample_mm", "holder"), 2, "holder.sample_mm"),
+        window_mm=c.vec(c.get(h, "window_mm", "holder"), 2, "holder.window_mm"),
         extent_mm=c.positive(c.get(h, "extent_mm", "holder"), "holder.extent_mm"),
         frame_albedo=c.positive(c.get(h, "frame_albedo", "holder"), "holder.frame_albedo"),
         marker_dictionary=dictionary, marker_size_mm=c.positive(c.get(h, "marker_size_mm", "holder"), "holder.marker_size_mm"),
         marker_black=c.get(h, "marker_black", "holder", float), marker_white=c.get(h, "marker_white", "holder", float),
         markers=markers, target_size_mm=c.positive(c.get(h, "target_size_mm", "holder"), "holder.target_size_mm"),
         targets=targets)
+    if holder.sample_mm[0] > holder.window_mm[0] or holder.sample_mm[1] > holder.window_mm[1]:
+        c.fail("holder.sample_mm", f"the measured region {holder.sample_mm} is larger than the window {holder.window_mm}")
 
     cal = c.get(data, "calibration", "", dict)
     lt = c.get(cal, "led_target", "calibration", dict)

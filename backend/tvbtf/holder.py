@@ -40,7 +40,7 @@ class HolderScene:
             half_t = h.target_size_mm / 2
             inside = (np.abs(x - t.centre_mm[0]) <= half_t) & (np.abs(y - t.centre_mm[1]) <= half_t)
             albedo = np.where(inside, t.albedo, albedo)
-        window = (np.abs(x) <= h.sample_mm[0] / 2) & (np.abs(y) <= h.sample_mm[1] / 2)
+        window = (np.abs(x) <= h.window_mm[0] / 2) & (np.abs(y) <= h.window_mm[1] / 2)
         return np.where(window, 0.0, albedo), window
 
 

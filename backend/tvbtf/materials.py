@@ -270,7 +270,7 @@ class Rust(Material):
         self.warp = tileable_noise(r, r, rng, octaves=5, base=2)
         self.grain = tileable_noise(r, r, rng, octaves=6, base=4)
         self.pits = tileable_noise(r, r, rng, octaves=4, base=6)
-        self.brush = tileable_noise(r, r, rng, octaves=3, base=8)
+        self.brush = tileable_noise(r, r, rng, octaves=4, base=3)
         y, x = np.mgrid[0:r, 0:r]
         self._px = (x + 0.5) * self.texel_mm
         self._py = size_mm - (y + 0.5) * self.texel_mm
@@ -297,11 +297,14 @@ class Rust(Material):
         c3 = c[..., None]
         rust_albedo = np.asarray(self.RUST_ALBEDO) * (0.75 + 0.5 * self.grain[..., None]) * (1 - 0.35 * m[..., None])
         diffuse = c3 * rust_albedo
-        f0 = (1 - c3) * np.asarray(self.STEEL_F0) + c3 * 0.04
-        alpha_t = (1 - c) * 0.10 + c * (0.55 + 0.2 * self.grain)
-        alpha_b = (1 - c) * 0.32 + c * (0.55 + 0.2 * self.grain)
+        # The bare steel has its own lasting texture (grinding marks: patchy roughness and
+        # reflectance), which is what lets steps be registered before rust covers it.
+        wear = 0.75 + 0.5 * self.brush
+        f0 = (1 - c3) * np.asarray(self.STEEL_F0) * (0.85 + 0.3 * self.brush[..., None]) + c3 * 0.04
+        alpha_t = (1 - c) * 0.10 * wear + c * (0.55 + 0.2 * self.grain)
+        alpha_b = (1 - c) * 0.32 * wear + c * (0.55 + 0.2 * self.grain)
         lobe = Lobe(np.ones_like(c), f0, alpha_t, alpha_b, np.zeros_like(c))  # brushed along x
-        height = 0.004 * (self.brush - 0.5) - 0.12 * c * m * (0.4 + 0.6 * self.pits) + 0.03 * c * self.grain
+        height = 0.01 * (self.brush - 0.5) - 0.12 * c * m * (0.4 + 0.6 * self.pits) + 0.03 * c * self.grain
         return SurfaceState(height, diffuse, [lobe], self.texel_mm)
 
 
