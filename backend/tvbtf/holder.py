@@ -135,13 +135,31 @@ def coarse_shift(image: np.ndarray, H: np.ndarray, holder: Holder, rounds: int =
     return H
 
 
+def clip_sample_highlights(image: np.ndarray, H: np.ndarray, holder: Holder) -> np.ndarray:
+    """Cap the image at twice the brightest of the holder's own surface (seen around the
+    predicted sample window): a glossy sample can be thousands of times brighter than the
+    frame, and blurring or interpolation would spread that over the markers."""
+    h, w = image.shape
+    template = HolderTemplate(holder, 1.0)
+    A = H @ template.to_holder()
+    window = cv2.warpPerspective((1 - template.mask).astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
+    window = cv2.dilate(window, np.ones((15, 15), np.uint8)) > 0
+    holder_px = cv2.warpPerspective(np.ones(template.image.shape, np.uint8), A, (w, h)) > 0
+    frame = image[holder_px & ~window]
+    if frame.size < 50:
+        return image
+    return np.minimum(image, 2.0 * float(np.percentile(frame, 99)))
+
+
 def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=None,
                  iterations: int = 100) -> tuple[np.ndarray, float]:
     """Refine the homography holder mm -> undistorted image pixels by ECC against the holder's
     rendered albedo. `image` (H, W) float, undistorted, linear; `shading(X, Y)` optionally gives
     the expected irradiance pattern over the holder (divided out before matching).
     Returns the refined homography and ECC's correlation coefficient (0 if it failed)."""
+    image = clip_sample_highlights(image, H_init, holder)
     H_init = coarse_shift(image, H_init, holder)
+    image = clip_sample_highlights(image, H_init, holder)
     template = HolderTemplate(holder, template_scale(H_init))
     T = template.to_holder()
     A = H_init @ T
@@ -154,6 +172,12 @@ def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=
         warped = warped / np.maximum(shading(XY[0], XY[1]).reshape(h, w), 1e-6).astype(np.float32)
     inside = cv2.warpPerspective(np.ones(image.shape, np.uint8), A, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
     mask = (template.mask & inside).astype(np.uint8)
+    # ECC blurs before it masks: keep the sample (specular sparkle, bright highlights) from
+    # bleeding into the frame by painting the window with the holder's own level and clipping.
+    holder_values = warped[mask > 0]
+    if holder_values.size:
+        level = float(np.median(holder_values))
+        warped = np.where(mask > 0, np.clip(warped, 0, 3 * float(np.percentile(holder_values, 99))), level)
     W = np.eye(3, dtype=np.float32)
     rho = 0.0
     for blur, eps in ((max(5, int(4 / template.scale) | 1), 1e-5), (max(3, int(1.0 / template.scale) | 1), 1e-7)):

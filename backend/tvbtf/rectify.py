@@ -44,9 +44,10 @@ REGISTRATION_NAME = "registration.json"
 PROGRESS_DIR = ".rectify"
 MIN_USABLE_FRACTION = 0.02  # below this, a shot's sample is clipped (or dark) everywhere
 TEXEL_SUPERSAMPLE = 4  # sub-samples per texel side: a texel value is the area average
-# Image alignment between steps is taken only if it explains the images clearly better than
-# no motion: aging alone can pull ECC toward a spurious shift.
-MIN_REGISTRATION_GAIN = 0.05
+# Image alignment between steps is trusted only where the two steps still look alike: when
+# aging has re-textured the sample (bare steel to rust) ECC can lock onto a spurious shift,
+# and the markers, which already put both steps in the holder's frame, are all there is.
+MIN_REGISTRATION_CORRELATION = 0.6
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -210,22 +211,33 @@ def _combined_reference(a: np.ndarray, b: np.ndarray, mask: np.ndarray, count: i
     return combine(a), combine(b), [int(k) for k in best], [scores[k] for k in best]
 
 
+def _correlation(ref: np.ndarray, img: np.ndarray, W: np.ndarray, mask: np.ndarray) -> float:
+    warped = cv2.warpAffine(img, W, ref.shape[::-1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    return float(np.corrcoef(ref[mask > 0], warped[mask > 0])[0, 1])
+
+
 def _ecc_euclidean(ref: np.ndarray, img: np.ndarray, mask: np.ndarray):
-    """ECC translation, then rotation + translation (pixel units), then once more without the
-    texels that changed with aging (new rust, a new scratch): a sample moves by fractions of a
-    millimetre and a degree between steps, so the fewer free parameters first, the safer."""
+    """ECC translation, then rotation + translation (pixel units); then once more without the
+    pixels that changed with aging (new rust, a new scratch), kept if it explains the images
+    better. Returns (correlation over `mask` after the warp, warp)."""
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 300, 1e-7)
     W = np.eye(2, 3, dtype=np.float32)
-    rho, W = cv2.findTransformECC(ref, img, W, cv2.MOTION_TRANSLATION, criteria, mask, 3)
-    rho, W = cv2.findTransformECC(ref, img, W, cv2.MOTION_EUCLIDEAN, criteria, mask, 3)
+    _, W = cv2.findTransformECC(ref, img, W, cv2.MOTION_TRANSLATION, criteria, mask, 3)
+    _, W = cv2.findTransformECC(ref, img, W, cv2.MOTION_EUCLIDEAN, criteria, mask, 3)
+    rho = _correlation(ref, img, W, mask)
     warped = cv2.warpAffine(img, W, ref.shape[::-1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     a = (ref - ref[mask > 0].mean()) / max(ref[mask > 0].std(), 1e-9)
     b = (warped - warped[mask > 0].mean()) / max(warped[mask > 0].std(), 1e-9)
     resid = np.abs(a - b)
-    keep = (mask > 0) & (resid < np.percentile(resid[mask > 0], 70))
-    if keep.sum() > 0.3 * (mask > 0).sum():
-        rho, W = cv2.findTransformECC(ref, img, W, cv2.MOTION_EUCLIDEAN, criteria, keep.astype(np.uint8), 3)
-    return float(rho), W
+    keep = (mask > 0) & (resid < np.percentile(resid[mask > 0], 80))
+    try:
+        _, W2 = cv2.findTransformECC(ref, img, W.copy(), cv2.MOTION_EUCLIDEAN, criteria, keep.astype(np.uint8), 3)
+        rho2 = _correlation(ref, img, W2, mask)
+        if rho2 > rho:
+            rho, W = rho2, W2
+    except cv2.error:
+        pass
+    return rho, W
 
 
 def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolution: int = 64,
@@ -253,12 +265,11 @@ def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolu
         ref, img, lights, scores = _combined_reference(views[s - 1], views[s], mask)
         identity = float(np.corrcoef(ref[mask > 0], img[mask > 0])[0, 1])
         try:
-            _, W = _ecc_euclidean(ref, img, mask)
-            warped = cv2.warpAffine(img, W, ref.shape[::-1], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-            rho = float(np.corrcoef(ref[mask > 0], warped[mask > 0])[0, 1])  # same pixels as `identity`
+            rho, W = _ecc_euclidean(ref, img, mask)
             angle_px = float(np.degrees(np.arctan2(W[1, 0], W[0, 0])))
             moved = float(np.hypot(W[0, 2], W[1, 2])) * mm_per_px
-            accepted = rho >= identity + MIN_REGISTRATION_GAIN and abs(angle_px) <= 2.0 and moved <= 2.0
+            accepted = (rho >= MIN_REGISTRATION_CORRELATION and rho >= identity
+                        and abs(angle_px) <= 2.0 and moved <= 2.0)
         except cv2.error:
             rho, accepted = identity, False
         if not accepted:
