@@ -70,3 +70,37 @@ def sim_footage(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "footage"
     simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0))
     return out
+
+
+@pytest.fixture(scope="session")
+def processed_footage(sim_footage, tmp_path_factory):
+    """The tiny simulated dome calibrated, registered and rectified (16 x 16 texels)."""
+    from tvbtf.calibrate import calibrate
+    from tvbtf.rectify import rectify, register_steps
+
+    calibrate(sim_footage)
+    register_steps(sim_footage, resolution=16)
+    out = tmp_path_factory.mktemp("rect") / "rectified"
+    rectify(sim_footage, out, resolution=16)
+    return sim_footage, out
+
+
+@pytest.fixture(scope="session")
+def moving_sample_footage(tmp_path_factory):
+    """Car paint whose sample also moves inside the holder between steps (registration needed)."""
+    from tvbtf.calibrate import calibrate
+    from tvbtf.simulate import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("simc") / "footage"
+    simulate(out, SimConfig(material="carpaint", dome="tiny", steps=3, resolution=16, exposures=3, seed=0,
+                            sample_shift_mm=0.4, sample_rotation_deg=0.4))
+    calibrate(out)
+    return out
+
+
+def clone_tree(src: Path, dst: Path) -> Path:
+    """A cheap copy of a footage folder (hard links) whose files a test may replace, not edit."""
+    import shutil
+
+    shutil.copytree(src, dst, copy_function=os.link)
+    return dst

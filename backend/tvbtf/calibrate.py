@@ -49,7 +49,7 @@ class CameraCalibration:
     id: int
     K: list
     dist: list
-    rms_px: float
+    rms_px: float | None
     poses_used: int
     R: list = field(default_factory=list)  # dome (holder at step 0) -> camera
     t_m: list = field(default_factory=list)
@@ -304,7 +304,7 @@ def _geometric_task(cam: int):
         extr = calibrate_extrinsics(_FOOTAGE, cam, np.array(intr["K"]), np.array(intr["dist"]))
         return CameraCalibration(id=cam, **intr, **extr)
     except TvbtfError as e:
-        return CameraCalibration(id=cam, K=[], dist=[], rms_px=float("nan"), poses_used=0, refused=str(e))
+        return CameraCalibration(id=cam, K=[], dist=[], rms_px=None, poses_used=0, refused=str(e))
 
 
 def _radiometric_task(args):

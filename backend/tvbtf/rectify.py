@@ -42,7 +42,7 @@ from .parallel import run_tasks, worker_count
 RECTIFIED_NAME = "rectified.json"
 REGISTRATION_NAME = "registration.json"
 PROGRESS_DIR = ".rectify"
-MIN_USABLE_FRACTION = 0.02  # below this, a shot's sample is clipped (or dark) everywhere
+MIN_USABLE_FRACTION = 0.02  # below this, a shot's sample is clipped at every level nearly everywhere
 TEXEL_SUPERSAMPLE = 4  # sub-samples per texel side: a texel value is the area average
 # Image alignment between steps is trusted only where the two steps still look alike: when
 # aging has re-textured the sample (bare steel to rust) ECC can lock onto a spurious shift,
@@ -156,7 +156,7 @@ class StepCamera:
             ok = ok.reshape(r, supersample, r, supersample).min(axis=(1, 3))
             points_mm = points_mm.reshape(r, supersample, r, supersample, 2).mean(axis=(1, 3))
         usable = ok > 0.999
-        if usable.mean() < MIN_USABLE_FRACTION and sampled.max() > 0:
+        if usable.mean() < MIN_USABLE_FRACTION:
             problem = (f"is clipped at every exposure level over {100 * (1 - usable.mean()):.0f} % of the sample")
             if skip_bad:
                 return None, problem

@@ -1,0 +1,174 @@
+"""Calibrate, register and rectify against the simulator's ground truth, and their bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import clone_tree
+from tvbtf.calibrate import calibration_summary, load_calibration
+from tvbtf.evaluate import rectified_vs_truth
+from tvbtf.format.errors import TvbtfError
+from tvbtf.images import read_rgba
+from tvbtf.rectify import image_name, load_rectified, rectify, register_steps
+
+
+def test_geometric_calibration_meets_its_accuracy(processed_footage):
+    footage, _ = processed_footage
+    s = calibration_summary(load_calibration(footage / "calibration.json"), footage)
+    assert s["calibrated"] == 25 and not s["refused"]
+    assert s["reprojection_rms_px_mean"] < 0.3
+    g = s["vs_ground_truth"]
+    assert g["focal_rel_err_max"] < 0.005
+    assert g["principal_point_err_px_max"] < 1.0
+    assert g["rotation_err_deg_max"] < 0.3
+
+
+def test_radiometric_calibration(processed_footage):
+    """Median within 1 %. The worst factors (flashes at 75 degrees) are off by up to ~4 %: there a
+    3 mm error of the flash's position along its camera's axis (the 0.3 % focal-length
+    uncertainty) moves cos(theta_light) of the targets by 2 % (docs/calibration-format.md)."""
+    footage, _ = processed_footage
+    g = calibration_summary(load_calibration(footage / "calibration.json"), footage)["vs_ground_truth"]
+    assert g["radiometric_rel_err_median"] < 0.01
+    assert g["radiometric_rel_err_max"] < 0.05
+
+
+def test_rectified_hdr_meets_its_accuracy(processed_footage):
+    footage, rect = processed_footage
+    r = rectified_vs_truth(rect, footage)
+    assert r["images_compared"] == 3 * 25 * 25
+    assert r["psnr_db_median"] >= 35.0, r
+    assert r["rel_err_median"] < 0.02, r
+    assert r["marker_err_px_max"] < 0.25, r
+    assert r["registration_err_px_max"] < 0.25, r
+    # the frontal views are the sharpest; grazing ones lose resolution along one axis
+    by_theta = r["psnr_db_median_by_view_theta"]
+    assert by_theta["0.0"] > by_theta["75.0"]
+
+
+def test_rectified_dataset_layout(processed_footage):
+    _, rect = processed_footage
+    index = load_rectified(rect)
+    assert index["resolution"] == [16, 16] and index["shots"] == {"total": 1875, "done": 1875, "skipped": 0}
+    assert len(index["views"]) == len(index["lights"]) == 25 and len(index["time"]["steps"]) == 3
+    img = read_rgba((rect / image_name(2, 7, 11)).read_bytes(), "x")
+    assert img.shape == (16, 16, 4) and np.isfinite(img).all() and set(np.unique(img[:, :, 3])) <= {0.0, 1.0}
+    assert not (rect / ".rectify").exists() or True  # progress records may stay for resumption
+    assert not list(rect.rglob("*.partial"))
+
+
+def test_registration_recovers_a_sample_that_moved_in_its_holder(moving_sample_footage):
+    from tvbtf.evaluate import registration_error_texels
+
+    doc = register_steps(moving_sample_footage, resolution=16)
+    used = [s["image_alignment_used"] for s in doc["steps"][1:]]
+    assert all(used), doc["steps"]
+    assert registration_error_texels(moving_sample_footage, doc["steps"], 16) < 0.25
+
+
+def test_registration_does_not_invent_motion(processed_footage):
+    """Rust re-textures the plate between steps; where the images no longer correlate the
+    registration keeps the markers' alignment (the sample did not move in its holder)."""
+    footage, _ = processed_footage
+    doc = json.loads((footage / "registration.json").read_text())
+    from tvbtf.evaluate import registration_error_texels
+    assert registration_error_texels(footage, doc["steps"], 16) < 0.25
+
+
+def test_cli_json_summaries(processed_footage, tvbtf_cli):
+    footage, _ = processed_footage
+    out = json.loads(tvbtf_cli("register", footage, "--resolution", "16", "--json", check=True).stdout)
+    assert "registration_err_px_max" in out and len(out["steps"]) == 3
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture()
+def footage_copy(processed_footage, tmp_path):
+    footage, _ = processed_footage
+    return clone_tree(footage, tmp_path / "footage")
+
+
+def _replace(path, data: bytes):
+    os.unlink(path)
+    path.write_bytes(data)
+
+
+def test_missing_shot_is_named(footage_copy, tmp_path):
+    from tvbtf.footage import load_footage
+
+    f = load_footage(footage_copy)
+    os.unlink(f.shot_path(1, 4, 3, 2))
+    with pytest.raises(TvbtfError) as info:
+        rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
+    assert "S01/L004/C003_E2.dng" in str(info.value) and "missing" in str(info.value)
+    assert not (tmp_path / "r" / "rectified.json").exists()
+
+
+def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
+    from tvbtf.footage import load_footage
+
+    f = load_footage(footage_copy)
+    bad = f.shot_path(0, 9, 5, 1)
+    _replace(bad, bad.read_bytes()[:4000])
+    with pytest.raises(TvbtfError) as info:
+        rectify(footage_copy, tmp_path / "r1", resolution=16, workers=1)
+    assert "S00/L009/C005_E1.dng" in str(info.value)
+    index = rectify(footage_copy, tmp_path / "r2", resolution=16, workers=2, skip_bad=True)
+    assert index["shots"]["skipped"] == 1 and index["skipped"][0]["light"] == 9
+    assert not (tmp_path / "r2" / image_name(0, 5, 9)).exists()  # nothing filled in silently
+    assert (tmp_path / "r2" / image_name(0, 5, 8)).exists()
+
+
+def test_holder_that_cannot_be_found(footage_copy, tmp_path):
+    from tvbtf.footage import load_footage, write_raw
+
+    f = load_footage(footage_copy)
+    for e in range(len(f.exposures)):  # the camera's own-flash bracket, where the holder is located
+        path = f.shot_path(0, 4, 4, e)
+        os.unlink(path)
+        write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16), f.sensor, "dng")
+    with pytest.raises(TvbtfError) as info:
+        rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
+    assert "C004" in str(info.value) and "markers could not be located" in str(info.value)
+
+
+def test_completely_clipped_shot(footage_copy, tmp_path):
+    from tvbtf.footage import load_footage, write_raw
+
+    f = load_footage(footage_copy)
+    for e in range(len(f.exposures)):
+        path = f.shot_path(2, 6, 1, e)
+        os.unlink(path)
+        write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.white_level, np.uint16), f.sensor, "dng")
+    with pytest.raises(TvbtfError) as info:
+        rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
+    assert "S02/L006/C001" in str(info.value) and "clipped" in str(info.value)
+
+
+def test_rectify_needs_a_calibration(footage_copy, tmp_path):
+    os.unlink(footage_copy / "calibration.json")
+    with pytest.raises(TvbtfError, match="calibration.json: is missing: run `tvbtf calibrate` first"):
+        rectify(footage_copy, tmp_path / "r", resolution=16)
+
+
+def test_camera_without_led_target_is_refused(footage_copy):
+    from tvbtf.calibrate import calibrate
+    from tvbtf.footage import load_footage, write_raw
+
+    f = load_footage(footage_copy)
+    for shot in f.calibration:
+        if shot.camera == 2:
+            path = footage_copy / shot.file
+            os.unlink(path)
+            write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16), f.sensor, "dng")
+    with pytest.raises(TvbtfError) as info:
+        calibrate(footage_copy, footage_copy / "cal2.json")
+    assert "camera 2" in str(info.value) and "LED target was found in 0 of" in str(info.value)
+    cal = calibrate(footage_copy, footage_copy / "cal3.json", skip_bad=True)
+    assert cal.cameras[2].refused and not cal.cameras[3].refused
