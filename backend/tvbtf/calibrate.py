@@ -8,8 +8,8 @@ Per camera:
    scaled by the nominal ratio) and re-estimates focal length and distortion with the
    principal point carried.
 2. Extrinsics in the dome frame, defined as the holder's frame at step 0: the holder's
-   rendered albedo is aligned (ECC) to the undistorted step-0 shot under the camera's own
-   flash, starting from the nominal pose; the pose follows from that homography.
+   rendered albedo is aligned (ECC) to the undistorted step-0 shot under the flash nearest the
+   zenith (brightest, even light), starting from the nominal pose; the pose follows from it.
 3. Radiometric factors per camera and flash: every step-0 shot is HDR-merged and the four
    reflectance targets' readings are fitted by albedo * cos(theta_light) * falloff, so that
    a Lambertian surface of albedo a reads a (in relative units: a white Lambertian facing the
@@ -233,10 +233,16 @@ def hdr_luminance(footage: Footage, levels: list[np.ndarray]) -> np.ndarray:
     return rgb.mean(axis=2)
 
 
+def locating_flash(footage: Footage) -> int:
+    """The flash that lights the holder best (nearest the zenith): every camera locates the
+    holder in its shot under that flash, where the frame and markers are brightest and evenly lit."""
+    return int(np.argmax([np.asarray(f.position_m)[2] / np.linalg.norm(f.position_m) for f in footage.flashes]))
+
+
 def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.ndarray) -> dict:
-    """Camera pose in the dome frame (holder at step 0), from the step-0 shot under its own flash."""
+    """Camera pose in the dome frame (holder at step 0), from its step-0 shot under the locating flash."""
     camera = footage.cameras[cam]
-    light = camera.flash
+    light = locating_flash(footage)
     image = hdr_luminance(footage, read_bracket(footage, 0, light, cam))
     R_nom = np.array(camera.rotation)
     t_nom = -R_nom @ np.array(camera.position_m)

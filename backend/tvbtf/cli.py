@@ -384,6 +384,35 @@ def rectify(
         _console().print(f"rectified {summary['shots_done']} of {summary['shots_total']} shots into {out}")
 
 
+@app.command()
+def montage(
+    footage: Path = typer.Argument(..., help="Footage folder."),
+    out: Path = typer.Argument(..., help="Output PNG of one camera and flash across the aging steps."),
+    camera: int = typer.Option(0, min=0, help="Camera (view) index."),
+    light: Optional[int] = typer.Option(None, min=0, help="Flash index [default: the camera's own]."),
+    rectified: Optional[Path] = typer.Option(None, help="Also write contact sheets of this rectified dataset."),
+):
+    """Pictures for a quick look: raw footage across aging steps (faded left to right) and, with
+    --rectified, a contact sheet per step (OUT-step<k>.png; rows views, columns lights)."""
+    from .footage import load_footage
+    from .montage import aging_strip, contact_sheet, write_png
+
+    f = load_footage(footage)
+    if camera >= len(f.cameras):
+        raise TvbtfError("--camera", f"{camera} is not a camera of this footage (0 to {len(f.cameras) - 1})")
+    light = f.cameras[camera].flash if light is None else light
+    if light >= len(f.flashes):
+        raise TvbtfError("--light", f"{light} is not a flash of this footage (0 to {len(f.flashes) - 1})")
+    write_png(out, aging_strip(footage, camera, light))
+    written = [out]
+    if rectified:
+        for s in range(len(f.steps)):
+            path = out.with_name(f"{out.stem}-step{s}.png")
+            write_png(path, contact_sheet(rectified, s))
+            written.append(path)
+    _console().print("wrote " + ", ".join(map(str, written)))
+
+
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass

@@ -135,3 +135,28 @@ def rectified_vs_truth(rectified_dir, footage_dir, max_images: int = 4000, seed:
         "psnr_db_median_by_view_theta": {str(t): float(np.median(psnrs[thetas == t])) for t in sorted(set(thetas))},
     })
     return result
+
+
+def calibration_from_truth(footage_dir) -> "Calibration":
+    """The calibration the simulator's ground truth implies (for error budgets): true intrinsics,
+    poses relative to the holder at step 0, flash positions and radiometric factors."""
+    from .calibrate import Calibration, CameraCalibration
+    from .geometry import camera_centre
+    from .simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
+
+    footage = load_footage(footage_dir)
+    gt = load_ground_truth(footage_dir)
+    t = gt.truth
+    geo = gt.geometry(0)
+    cams, flashes = [], []
+    for i, ct in enumerate(t.cameras):
+        R = np.array(ct.R) @ geo.holder_R
+        tv = np.array(ct.R) @ geo.holder_t + np.array(ct.t)
+        cams.append(CameraCalibration(id=i, K=ct.K, dist=ct.dist, rms_px=0.0, poses_used=0, R=R.tolist(),
+                                      t_m=tv.tolist(), holder_ecc=1.0))
+    for p in t.flash_position_m:
+        flashes.append(geo.holder_R.T @ (np.array(p) - geo.holder_t))
+    dn = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
+    rad = np.array([ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
+                    * np.array(t.flash_power)[:, None] * dn for ct in t.cameras])
+    return Calibration(cams, rad, np.array(flashes), footage.dome_radius_m, "ground truth")

@@ -2,8 +2,8 @@
 and in reflectance units: the input of compression (docs/rectified-format.md).
 
 Per (step, camera):
-- the holder is located in the step's shot under the camera's own flash (ECC against the
-  holder model, from where the calibration predicts it), which fixes the homography from
+- the holder is located in the step's shot under the flash nearest the zenith (ECC against
+  the holder model, from where the calibration predicts it), which fixes the homography from
   the holder plane to the undistorted image for every shot of that camera and step (the
   holder does not move between flashes);
 - per flash: the exposure bracket is measured on the reflectance targets and merged to HDR
@@ -109,8 +109,9 @@ class StepCamera:
         if c.refused:
             raise TvbtfError(footage.root / CALIBRATION_NAME, f"camera {cam} was not calibrated: {c.refused}")
         K, dist, R, t = c.matrices()
-        light = footage.cameras[cam].flash
-        from .calibrate import hdr_luminance
+        from .calibrate import hdr_luminance, locating_flash
+
+        light = locating_flash(footage)
 
         image = hdr_luminance(footage, read_bracket(footage, step, light, cam))
         H, rho = locate_holder(footage, image, K, dist, holder_homography(K, R, t), calibration.flash_positions_m[light],
