@@ -17,6 +17,11 @@ $(STAMP): pyproject.toml requirements.lock
 demo: $(STAMP)
 	mkdir -p $(DEMO)
 	$(BIN)/tvbtf simulate $(DEMO)/footage --material rust --dome tiny --resolution 16 --steps 3 --overwrite
+	$(BIN)/tvbtf calibrate $(DEMO)/footage --json > $(DEMO)/calibration-summary.json
+	$(BIN)/tvbtf register $(DEMO)/footage --resolution 16
+	rm -rf $(DEMO)/rectified
+	$(BIN)/tvbtf rectify $(DEMO)/footage $(DEMO)/rectified --resolution 16 --json > $(DEMO)/rectify-summary.json
+	$(BIN)/tvbtf montage $(DEMO)/footage $(DEMO)/footage-across-ages.png --camera 3 --light 8 --rectified $(DEMO)/rectified
 	$(BIN)/tvbtf synth $(DEMO)/rust.tvbtf --material rust --resolution 64 --components 16 --dome full --overwrite
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf --json > $(DEMO)/info.json
