@@ -128,9 +128,11 @@ def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
 def test_holder_that_cannot_be_found(footage_copy, tmp_path):
     from tvbtf.footage import load_footage, write_raw
 
+    from tvbtf.calibrate import locating_flash
+
     f = load_footage(footage_copy)
-    for e in range(len(f.exposures)):  # the camera's own-flash bracket, where the holder is located
-        path = f.shot_path(0, 4, 4, e)
+    for e in range(len(f.exposures)):  # the bracket the holder is located in
+        path = f.shot_path(0, locating_flash(f), 4, e)
         os.unlink(path)
         write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16), f.sensor, "dng")
     with pytest.raises(TvbtfError) as info:
