@@ -413,6 +413,137 @@ def montage(
     _console().print("wrote " + ", ".join(map(str, written)))
 
 
+def _memory(text: str, option: str) -> int:
+    units = {"k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+    t = text.strip().lower().rstrip("b")
+    try:
+        value = float(t[:-1]) * units[t[-1]] if t and t[-1] in units else float(t)
+    except (ValueError, IndexError):
+        raise TvbtfError(option, f"{text!r} is not a size such as 512M or 4G") from None
+    if not 16 << 20 <= value <= 1 << 44:
+        raise TvbtfError(option, f"{text} is outside 16M..16T")
+    return int(value)
+
+
+@app.command()
+def assemble(
+    rectified: Path = typer.Argument(..., help="Rectified dataset folder (tvbtf rectify)."),
+    out: Path = typer.Argument(..., help="Output folder of matrices (zarr); an unfinished one is resumed."),
+    memory_budget: str = typer.Option("2G", help="Memory for image buffers, e.g. 512M, 4G."),
+):
+    """Build the (texels x views*lights) matrix of every step and channel, reading each image once."""
+    from rich.progress import Progress
+
+    from .assemble import assemble as run
+
+    budget = _memory(memory_budget, "--memory-budget")
+    with Progress(console=_console(), transient=True) as progress:
+        task = progress.add_task("assembling column blocks", total=None)
+        doc = run(rectified, out, budget, progress=lambda d, t: progress.update(task, completed=d, total=t))
+    _console().print(f"wrote {out}: {len(doc['matrices'])} steps x 3 channels of {doc['rows']} x {doc['columns']}")
+
+
+@app.command()
+def compress(
+    matrices: Path = typer.Argument(..., help="Matrices folder (tvbtf assemble)."),
+    out: Path = typer.Argument(..., help="Output package: a .tvbtf zip, or a folder."),
+    components: int = typer.Option(16, min=1, max=1024, help="PCA components per step and channel."),
+    method: str = typer.Option("auto", help="auto, gram (exact), subspace (randomized, 3 passes), empca."),
+    passes: int = typer.Option(3, min=2, max=50, help="Passes over the data for subspace / empca."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    material: Optional[str] = typer.Option(None, help="Material name [default: the folder's name]."),
+    compare_decorrelated: bool = typer.Option(False, help="Also report the error of a YCoCg compression."),
+    overwrite: bool = typer.Option(False, help="Replace an existing output."),
+    as_json: bool = typer.Option(False, "--json", help="Print the compression report as JSON."),
+):
+    """Mean-centred PCA per step and channel, streamed from disk, into a TV-BTF package."""
+    from .compress import compress_matrices
+    from .pca import METHODS
+
+    if method not in METHODS or method == "svd_lowrank":
+        raise TvbtfError("--method", f"{method!r} is not one of auto, gram, subspace, empca")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise TvbtfError("--device", f"{device!r} is not cpu or cuda")
+    report = compress_matrices(matrices, out, components, method, device, passes, material,
+                               overwrite=overwrite, compare_decorrelated=compare_decorrelated)
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        for s in report["steps"]:
+            _console().print(f"age {s['age']:g}: relative error {100 * s['rel_error_rgb']:.3f} % "
+                             + " ".join(f"{k}:{v['method']}/{v['passes']}p" for k, v in s["channels"].items()))
+        _console().print(f"wrote {out}")
+
+
+@app.command()
+def process(
+    footage: Path = typer.Argument(..., help="Footage folder (docs/footage-format.md)."),
+    out: Path = typer.Argument(..., help="Output package: a .tvbtf zip, or a folder."),
+    components: int = typer.Option(16, min=1, max=1024, help="PCA components per step and channel."),
+    resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side of the sample."),
+    work: Optional[Path] = typer.Option(None, help="Work folder of the stages [default: OUT.work]."),
+    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    memory_budget: str = typer.Option("2G", help="Memory for assembling matrices, e.g. 512M, 4G."),
+    method: str = typer.Option("auto", help="PCA method: auto, gram, subspace, empca."),
+    device: str = typer.Option("cpu", help="cpu or cuda for the PCA."),
+    no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
+    skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
+    material: Optional[str] = typer.Option(None, help="Material name [default: the footage folder's name]."),
+    overwrite: bool = typer.Option(False, help="Replace an existing package."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+):
+    """Footage to package: calibrate -> register -> rectify -> assemble -> compress, resuming."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from .process import STAGES, process as run
+
+    budget = _memory(memory_budget, "--memory-budget")
+    columns = (TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"))
+    with Progress(*columns, console=_console()) as progress:
+        tasks = {name: progress.add_task(name, total=1, state="waiting") for name in STAGES}
+
+        def update(name, state, counts):
+            if state == "progress":
+                done, total = counts
+                progress.update(tasks[name], completed=done, total=total, state="running")
+            elif state == "done":
+                t = progress.tasks[tasks[name]].total or 1
+                progress.update(tasks[name], completed=t, state="done")
+            else:
+                progress.update(tasks[name], state=state)
+
+        report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
+                     material, overwrite, not no_register, stage_progress=update)
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        _console().print(f"wrote {out} (work in {report['work']})")
+
+
+@app.command("eval")
+def evaluate(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    reference: Path = typer.Option(..., help="Simulated footage (its ground truth) or a rectified dataset."),
+    plots: Optional[Path] = typer.Option(None, help="Folder for PNG plots: spectrum, error vs c, error maps."),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+):
+    """Quality of a package against a reference: PSNR and relative RMSE per step and channel,
+    error as a function of c, compression ratios."""
+    from .evaluate import evaluate_package
+
+    result = evaluate_package(package, reference, plots)
+    if as_json:
+        print(json.dumps(result, indent=1))
+        return
+    _console().print(f"{package} vs {result['reference_kind']} {reference}:")
+    for st in result["steps"]:
+        _console().print(f"  age {st['age']:g}: PSNR " + " ".join(f"{k} {v:.1f} dB" for k, v in st["psnr_db"].items())
+                         + ", relative RMSE " + " ".join(f"{k} {100 * v:.2f} %" for k, v in st["rel_rmse"].items()))
+    raw = result["compression_ratio_raw"]
+    _console().print(f"  compression ratio {result['compression_ratio_hdr']:.1f} : 1 vs float32 HDR"
+                     + (f", {raw:.1f} : 1 vs raw footage" if raw else ""))
+
+
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass

@@ -53,3 +53,114 @@ def factorize_dense(btf: np.ndarray, components: int) -> ChannelFactors:
         spatial=spatial.reshape(h, w, c).astype(np.float32),
         angular=angular.reshape(v, l, c).astype(np.float32),
     )
+
+
+def compress_matrices(matrices_dir, out, components: int, method: str = "auto", device: str = "cpu",
+                      passes: int = 3, material: str | None = None, description: str = "",
+                      block_rows: int = 8192, overwrite: bool = False, progress=None,
+                      compare_decorrelated: bool = False, runner=None) -> dict:
+    """Compress assembled matrices (tvbtf assemble) into a package; returns the report.
+
+    Per step and RGB channel: mean over texels per column, PCA by `method` (tvbtf.pca), the
+    factors written as a package at `out`. The report gives per step and channel the method,
+    passes over the data, seconds and the relative error ||M - M_c|| / ||M||, computed exactly
+    from the singular values and the column energies folded in during assembly."""
+    import time
+    import zarr
+    from pathlib import Path
+
+    from .assemble import load_matrices
+    from .directions import direction_set
+    from .format.errors import TvbtfError
+    from .format.schema import TimeStep
+    from .package import PackageContent, write_package
+    from .pca import RowBlocks, relative_error, run_pca, set_threads
+
+    set_threads()
+    doc = load_matrices(matrices_dir)
+    root = Path(doc["root"])
+    r = doc["resolution"][0]
+    n_v, n_l = len(doc["views"]), len(doc["lights"])
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise TvbtfError("--device", f"{device} requested but torch sees no CUDA device")
+    sums = np.load(root / doc["column_sums"])
+    energy = np.load(root / doc["column_energy"])
+    rows = doc["rows"]
+    views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
+    lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
+    steps_report, factors = [], []
+    for s, names in enumerate(doc["matrices"]):
+        row, report = [], {"age": doc["time"]["steps"][s]["age"], "channels": {}}
+        residual_energy, total_energy = 0.0, 0.0
+        for c, name in enumerate(names):
+            array = zarr.open_array(str(root / name), mode="r")
+            mean = sums[s, c] / rows
+            t0 = time.perf_counter()
+            src = RowBlocks(array, mean, block_rows, device)
+            result = runner(src, components) if runner else run_pca(src, components, method, passes)
+            seconds = time.perf_counter() - t0
+            total = float(energy[s, c].sum())
+            centred = total - rows * float(np.sum(mean ** 2))
+            k = len(result.S)
+            row.append(ChannelFactors(
+                mean=mean.reshape(n_v, n_l).astype(np.float32), singular_values=result.S,
+                spatial=result.U.reshape(r, r, k).astype(np.float32),
+                angular=result.V.reshape(n_v, n_l, k).astype(np.float32)))
+            residual = relative_error(centred, result.S) * np.sqrt(centred / total) if total > 0 else 0.0
+            residual_energy += residual ** 2 * total
+            total_energy += total
+            report["channels"][doc["channels"][c]] = {
+                "method": result.method, "passes": result.passes, "seconds": seconds, "components": k,
+                "rel_error": residual, "singular_values": result.S.tolist()}
+            if progress:
+                progress()
+        report["rel_error_rgb"] = float(np.sqrt(residual_energy / total_energy)) if total_energy > 0 else 0.0
+        if compare_decorrelated:
+            report["decorrelated"] = _decorrelated_errors(root, names, sums[s], rows, components, method, passes,
+                                                          block_rows, device, energy[s])
+        factors.append(row)
+        steps_report.append(report)
+    content = PackageContent(
+        material_name=material or root.name, size_mm=tuple(doc["size_mm"]), views=views, lights=lights,
+        time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
+        factors=factors, material_description=description)
+    write_package(out, content, overwrite=overwrite)
+    return {"package": str(out), "components": components, "device": device, "steps": steps_report}
+
+
+# RGB -> YCoCg: luminance and two chroma channels, exactly invertible, decorrelating for most materials
+_YCOCG = np.array([[0.25, 0.5, 0.25], [0.5, 0.0, -0.5], [-0.25, 0.5, -0.25]])
+
+
+def _decorrelated_errors(root, names, sums, rows, components, method, passes, block_rows, device, energy) -> dict:
+    """Relative RGB error if each step were compressed in YCoCg with the same components per
+    channel: reported beside the RGB figures (the package itself stays RGB)."""
+    import zarr
+
+    from .pca import RowBlocks, run_pca
+
+    arrays = [zarr.open_array(str(root / n), mode="r") for n in names]
+    total_rgb = float(energy.sum())
+    residual_rgb = 0.0
+    recon_inv = np.linalg.inv(_YCOCG)
+    # residual in RGB from residuals in YCoCg: the inverse transform is not orthogonal, so the
+    # error is measured exactly with a last pass over the data
+    results, means = [], []
+    for j in range(3):
+        w = _YCOCG[j]
+
+        def block(r0, r1, w=w):
+            return sum(w[i] * np.asarray(arrays[i][r0:r1]) for i in range(3))
+
+        mean = (w[:, None] * sums).sum(axis=0) / rows
+        src = RowBlocks(None, mean, block_rows, device, transform=block)
+        src.rows, src.cols = arrays[0].shape
+        results.append(run_pca(src, components, method, passes))
+        means.append(mean)
+    for r0 in range(0, arrays[0].shape[0], block_rows):
+        r1 = min(arrays[0].shape[0], r0 + block_rows)
+        approx = [means[j] + (results[j].U[r0:r1] * results[j].S) @ results[j].V.T for j in range(3)]
+        for i in range(3):
+            rgb = sum(recon_inv[i, j] * approx[j] for j in range(3))
+            residual_rgb += float(np.sum((np.asarray(arrays[i][r0:r1]) - rgb) ** 2))
+    return {"space": "YCoCg", "rel_error_rgb": float(np.sqrt(residual_rgb / total_rgb)) if total_rgb > 0 else 0.0}

@@ -160,3 +160,157 @@ def calibration_from_truth(footage_dir) -> "Calibration":
     rad = np.array([ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
                     * np.array(t.flash_power)[:, None] * dn for ct in t.cameras])
     return Calibration(cams, rad, np.array(flashes), footage.dome_radius_m, "ground truth")
+
+
+# ----------------------------------------------------------------------------- packages
+
+
+def _reference(reference_dir):
+    """A callable (step, view) -> ((L, R, R, 3) values, (L, R, R) validity) over all lights, the
+    kind of reference, and the footage folder (for the raw byte count)."""
+    from .rectify import RECTIFIED_NAME, image_name, load_rectified
+    from .simulate import load_ground_truth
+
+    ref = Path(reference_dir)
+    if (ref / "ground_truth" / "truth.json").is_file():
+        gt = load_ground_truth(ref)
+
+        def get(step, view):
+            imgs = np.stack([texel_area_average(np.asarray(gt.btf[step][view, l])) for l in range(gt.btf[step].shape[1])])
+            return imgs, np.ones(imgs.shape[:3], np.float32)
+        return get, "ground truth", ref
+    if (ref / RECTIFIED_NAME).is_file():
+        index = load_rectified(ref)
+
+        def get(step, view):
+            imgs = [read_rgba((ref / image_name(step, view, l)).read_bytes(), str(ref / image_name(step, view, l)))
+                    for l in range(len(index["lights"]))]
+            imgs = np.stack(imgs)
+            return imgs[..., :3], imgs[..., 3]
+        return get, "rectified", Path(index["footage"]) if index.get("footage") else None
+    from .format.errors import TvbtfError
+    raise TvbtfError(ref, "is neither simulated footage with ground_truth/ nor a rectified dataset")
+
+
+def raw_footage_bytes(footage_dir) -> int:
+    f = load_footage(footage_dir)
+    return sum(os.path.getsize(f.shot_path(s, l, c, e)) for s in range(len(f.steps)) for l in range(len(f.flashes))
+               for c in range(len(f.cameras)) for e in range(len(f.exposures)) if f.shot_path(s, l, c, e).exists())
+
+
+def evaluate_package(package_path, reference_dir, plots_dir=None, error_components=None) -> dict:
+    """The figures of `tvbtf eval`: per step and channel PSNR and relative RMSE of the package's
+    reconstruction at the measured directions and texel centres against the reference, the
+    error as a function of c, and compression ratios."""
+    from .package import open_package
+
+    get, kind, footage_dir = _reference(reference_dir)
+    with open_package(package_path) as pkg:
+        m = pkg.manifest
+        n_steps, n_v, n_l = len(m.steps), len(m.views), len(m.lights)
+        cmax = m.max_components()
+        cs = sorted({c for c in (error_components or [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024]) if c <= cmax} | {cmax})
+        steps, maps = [], []
+        for s in range(n_steps):
+            f = [pkg.factors(s, ch) for ch in range(3)]
+            sq_err = np.zeros((3, len(cs)))
+            sq_ref = np.zeros(3)
+            peak = np.zeros(3)
+            err_map = np.zeros((m.height, m.width))
+            count_map = np.zeros((m.height, m.width))
+            for v in range(n_v):
+                ref, valid = get(s, v)  # (L, R, R, 3), (L, R, R)
+                ok = (valid > 0.5)[..., None]
+                for ch in range(3):
+                    fc = f[ch]
+                    r_ch = ref[..., ch]
+                    peak[ch] = max(peak[ch], float(r_ch[ok[..., 0]].max()) if ok.any() else 0.0)
+                    sq_ref[ch] += float(np.sum((r_ch * ok[..., 0]) ** 2))
+                    spatial = fc.spatial.astype(np.float64) * fc.singular_values  # (R, R, c)
+                    for i, c in enumerate(cs):
+                        decoded = fc.mean[v][:, None, None] + np.einsum("yxk,lk->lyx", spatial[:, :, :c], fc.angular[v, :, :c])
+                        diff = (decoded - r_ch) * ok[..., 0]
+                        sq_err[ch, i] += float(np.sum(diff ** 2))
+                        if c == cmax:
+                            err_map += np.sum(diff ** 2, axis=0)
+                count_map += ok[..., 0].sum(axis=0) * 3
+            n_valid = count_map.sum()
+            channels = {}
+            for ch, name in enumerate(m.channels):
+                mse = sq_err[ch, -1] / max(n_valid / 3, 1)
+                channels[name] = {
+                    "psnr_db": float(10 * np.log10(peak[ch] ** 2 / mse)) if mse > 0 else float("inf"),
+                    "rel_rmse": float(np.sqrt(sq_err[ch, -1] / sq_ref[ch])) if sq_ref[ch] > 0 else 0.0,
+                    "rel_rmse_by_components": {str(c): float(np.sqrt(sq_err[ch, i] / sq_ref[ch])) for i, c in enumerate(cs)},
+                }
+            steps.append({"step": s, "age": m.steps[s].age, "label": m.steps[s].label, **channels,
+                          "psnr_db": {k: v["psnr_db"] for k, v in channels.items()},
+                          "rel_rmse": {k: v["rel_rmse"] for k, v in channels.items()}})
+            maps.append(np.sqrt(err_map / np.maximum(count_map, 1)))
+        result = {
+            "package": str(package_path), "reference": str(reference_dir), "reference_kind": kind,
+            "components": cmax, "bytes": pkg.bytes_on_disk(), "compression_ratio_hdr": pkg.compression_ratio_hdr(),
+            "steps": steps,
+        }
+        if footage_dir is not None and Path(footage_dir).is_dir():
+            raw = raw_footage_bytes(footage_dir)
+            result["raw_footage_bytes"] = raw
+            result["compression_ratio_raw"] = raw / pkg.bytes_on_disk()
+        else:
+            result["compression_ratio_raw"] = None
+        if plots_dir:
+            result["plots"] = _plots(pkg, steps, maps, cs, Path(plots_dir))
+    return result
+
+
+def _plots(pkg, steps, maps, cs, folder: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    m = pkg.manifest
+    written = []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for s in range(len(m.steps)):
+        for ch, colour in zip(range(3), ("tab:red", "tab:green", "tab:blue")):
+            sv = pkg.factors(s, ch).singular_values
+            ax.semilogy(np.arange(1, len(sv) + 1), sv, color=colour, alpha=0.4 + 0.6 * s / max(1, len(m.steps) - 1),
+                        label=f"{m.channels[ch]} age {m.steps[s].age:g}" if s in (0, len(m.steps) - 1) else None)
+    ax.set_xlabel("component")
+    ax.set_ylabel("singular value")
+    ax.set_title(f"{m.material_name}: singular value spectrum")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "spectrum.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(str(path))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for st in steps:
+        for ch, colour in zip(m.channels, ("tab:red", "tab:green", "tab:blue")):
+            curve = st[ch]["rel_rmse_by_components"]
+            ax.loglog([int(c) for c in curve], list(curve.values()), marker="o", color=colour, alpha=0.5,
+                      label=f"{ch} age {st['age']:g}")
+    ax.set_xlabel("components c")
+    ax.set_ylabel("relative RMSE vs reference")
+    ax.set_title("error as a function of c")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    path = folder / "error_vs_components.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(str(path))
+    fig, axes = plt.subplots(1, len(maps), figsize=(3 * len(maps), 3), squeeze=False)
+    vmax = max(float(mp.max()) for mp in maps) or 1.0
+    for ax, mp, st in zip(axes[0], maps, steps):
+        im = ax.imshow(mp, vmin=0, vmax=vmax, cmap="magma")
+        ax.set_title(f"age {st['age']:g}: RMS error per texel", fontsize=8)
+        ax.axis("off")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    path = folder / "error_maps.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(str(path))
+    return written

@@ -401,6 +401,7 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
         if progress:
             progress(len(records), len(tasks))
     index = _index(footage, resolution, registration, [records[t] for t in tasks])
+    index["footage"] = str(footage.root.resolve())
     with atomic_file(out / RECTIFIED_NAME, overwrite=True) as tmp:
         tmp.write_text(json.dumps(index, indent=1) + "\n")
     return index

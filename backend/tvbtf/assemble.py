@@ -1,0 +1,181 @@
+"""`tvbtf assemble`: rectified images -> one (texels x (views * lights)) matrix per step and
+colour channel, on disk (zarr), read image by image with bounded memory.
+
+Rows are texels (row-major, row 0 at the top of the sample), columns (view * L + light), as
+in packages and Bonn files. Images arrive one column each, so the matrix is built in blocks of
+columns: as many images as the memory budget holds are read (each exactly once), and their
+block of columns is written chunk by chunk, each chunk once. The column sums (the PCA mean)
+and the column energies (for relative errors) are folded into the same pass. The Gram matrix
+is not: assembly never holds two column blocks at once, and the compression's first pass
+over row blocks computes it at the same cost where it pays (docs/matrices-format.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+from pathlib import Path
+from queue import Queue
+
+import numpy as np
+
+from . import __version__
+from .atomic import atomic_file
+from .format.errors import TvbtfError
+from .images import read_rgba
+from .rectify import image_name, load_rectified
+
+MATRICES_NAME = "matrices.json"
+PROGRESS_DIR = ".assemble"
+CHANNELS = ("R", "G", "B")
+CHUNK_BYTES = 8 << 20
+
+
+def matrix_name(step: int, channel: str) -> str:
+    return f"S{step:02d}_{channel}.zarr"
+
+
+def plan_blocks(texels: int, columns: int, memory_budget: int) -> tuple[int, int]:
+    """(columns per block, rows per chunk): the image buffer of one block (3 channels, float32)
+    takes at most ~60 % of the budget; chunks are ~8 MB."""
+    per_image = texels * len(CHANNELS) * 4
+    cols = int(max(1, min(columns, 1024, (0.6 * memory_budget) // per_image)))
+    rows = int(max(1, min(texels, CHUNK_BYTES // (cols * 4))))
+    return cols, rows
+
+
+def _reader(paths, queue: Queue, root: Path):
+    """Read images in a background thread, so decoding overlaps writing."""
+    for path in paths:
+        try:
+            queue.put(("ok", path, read_rgba(path.read_bytes(), str(path.relative_to(root)))))
+        except (OSError, TvbtfError) as e:
+            queue.put(("error", path, e))
+    queue.put(("end", None, None))
+
+
+def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_budget: int = 2 << 30,
+             progress=None) -> dict:
+    """Build the matrices of every step and channel into `out` (resumable); returns matrices.json."""
+    import zarr
+
+    index = load_rectified(rectified_dir)
+    root = Path(rectified_dir)
+    out = Path(out)
+    r = index["resolution"][0]
+    texels, n_v, n_l = r * r, len(index["views"]), len(index["lights"])
+    columns = n_v * n_l
+    steps = len(index["time"]["steps"])
+    if index["shots"]["skipped"]:
+        first = index["skipped"][0]
+        raise TvbtfError(root / image_name(first["step"], first["camera"], first["light"]),
+                         f"is missing ({index['shots']['skipped']} shots were skipped in rectify): a matrix "
+                         "needs every (view, light) image; re-shoot or re-rectify them")
+    if (out / MATRICES_NAME).exists():
+        raise TvbtfError(out, "already holds finished matrices; remove it or choose another folder")
+    if out.exists() and any(out.iterdir()) and not (out / PROGRESS_DIR).is_dir():
+        raise TvbtfError(out, "exists and is not an unfinished assembly; choose an empty or new folder")
+    cols, rows = plan_blocks(texels, columns, memory_budget)
+    settings = {"rectified": str(root.resolve()), "block_columns": cols, "chunk_rows": rows}
+    (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
+    marker = out / PROGRESS_DIR / "settings.json"
+    if marker.exists():
+        previous = json.loads(marker.read_text())
+        if previous["rectified"] != settings["rectified"]:
+            raise TvbtfError(out, "holds an unfinished assembly of another rectified dataset")
+        cols, rows = previous["block_columns"], previous["chunk_rows"]  # keep the layout already on disk
+        settings = previous
+    marker.write_text(json.dumps(settings))
+    blocks = [(j0, min(columns, j0 + cols)) for j0 in range(0, columns, cols)]
+    total = steps * len(blocks)
+    done_count = 0
+    for s in range(steps):
+        arrays = {}
+        for ch in CHANNELS:
+            path = out / matrix_name(s, ch)
+            if path.exists():
+                arrays[ch] = zarr.open_array(str(path), mode="r+")
+            else:
+                arrays[ch] = zarr.create_array(store=str(path), shape=(texels, columns), chunks=(rows, cols),
+                                               dtype="float32", compressors=None, fill_value=0.0)
+        for b, (j0, j1) in enumerate(blocks):
+            record = out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json"
+            if record.exists():
+                done_count += 1
+                if progress:
+                    progress(done_count, total)
+                continue
+            buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
+            saturated = np.zeros(j1 - j0, np.int64)
+            paths = [root / image_name(s, j // n_l, j % n_l) for j in range(j0, j1)]
+            queue: Queue = Queue(maxsize=8)
+            thread = threading.Thread(target=_reader, args=(paths, queue, root), daemon=True)
+            thread.start()
+            k = 0
+            while True:
+                kind, path, item = queue.get()
+                if kind == "end":
+                    break
+                if kind == "error":
+                    raise item if isinstance(item, TvbtfError) else TvbtfError(path, f"cannot be read ({item})")
+                if item.shape != (r, r, 4):
+                    raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
+                if not np.isfinite(item).all():
+                    raise TvbtfError(path, "holds NaN or Inf values")
+                buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
+                saturated[k] = int((item[:, :, 3] < 0.5).sum())
+                k += 1
+            thread.join()
+            for c, ch in enumerate(CHANNELS):
+                arrays[ch][:, j0:j1] = buffer[c]
+            stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
+                     "energy": np.einsum("cij,cij->cj", buffer, buffer, dtype=np.float64).tolist(),
+                     "saturated": saturated.tolist()}
+            with atomic_file(record, overwrite=True) as tmp:
+                tmp.write_text(json.dumps(stats))
+            done_count += 1
+            if progress:
+                progress(done_count, total)
+    # gather the folded statistics
+    sums = np.zeros((steps, len(CHANNELS), columns))
+    energy = np.zeros((steps, len(CHANNELS), columns))
+    saturated = np.zeros((steps, columns), np.int64)
+    for s in range(steps):
+        for b, (j0, j1) in enumerate(blocks):
+            st = json.loads((out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json").read_text())
+            sums[s, :, j0:j1] = st["sums"]
+            energy[s, :, j0:j1] = st["energy"]
+            saturated[s, j0:j1] = st["saturated"]
+    np.save(out / "column_sums.npy", sums)
+    np.save(out / "column_energy.npy", energy)
+    doc = {
+        "format": "tvbtf-matrices", "format_version": 1, "generator": f"tvbtf {__version__} assemble",
+        "rectified": str(root.resolve()), "resolution": [r, r], "size_mm": index["size_mm"],
+        "rows": texels, "columns": columns, "views": index["views"], "lights": index["lights"],
+        "views_deg": index["views_deg"], "lights_deg": index["lights_deg"], "time": index["time"],
+        "channels": list(CHANNELS), "block_columns": cols, "chunk_rows": rows,
+        "matrices": [[matrix_name(s, ch) for ch in CHANNELS] for s in range(steps)],
+        "column_sums": "column_sums.npy", "column_energy": "column_energy.npy",
+        "saturated_texels": int(saturated.sum()),
+        "layout": "row = texel (y * W + x, row 0 at the top), column = view * L + light; float32 reflectance factor",
+    }
+    with atomic_file(out / MATRICES_NAME, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
+    return doc
+
+
+def load_matrices(folder: str | os.PathLike) -> dict:
+    folder = Path(folder)
+    path = folder / MATRICES_NAME
+    if not path.is_file():
+        raise TvbtfError(path, "is missing: not an assembled matrix folder, or its assembly did not finish")
+    doc = json.loads(path.read_text())
+    if doc.get("format") != "tvbtf-matrices":
+        raise TvbtfError(path, "is not a tvbtf matrices index")
+    if doc.get("format_version", 0) > 1:
+        raise TvbtfError(path, f"matrices format {doc['format_version']} is newer than this reader (1)")
+    doc["root"] = str(folder)
+    return doc
