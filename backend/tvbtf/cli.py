@@ -359,6 +359,7 @@ def rectify(
     no_register: bool = typer.Option(False, help="Rectify in the holder frame, without cross-step registration."),
     workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots in the index instead of stopping."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786)."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
 ):
     """Rectify every shot: HDR merge, marker-located warp to the sample frame, reflectance units."""
@@ -371,7 +372,8 @@ def rectify(
     with Progress(*columns, console=_console(), transient=True) as progress:
         task = progress.add_task("rectify", total=None)
         index = run(footage, out, resolution, calibration, registration, not no_register, workers, skip_bad,
-                    progress=lambda done, total: progress.update(task, completed=done, total=total))
+                    progress=lambda done, total: progress.update(task, completed=done, total=total),
+                    scheduler=scheduler)
     summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
                "shots_skipped": index["shots"]["skipped"], "shots_failed": 0}
     if (footage / "ground_truth" / "truth.json").is_file():
@@ -453,6 +455,7 @@ def compress(
     device: str = typer.Option("cpu", help="cpu or cuda."),
     material: Optional[str] = typer.Option(None, help="Material name [default: the folder's name]."),
     compare_decorrelated: bool = typer.Option(False, help="Also report the error of a YCoCg compression."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address for the row-block passes."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
     as_json: bool = typer.Option(False, "--json", help="Print the compression report as JSON."),
 ):
@@ -465,7 +468,7 @@ def compress(
     if device != "cpu" and not device.startswith("cuda"):
         raise TvbtfError("--device", f"{device!r} is not cpu or cuda")
     report = compress_matrices(matrices, out, components, method, device, passes, material,
-                               overwrite=overwrite, compare_decorrelated=compare_decorrelated)
+                               overwrite=overwrite, compare_decorrelated=compare_decorrelated, scheduler=scheduler)
     if as_json:
         print(json.dumps(report, indent=1))
     else:
@@ -489,6 +492,7 @@ def process(
     no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
     material: Optional[str] = typer.Option(None, help="Material name [default: the footage folder's name]."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (rectify and PCA)."),
     overwrite: bool = typer.Option(False, help="Replace an existing package."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
@@ -513,7 +517,7 @@ def process(
                 progress.update(tasks[name], state=state)
 
         report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
-                     material, overwrite, not no_register, stage_progress=update)
+                     material, overwrite, not no_register, stage_progress=update, scheduler=scheduler)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

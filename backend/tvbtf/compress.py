@@ -58,7 +58,7 @@ def factorize_dense(btf: np.ndarray, components: int) -> ChannelFactors:
 def compress_matrices(matrices_dir, out, components: int, method: str = "auto", device: str = "cpu",
                       passes: int = 3, material: str | None = None, description: str = "",
                       block_rows: int = 8192, overwrite: bool = False, progress=None,
-                      compare_decorrelated: bool = False, runner=None) -> dict:
+                      compare_decorrelated: bool = False, scheduler: str | None = None) -> dict:
     """Compress assembled matrices (tvbtf assemble) into a package; returns the report.
 
     Per step and RGB channel: mean over texels per column, PCA by `method` (tvbtf.pca), the
@@ -66,7 +66,6 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     passes over the data, seconds and the relative error ||M - M_c|| / ||M||, computed exactly
     from the singular values and the column energies folded in during assembly."""
     import time
-    import zarr
     from pathlib import Path
 
     from .assemble import load_matrices
@@ -89,15 +88,17 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
+    from .parallel import dask_client
+
+    client = dask_client(scheduler)
     for s, names in enumerate(doc["matrices"]):
         row, report = [], {"age": doc["time"]["steps"][s]["age"], "channels": {}}
         residual_energy, total_energy = 0.0, 0.0
         for c, name in enumerate(names):
-            array = zarr.open_array(str(root / name), mode="r")
             mean = sums[s, c] / rows
             t0 = time.perf_counter()
-            src = RowBlocks(array, mean, block_rows, device)
-            result = runner(src, components) if runner else run_pca(src, components, method, passes)
+            src = RowBlocks(str(root / name), mean, block_rows, device, client=client)
+            result = run_pca(src, components, method, passes)
             seconds = time.perf_counter() - t0
             total = float(energy[s, c].sum())
             centred = total - rows * float(np.sum(mean ** 2))
@@ -117,7 +118,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         report["rel_error_rgb"] = float(np.sqrt(residual_energy / total_energy)) if total_energy > 0 else 0.0
         if compare_decorrelated:
             report["decorrelated"] = _decorrelated_errors(root, names, sums[s], rows, components, method, passes,
-                                                          block_rows, device, energy[s])
+                                                          block_rows, device, energy[s], client)
         factors.append(row)
         steps_report.append(report)
     content = PackageContent(
@@ -125,6 +126,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
         factors=factors, material_description=description)
     write_package(out, content, overwrite=overwrite)
+    if isinstance(scheduler, str) and client is not None:
+        client.close()
     return {"package": str(out), "components": components, "device": device, "steps": steps_report}
 
 
@@ -132,35 +135,30 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
 _YCOCG = np.array([[0.25, 0.5, 0.25], [0.5, 0.0, -0.5], [-0.25, 0.5, -0.25]])
 
 
-def _decorrelated_errors(root, names, sums, rows, components, method, passes, block_rows, device, energy) -> dict:
-    """Relative RGB error if each step were compressed in YCoCg with the same components per
-    channel: reported beside the RGB figures (the package itself stays RGB)."""
+def _decorrelated_errors(root, names, sums, rows, components, method, passes, block_rows, device, energy,
+                         client=None) -> dict:
+    """Relative RGB error if the step were compressed in YCoCg with the same components per
+    channel: reported beside the RGB figures (the package itself stays RGB). The inverse
+    transform is not orthogonal, so the RGB error is measured with a last pass over the data."""
     import zarr
 
     from .pca import RowBlocks, run_pca
 
-    arrays = [zarr.open_array(str(root / n), mode="r") for n in names]
-    total_rgb = float(energy.sum())
-    residual_rgb = 0.0
-    recon_inv = np.linalg.inv(_YCOCG)
-    # residual in RGB from residuals in YCoCg: the inverse transform is not orthogonal, so the
-    # error is measured exactly with a last pass over the data
+    paths = [str(root / n) for n in names]
+    arrays = [zarr.open_array(p, mode="r") for p in paths]
     results, means = [], []
     for j in range(3):
-        w = _YCOCG[j]
-
-        def block(r0, r1, w=w):
-            return sum(w[i] * np.asarray(arrays[i][r0:r1]) for i in range(3))
-
-        mean = (w[:, None] * sums).sum(axis=0) / rows
-        src = RowBlocks(None, mean, block_rows, device, transform=block)
-        src.rows, src.cols = arrays[0].shape
+        mean = (_YCOCG[j][:, None] * sums).sum(axis=0) / rows
+        src = RowBlocks(paths, mean, block_rows, device, combine=list(_YCOCG[j]), client=client)
         results.append(run_pca(src, components, method, passes))
         means.append(mean)
-    for r0 in range(0, arrays[0].shape[0], block_rows):
-        r1 = min(arrays[0].shape[0], r0 + block_rows)
+    inverse = np.linalg.inv(_YCOCG)
+    residual = 0.0
+    for r0 in range(0, rows, block_rows):
+        r1 = min(rows, r0 + block_rows)
         approx = [means[j] + (results[j].U[r0:r1] * results[j].S) @ results[j].V.T for j in range(3)]
         for i in range(3):
-            rgb = sum(recon_inv[i, j] * approx[j] for j in range(3))
-            residual_rgb += float(np.sum((np.asarray(arrays[i][r0:r1]) - rgb) ** 2))
-    return {"space": "YCoCg", "rel_error_rgb": float(np.sqrt(residual_rgb / total_rgb)) if total_rgb > 0 else 0.0}
+            rgb = sum(inverse[i, j] * approx[j] for j in range(3))
+            residual += float(np.sum((np.asarray(arrays[i][r0:r1]) - rgb) ** 2))
+    total = float(energy.sum())
+    return {"space": "YCoCg", "rel_error_rgb": float(np.sqrt(residual / total)) if total > 0 else 0.0}

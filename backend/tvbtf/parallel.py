@@ -17,10 +17,42 @@ def worker_count(requested: int = 0) -> int:
     return requested if requested and requested > 0 else (os.cpu_count() or 1)
 
 
+_INITIALISED: dict = {}
+
+
+def _with_init(task, fn, initializer, initargs):
+    """Run on a dask worker: initialise this worker process once per (initializer, args)."""
+    key = (getattr(initializer, "__qualname__", None), repr(initargs))
+    if initializer is not None and _INITIALISED.get("key") != key:
+        initializer(*initargs)
+        _INITIALISED["key"] = key
+    return fn(task)
+
+
+def dask_client(scheduler):
+    """A dask.distributed Client for an address ('tcp://host:8786'), or the client given."""
+    if scheduler is None or not isinstance(scheduler, str):
+        return scheduler
+    from distributed import Client
+
+    return Client(scheduler)
+
+
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, initializer: Callable | None = None,
-              initargs: tuple = ()) -> Iterator:
-    """Yield fn(task) for every task (in order), in `workers` processes, or inline for one worker."""
+              initargs: tuple = (), scheduler=None) -> Iterator:
+    """Yield fn(task) for every task (in order): on a dask.distributed cluster when `scheduler`
+    is given (its address or a Client), else in `workers` local processes, or inline for one."""
     tasks = list(tasks)
+    if scheduler is not None:
+        client = dask_client(scheduler)
+        futures = client.map(_with_init, tasks, fn=fn, initializer=initializer, initargs=initargs, pure=False)
+        try:
+            for fut in futures:
+                yield fut.result()
+        finally:
+            if isinstance(scheduler, str):
+                client.close()
+        return
     if workers <= 1 or len(tasks) <= 1:
         if initializer:
             initializer(*initargs)

@@ -1,6 +1,10 @@
 """Mean-centred PCA of tall matrices streamed by row blocks (torch, float32, CPU or CUDA).
 
-All methods see the matrix only through `RowBlocks`, which counts passes over the data:
+Every method touches the data only through `RowBlocks.reduce` (sum a kernel over row
+blocks) and `RowBlocks.collect` (stack a kernel's per-block rows), which count the passes
+and run either in this process or, given a dask.distributed client, on the cluster's
+workers, each reading its own row blocks from the zarr array.
+
 - `gram`: G = sum_b C_b^T C_b in one pass, eigh, then U = C V / S in a second: exact.
 - `subspace` (default on large matrices): randomized subspace iteration with oversampling
   (c/2 + 10) and a QR after every pass, each pass fused per row block as C_b^T (C_b Q); the
@@ -25,25 +29,113 @@ import torch
 METHODS = ("auto", "gram", "subspace", "empca", "svd_lowrank")
 
 
-class RowBlocks:
-    """Row blocks of a (rows x cols) array (numpy, memmap or zarr), centred by `mean`, as torch
-    tensors on `device`; memory is one block plus the method's small factors."""
+# ----------------------------------------------------------------------------- row blocks
 
-    def __init__(self, array, mean: np.ndarray, block_rows: int = 8192, device: str = "cpu", transform=None):
-        self.array = array
-        self.rows, self.cols = array.shape if array is not None else (0, len(mean))
-        self.mean = torch.as_tensor(np.asarray(mean, dtype=np.float32), device=device)
+
+def _open(source):
+    """A zarr path opens read-only; anything else is an array already."""
+    if isinstance(source, str):
+        import zarr
+
+        return zarr.open_array(source, mode="r")
+    return source
+
+
+def _block(source, r0: int, r1: int, combine) -> np.ndarray:
+    if combine is None:
+        return np.asarray(_open(source)[r0:r1])
+    # a linear combination of several arrays (a colour transform of the channel matrices)
+    return sum(w * np.asarray(_open(src)[r0:r1]) for w, src in zip(combine, source))
+
+
+def _run_kernel(kernel, source, combine, mean, r0, r1, device, args):
+    # not in place: the block may be a view of the caller's array
+    block = torch.as_tensor(np.ascontiguousarray(_block(source, r0, r1, combine), dtype=np.float32), device=device)
+    block = block - torch.as_tensor(mean, device=device)
+    args = [torch.as_tensor(a, device=device) if isinstance(a, np.ndarray) else a for a in args]
+    return [o.cpu().numpy() if torch.is_tensor(o) else o for o in kernel(block, *args)]
+
+
+class RowBlocks:
+    """Row blocks of a (rows x cols) matrix, centred by `mean`.
+
+    `source` is a zarr path (workers open it themselves), an array (numpy, memmap, zarr), or
+    with `combine` a list of such whose weighted sum is the matrix. Memory is one block per
+    worker plus the method's small factors."""
+
+    def __init__(self, source, mean: np.ndarray, block_rows: int = 8192, device: str = "cpu", combine=None,
+                 client=None):
+        self.source = source
+        self.combine = combine
+        first = _open(source[0] if combine is not None else source)
+        self.rows, self.cols = first.shape
+        self.mean = np.asarray(mean, dtype=np.float32)
         self.block_rows = int(block_rows)
         self.device = torch.device(device)
-        self.transform = transform  # optional callable (r0, r1) -> numpy block, instead of array slicing
+        self.client = client
         self.passes = 0
 
-    def __iter__(self):
+    def ranges(self):
+        return [(r0, min(self.rows, r0 + self.block_rows)) for r0 in range(0, self.rows, self.block_rows)]
+
+    def _map(self, kernel, args):
         self.passes += 1
-        for r0 in range(0, self.rows, self.block_rows):
-            r1 = min(self.rows, r0 + self.block_rows)
-            block = self.transform(r0, r1) if self.transform is not None else np.asarray(self.array[r0:r1])
-            yield r0, r1, torch.as_tensor(np.ascontiguousarray(block, dtype=np.float32), device=self.device) - self.mean
+        if self.client is None:
+            for r0, r1 in self.ranges():
+                yield r0, r1, _run_kernel(kernel, self.source, self.combine, self.mean, r0, r1, self.device, args)
+            return
+        if not isinstance(self.source, str) and self.combine is None:
+            raise ValueError("a dask client needs the matrix as a zarr path")
+        args = [a.cpu().numpy() if torch.is_tensor(a) else a for a in args]
+        futures = [self.client.submit(_run_kernel, kernel, self.source, self.combine, self.mean, r0, r1, "cpu", args,
+                                      pure=False) for r0, r1 in self.ranges()]
+        for (r0, r1), fut in zip(self.ranges(), futures):
+            yield r0, r1, fut.result()
+
+    def reduce(self, kernel, *args) -> list[torch.Tensor]:
+        """Sum of kernel(block, *args) over all row blocks (one pass); float64 accumulation."""
+        total = None
+        for _, _, out in self._map(kernel, args):
+            if total is None:
+                total = [np.asarray(o, dtype=np.float64) for o in out]
+            else:
+                for t, o in zip(total, out):
+                    t += o
+        return [torch.as_tensor(t, device=self.device) for t in total]
+
+    def collect(self, kernel, *args) -> torch.Tensor:
+        """kernel(block, *args) for every row block, stacked in row order (one pass)."""
+        out = None
+        for r0, r1, (part,) in self._map(kernel, args):
+            if out is None:
+                out = np.empty((self.rows, part.shape[1]), dtype=np.float32)
+            out[r0:r1] = part
+        return torch.as_tensor(out, device=self.device)
+
+
+# The kernels are module-level functions so that dask can ship them to its workers.
+def _gram_kernel(block):
+    return [block.T @ block]
+
+
+def _project_kernel(block, Q):
+    return [block @ Q.float()]
+
+
+def _subspace_kernel(block, Q):
+    return [block.T @ (block @ Q.float())]
+
+
+def _empca_kernel(block, P):
+    Z = block @ P.float()
+    return [block.T @ Z, Z.T @ Z]
+
+
+def _scaled_project_kernel(block, V, scale):
+    return [(block @ V.float()) * scale.float()]
+
+
+# ----------------------------------------------------------------------------- methods
 
 
 @dataclass
@@ -55,26 +147,9 @@ class PCAResult:
     method: str
 
 
-def _finish_from_basis(src: RowBlocks, Q: torch.Tensor, c: int, method: str) -> PCAResult:
-    """Last pass: Y = C Q, then the SVD of the small factor: C ~ U S (Q W)^T."""
-    Y = torch.empty((src.rows, Q.shape[1]), dtype=torch.float32, device=src.device)
-    for r0, r1, block in src:
-        Y[r0:r1] = block @ Q
-    # SVD of the tall Y through its Gram (k x k), accurate enough in float64
-    G = (Y.T.double() @ Y.double())
-    evals, W = torch.linalg.eigh(G)
-    order = torch.argsort(evals, descending=True)[:c]
-    S = torch.sqrt(torch.clamp(evals[order], min=0))
-    W = W[:, order]
-    V = (Q.double() @ W).float()
-    U = (Y.double() @ W / torch.where(S > 0, S, 1.0)).float()
-    # one re-orthonormalisation keeps U's columns orthonormal to float32 precision
-    return _canonical(U, S, V, src.passes, method)
-
-
 def _canonical(U: torch.Tensor, S: torch.Tensor, V: torch.Tensor, passes: int, method: str) -> PCAResult:
-    U = U.cpu().numpy()
-    V = V.cpu().numpy()
+    U = U.cpu().float().numpy()
+    V = V.cpu().float().numpy()
     S = S.cpu().double().numpy()
     # signs fixed so that the largest-magnitude entry of each spatial component is positive
     flip = np.sign(U[np.argmax(np.abs(U), axis=0), np.arange(U.shape[1])])
@@ -82,18 +157,27 @@ def _canonical(U: torch.Tensor, S: torch.Tensor, V: torch.Tensor, passes: int, m
     return PCAResult(U * flip, S, V * flip, passes, method)
 
 
+def _finish_from_basis(src: RowBlocks, Q: torch.Tensor, c: int, method: str) -> PCAResult:
+    """Last pass: Y = C Q, then the SVD of the small factor: C ~ U S (Q W)^T."""
+    Y = src.collect(_project_kernel, Q.float())
+    G = Y.T.double() @ Y.double()
+    evals, W = torch.linalg.eigh(G)
+    order = torch.argsort(evals, descending=True)[:c]
+    S = torch.sqrt(torch.clamp(evals[order], min=0))
+    W = W[:, order]
+    V = Q.double() @ W
+    U = Y.double() @ W / torch.where(S > 0, S, 1.0)
+    return _canonical(U, S, V, src.passes, method)
+
+
 def pca_gram(src: RowBlocks, c: int) -> PCAResult:
-    G = torch.zeros((src.cols, src.cols), dtype=torch.float64, device=src.device)
-    for _, _, block in src:
-        G += (block.T @ block).double()  # float32 products, float64 accumulation over blocks
+    (G,) = src.reduce(_gram_kernel)
     evals, V = torch.linalg.eigh(G)
     order = torch.argsort(evals, descending=True)[:c]
     S = torch.sqrt(torch.clamp(evals[order], min=0))
-    V = V[:, order].float()
-    U = torch.empty((src.rows, c), dtype=torch.float32, device=src.device)
-    scale = torch.where(S > 0, 1.0 / S, 0.0).float()
-    for r0, r1, block in src:
-        U[r0:r1] = (block @ V) * scale
+    V = V[:, order]
+    scale = torch.where(S > 0, 1.0 / S, 0.0)
+    U = src.collect(_scaled_project_kernel, V.float(), scale.float())
     return _canonical(U, S, V, src.passes, "gram")
 
 
@@ -103,11 +187,9 @@ def pca_subspace(src: RowBlocks, c: int, passes: int = 3, oversample: int | None
     oversample = c // 2 + 10 if oversample is None else oversample
     k = min(c + oversample, src.cols, src.rows)
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    Q = torch.linalg.qr(torch.randn((src.cols, k), generator=gen).to(src.device))[0]
+    Q = torch.linalg.qr(torch.randn((src.cols, k), generator=gen, dtype=torch.float64))[0].to(src.device)
     for _ in range(max(0, passes - 1)):
-        Z = torch.zeros((src.cols, k), dtype=torch.float32, device=src.device)
-        for _, _, block in src:
-            Z += block.T @ (block @ Q)
+        (Z,) = src.reduce(_subspace_kernel, Q.float())
         Q = torch.linalg.qr(Z)[0]
     return _finish_from_basis(src, Q, c, "subspace")
 
@@ -115,16 +197,11 @@ def pca_subspace(src: RowBlocks, c: int, passes: int = 3, oversample: int | None
 def pca_empca(src: RowBlocks, c: int, iterations: int = 10, seed: int = 0) -> PCAResult:
     """Roweis (1998): W <- C^T Z (Z^T Z)^-1 with Z = C W (W^T W)^-1, fused into one pass."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    W = torch.randn((src.cols, c), generator=gen).to(src.device)
+    W = torch.randn((src.cols, c), generator=gen, dtype=torch.float64).to(src.device)
     for _ in range(iterations):
         P = torch.linalg.solve(W.T @ W, W.T).T  # W (W^T W)^-1, cols x c
-        A = torch.zeros((src.cols, c), dtype=torch.float32, device=src.device)
-        B = torch.zeros((c, c), dtype=torch.float64, device=src.device)
-        for _, _, block in src:
-            Z = block @ P
-            A += block.T @ Z
-            B += (Z.T @ Z).double()
-        W = torch.linalg.solve(B.float(), A.T).T
+        A, B = src.reduce(_empca_kernel, P.float())
+        W = torch.linalg.solve(B, A.T).T
     Q = torch.linalg.qr(W)[0]
     return _finish_from_basis(src, Q, c, "empca")
 
@@ -133,7 +210,8 @@ def pca_svd_lowrank(matrix: np.ndarray, mean: np.ndarray, c: int, niter: int = 2
                     seed: int = 0) -> PCAResult:
     torch.manual_seed(seed)
     M = torch.as_tensor(np.asarray(matrix, dtype=np.float32), device=device)
-    U, S, V = torch.svd_lowrank(M, q=c + 10, niter=niter, M=torch.as_tensor(mean, device=device)[None, :].expand_as(M))
+    mu = torch.as_tensor(np.asarray(mean, dtype=np.float32), device=device)[None, :].expand_as(M)
+    U, S, V = torch.svd_lowrank(M, q=c + 10, niter=niter, M=mu)
     return _canonical(U[:, :c], S[:c], V[:, :c], 2 * niter + 2, "svd_lowrank")
 
 
@@ -141,11 +219,9 @@ def choose_method(rows: int, cols: int, c: int, device: str = "cpu") -> str:
     """Gram when its one big product costs no more than the subspace passes (few columns, or a
     GPU with the Gram in memory); subspace iteration otherwise."""
     k = c + c // 2 + 10
-    gram_cost = rows * cols * cols
-    subspace_cost = 3 * 2 * rows * cols * k
     if device.startswith("cuda") and cols <= 32768:
         return "gram"
-    return "gram" if gram_cost <= subspace_cost or cols <= 512 else "subspace"
+    return "gram" if rows * cols * cols <= 3 * 2 * rows * cols * k or cols <= 512 else "subspace"
 
 
 def run_pca(src: RowBlocks, c: int, method: str = "auto", passes: int = 3, seed: int = 0) -> PCAResult:

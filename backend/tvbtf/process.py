@@ -27,7 +27,8 @@ def work_folder(out: Path, work: Path | None) -> Path:
 
 def process(footage_dir, out, components: int = 16, resolution: int = 64, work=None, workers: int = 0,
             memory_budget: int = 2 << 30, method: str = "auto", device: str = "cpu", skip_bad: bool = False,
-            material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None) -> dict:
+            material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
+            scheduler=None) -> dict:
     """Run every stage not yet done; returns the compression report with the stage timings."""
     import time
 
@@ -71,7 +72,7 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     rect = work / "rectified"
     stage("rectify", (rect / RECTIFIED_NAME).exists(),
           lambda: rectify(footage_dir, rect, resolution, cal, reg, register, workers, skip_bad,
-                          progress=progress_for("rectify")))
+                          progress=progress_for("rectify"), scheduler=scheduler))
     mats = work / "matrices"
     stage("assemble", (mats / MATRICES_NAME).exists(),
           lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble")))
@@ -79,7 +80,7 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     if stage_progress:
         stage_progress("compress", "running", None)
     report = compress_matrices(mats, out, components, method, device, material=material or Path(footage_dir).name,
-                               description=footage.generator, overwrite=overwrite)
+                               description=footage.generator, overwrite=overwrite, scheduler=scheduler)
     timings["compress"] = time.perf_counter() - t0
     if stage_progress:
         stage_progress("compress", "done", None)

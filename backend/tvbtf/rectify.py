@@ -365,7 +365,7 @@ def _task(task: tuple) -> dict:
 
 def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: int = 64,
             calibration_path=None, registration_path=None, register: bool = True, workers: int = 0,
-            skip_bad: bool = False, progress=None) -> dict:
+            skip_bad: bool = False, progress=None, scheduler=None) -> dict:
     """Rectify every shot of the footage into `out` (resumable); returns the index written to rectified.json."""
     footage = load_footage(footage_dir)
     out = Path(out)
@@ -396,7 +396,8 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     if progress:
         progress(len(records), len(tasks))
     for rec in run_tasks(_task, todo, worker_count(workers), _init,
-                         (str(footage.root), str(calibration_path), registration, str(out), resolution, skip_bad)):
+                         (str(footage.root), str(calibration_path), registration, str(out), resolution, skip_bad),
+                         scheduler=scheduler):
         records[(rec["step"], rec["camera"])] = rec
         if progress:
             progress(len(records), len(tasks))
