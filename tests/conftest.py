@@ -104,3 +104,7 @@ def clone_tree(src: Path, dst: Path) -> Path:
 
     shutil.copytree(src, dst, copy_function=os.link)
     return dst
+
+
+# Worker processes (dask LocalCluster, fork server) import tvbtf from the source tree too.
+os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT / "backend"), os.environ.get("PYTHONPATH")]))

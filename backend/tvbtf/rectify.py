@@ -132,6 +132,13 @@ class StepCamera:
         und = cv2.perspectiveTransform(mm.reshape(-1, 1, 2), self.H).reshape(-1, 2)
         return distort_pixels(und, self.K, self.dist)
 
+    def _targets_clipped(self, levels, masks) -> bool:
+        from .hdr import clip_threshold
+
+        clip = clip_threshold(self.footage.sensor)
+        region = np.any(masks, axis=0)
+        return bool(region.any() and (levels[0][region] >= clip).mean() > 0.5)
+
     def rectify(self, light: int, points_mm: np.ndarray, skip_bad: bool = False, supersample: int = 1):
         """(R, R, 3) reflectance factor, (R, R) validity and exposure factors for one flash, or
         None (with the reason) when skip_bad and the shot is unusable. `points_mm` are the texel
@@ -157,8 +164,11 @@ class StepCamera:
             ok = ok.reshape(r, supersample, r, supersample).min(axis=(1, 3))
             points_mm = points_mm.reshape(r, supersample, r, supersample, 2).mean(axis=(1, 3))
         usable = ok > 0.999
-        if usable.mean() < MIN_USABLE_FRACTION:
-            problem = (f"is clipped at every exposure level over {100 * (1 - usable.mean()):.0f} % of the sample")
+        if usable.mean() < MIN_USABLE_FRACTION and self._targets_clipped(levels, masks):
+            # The whole picture is white: a faulty shot. (A glossy sample alone can saturate every
+            # level in a mirror geometry; its texels are then kept, marked as saturated.)
+            problem = (f"is clipped at every exposure level over {100 * (1 - usable.mean()):.0f} % of the sample "
+                       "and on the reflectance targets")
             if skip_bad:
                 return None, problem
             raise TvbtfError(f.shot_path(self.step, light, self.cam, 0), problem)

@@ -17,6 +17,10 @@ class TvbtfError(Exception):
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
 
+    def __reduce__(self):
+        # rebuilt from both fields, so the error survives the trip back from a worker process
+        return (type(self), (self.source, self.problem))
+
 
 class PackageError(TvbtfError):
     """A TV-BTF package (folder, .tvbtf zip or Bonn .btf) is malformed or unsafe."""

@@ -1,0 +1,190 @@
+"""Assembly and compression: PCA methods against the exact SVD, resumable assembly, memory
+budget, dask, and `tvbtf process` end to end on both simulated materials."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tvbtf.assemble import assemble, load_matrices
+from tvbtf.evaluate import evaluate_package
+from tvbtf.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _btf_like(rows=6000, cols=400, rank=200, seed=0):
+    """Mean + 1/k spectrum + noise: the slowly decaying spectrum BTFs have."""
+    rng = np.random.default_rng(seed)
+    U = np.linalg.qr(rng.standard_normal((rows, rank)))[0]
+    V = np.linalg.qr(rng.standard_normal((cols, rank)))[0]
+    M = (U / np.arange(1, rank + 1)) @ V.T * 50 + 0.003 * rng.standard_normal((rows, cols)) + rng.uniform(0, 1, cols)
+    return M.astype(np.float32)
+
+
+@pytest.mark.parametrize("method,passes,tolerance", [("gram", 2, 1e-4), ("subspace", 3, 0.01), ("empca", 16, 0.01)])
+@pytest.mark.parametrize("c", [8, 32])
+def test_pca_methods_against_the_exact_svd(method, passes, tolerance, c):
+    M = _btf_like()
+    mean = M.mean(axis=0)
+    C = (M - mean).astype(np.float64)
+    sv = np.linalg.svd(C, compute_uv=False)
+    energy = float(np.sum(C ** 2))
+    optimum = np.sqrt((energy - np.sum(sv[:c] ** 2)) / energy)
+    r = run_pca(RowBlocks(M, mean, 1000), c, method, passes)
+    err = np.linalg.norm(C - (r.U * r.S) @ r.V.T) / np.sqrt(energy)
+    assert err / optimum < 1 + tolerance, (method, err / optimum)
+    assert relative_error(energy, r.S) == pytest.approx(err, rel=1e-3)  # the report's formula is exact
+    np.testing.assert_allclose(r.U.T @ r.U, np.eye(c), atol=1e-4)
+    np.testing.assert_allclose(r.V.T @ r.V, np.eye(c), atol=1e-4)
+    assert r.passes == passes
+    np.testing.assert_allclose(r.S[: c // 2], sv[: c // 2], rtol=0.01)  # the leading ones; the last ones converge slowest
+    np.testing.assert_allclose(r.S, sv[:c], rtol=0.05)
+
+
+def test_svd_lowrank_baseline_is_what_it_claims():
+    M = _btf_like(2000, 200, 100)
+    r = pca_svd_lowrank(M, M.mean(axis=0), 16)
+    C = M - M.mean(axis=0)
+    sv = np.linalg.svd(C, compute_uv=False)
+    assert r.S[0] == pytest.approx(sv[0], rel=1e-3)
+
+
+def _digest(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_resumed_assembly_is_bit_identical(processed_footage, tmp_path):
+    _, rect = processed_footage
+    whole = tmp_path / "whole"
+    assemble(rect, whole, memory_budget=64 << 20)
+
+    class Stop(Exception):
+        pass
+
+    def stop(done, total):
+        if done == 2:
+            raise Stop
+
+    part = tmp_path / "part"
+    with pytest.raises(Stop):
+        assemble(rect, part, memory_budget=64 << 20, progress=stop)
+    assert not (part / "matrices.json").exists()
+    assemble(rect, part, memory_budget=64 << 20)
+    a, b = _digest(whole), _digest(part)
+    a.pop("matrices.json"), b.pop("matrices.json")  # names its own folder
+    assert a == b
+    doc = load_matrices(whole)
+    assert doc["rows"] == 256 and doc["columns"] == 625
+    # the matrix really holds the images: one column against its EXR
+    import zarr
+    from tvbtf.images import read_rgba
+    from tvbtf.rectify import image_name
+    m = zarr.open_array(str(whole / doc["matrices"][1][2]), mode="r")
+    img = read_rgba((rect / image_name(1, 3, 7)).read_bytes(), "x")
+    np.testing.assert_array_equal(m[:, 3 * 25 + 7], img[:, :, 2].ravel())
+
+
+def _peak_rss_mb(args, run: bool = True) -> float:
+    """Peak RSS of `tvbtf ARGS` in a fresh process (or of just importing what it imports)."""
+    call = "rc = main(sys.argv[1:])" if run else "import tvbtf.assemble, zarr, OpenEXR; rc = 0"
+    code = ("import resource, sys; from tvbtf.cli import main; " + call + "; "
+            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=600,
+                          env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "backend")})
+    assert proc.returncode == 0, proc.stderr
+    return float(proc.stdout.strip().splitlines()[-1].split()[1])
+
+
+def test_memory_budget_holds(tmp_path):
+    """Peak RSS of assemble grows with the budget, not with the data: a 160 MB dataset assembled
+    with a 32 MB budget stays within baseline + budget + 10 %."""
+    from tvbtf.images import write_rgba
+    from tvbtf.rectify import RECTIFIED_NAME, image_name
+
+    rect = tmp_path / "rect"
+    rng = np.random.default_rng(0)
+    r, n = 128, 25
+    for v in range(n):
+        for l in range(n):
+            p = rect / image_name(0, v, l)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            write_rgba(p, rng.random((r, r, 4), dtype=np.float32))
+    dirs = np.tile([[0.0, 0.0, 1.0]], (n, 1)).tolist()
+    index = {"format": "tvbtf-rectified", "format_version": 1, "resolution": [r, r], "size_mm": [50, 50],
+             "views": dirs, "lights": dirs, "views_deg": [[0, 0]] * n, "lights_deg": [[0, 0]] * n,
+             "time": {"unit": "min", "steps": [{"age": 0, "label": ""}]}, "shots": {"total": n * n, "done": n * n, "skipped": 0},
+             "skipped": [], "registration": [], "step_cameras": [], "exposure_factors": {}}
+    (rect / RECTIFIED_NAME).write_text(json.dumps(index))
+    imports = _peak_rss_mb([], run=False)
+    small = _peak_rss_mb(["assemble", rect, tmp_path / "m1", "--memory-budget", "16M"])
+    big_budget = _peak_rss_mb(["assemble", rect, tmp_path / "m2", "--memory-budget", "48M"])
+    data_mb = r * r * 3 * 4 * n * n / 2 ** 20
+    assert data_mb > 100
+    # above what the libraries take to load, memory follows the budget (+10 %, and a few MB of
+    # read-ahead and statistics), not the 160 MB of data
+    assert small - imports < 16 * 1.1 + 24, (imports, small)
+    assert big_budget - small < (48 - 16) * 1.1 + 8, (small, big_budget)
+
+
+def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):
+    from distributed import Client, LocalCluster
+
+    from tvbtf.compress import compress_matrices
+
+    _, rect = processed_footage
+    mats = tmp_path / "m"
+    assemble(rect, mats)
+    local = compress_matrices(mats, tmp_path / "local.tvbtf", 16, method="subspace")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        compress_matrices(mats, tmp_path / "dask.tvbtf", 16, method="subspace", scheduler=client)
+    assert (tmp_path / "local.tvbtf").read_bytes() == (tmp_path / "dask.tvbtf").read_bytes()
+    assert local["steps"][0]["channels"]["R"]["passes"] == 3
+
+
+@pytest.mark.parametrize("which", ["rust", "carpaint"])
+def test_process_end_to_end(which, processed_footage, moving_sample_footage, tmp_path, tvbtf_cli):
+    """tvbtf process on a tiny dome: the package decodes to >= 40 dB of the rectified input at c = 32."""
+    footage = processed_footage[0] if which == "rust" else moving_sample_footage
+    out = tmp_path / f"{which}.tvbtf"
+    proc = tvbtf_cli("process", footage, out, "--resolution", "16", "--components", "32", "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    work = Path(report["work"])
+    vs_rect = evaluate_package(out, work / "rectified")
+    vs_truth = evaluate_package(out, footage)
+    for st in vs_rect["steps"]:
+        assert min(st["psnr_db"].values()) >= 40.0, st
+        assert max(st["rel_rmse"].values()) < 0.02, st
+    assert vs_rect["compression_ratio_raw"] > 100
+    for st in vs_truth["steps"]:
+        assert min(st["psnr_db"].values()) >= 35.0, st
+    # resuming: every stage is done, a rerun only recompresses
+    again = json.loads(tvbtf_cli("process", footage, out, "--resolution", "16", "--components", "32", "--json",
+                                 "--overwrite", check=True).stdout)
+    assert again["stage_seconds"]["rectify"] == 0.0 and again["stage_seconds"]["calibrate"] == 0.0
+
+
+def test_eval_cli_json_and_plots(processed_footage, tmp_path, tvbtf_cli):
+    footage, rect = processed_footage
+    mats = tmp_path / "m"
+    assemble(rect, mats)
+    tvbtf_cli("compress", mats, tmp_path / "p.tvbtf", "--components", "8", check=True)
+    out = json.loads(tvbtf_cli("eval", tmp_path / "p.tvbtf", "--reference", footage, "--json", "--plots",
+                               tmp_path / "plots", check=True).stdout)
+    assert {"steps", "compression_ratio_hdr", "compression_ratio_raw"} <= set(out)
+    assert len(out["steps"]) == 3 and {"age", "psnr_db", "rel_rmse"} <= set(out["steps"][0])
+    assert set(out["steps"][0]["psnr_db"]) == {"R", "G", "B"}
+    curve = out["steps"][2]["R"]["rel_rmse_by_components"]
+    assert curve["1"] > curve["8"]  # more components, less error
+    for name in ("spectrum.png", "error_vs_components.png", "error_maps.png"):
+        assert (tmp_path / "plots" / name).read_bytes()[:4] == b"\x89PNG"
