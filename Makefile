@@ -22,6 +22,8 @@ demo: $(STAMP)
 	rm -rf $(DEMO)/rectified
 	$(BIN)/tvbtf rectify $(DEMO)/footage $(DEMO)/rectified --resolution 16 --json > $(DEMO)/rectify-summary.json
 	$(BIN)/tvbtf montage $(DEMO)/footage $(DEMO)/footage-across-ages.png --camera 3 --light 8 --rectified $(DEMO)/rectified
+	$(BIN)/tvbtf process $(DEMO)/footage $(DEMO)/rust-from-footage.tvbtf --resolution 16 --components 32 --overwrite
+	$(BIN)/tvbtf eval $(DEMO)/rust-from-footage.tvbtf --reference $(DEMO)/footage --plots $(DEMO)/plots --json > $(DEMO)/eval.json
 	$(BIN)/tvbtf synth $(DEMO)/rust.tvbtf --material rust --resolution 64 --components 16 --dome full --overwrite
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
 	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf --json > $(DEMO)/info.json
