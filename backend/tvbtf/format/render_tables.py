@@ -1,0 +1,303 @@
+"""What a renderer needs to evaluate a package like the reference decoder, as texture data.
+
+Pure numpy, shared verbatim with the Blender extension (which bakes these into one float
+image, the atlas) and checked against tvbtf.decode by tests that replay the shader's
+arithmetic on the atlas itself (tests/test_render_tables.py).
+
+Angular interpolation in a shader: the decoder's spherical barycentric weights are linear in
+the direction inside each triangle, w = clip(M_t d) / sum, with M_t the inverse of the
+triangle's vertex matrix; outside the measured cap they are the weights of the nearest
+boundary arc, again linear in d (the pseudo-inverse of the arc's two vertices, a zero third
+row). So a renderer needs, per direction, only which *cell* (triangle or boundary arc) it is
+in: a cell-id map over the hemisphere (azimuthal equidistant), looked up nearest, plus a table of each
+cell's three weight rows and vertex indices. Near a cell border the map may name the
+neighbour; its weights there differ from the right ones by the map's resolution times the
+change of slope across the edge, and vanish on the edge itself (the interpolation is
+continuous), which keeps the error far below the 1 % agreement the shaders are held to.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .interp import SphericalInterpolator, normalize
+
+ID_MAP_SIZE = 512
+
+
+def interpolation_cells(vectors: np.ndarray, triangles: np.ndarray):
+    """(cells, 3, 3) weight rows and (cells, 3) vertex indices: the triangles, then one cell per
+    boundary arc (rows: pseudo-inverse of its two vertices, then zeros; third vertex = first)."""
+    si = SphericalInterpolator(vectors, triangles)
+    rows = [si._inverse]
+    verts = [si.triangles]
+    pinv = si._edge_pinv  # (e, 2, 3)
+    edge_rows = np.concatenate([pinv, np.zeros((len(pinv), 1, 3))], axis=1)
+    rows.append(edge_rows)
+    verts.append(np.stack([si.boundary[:, 0], si.boundary[:, 1], si.boundary[:, 0]], axis=1))
+    return np.concatenate(rows).astype(np.float64), np.concatenate(verts).astype(np.int64)
+
+
+def disc_directions(size: int = ID_MAP_SIZE) -> np.ndarray:
+    """(size, size, 3) unit directions at the texel centres of the hemisphere map: azimuthal
+    equidistant, so every texel spans the same angle (90 degrees / (size / 2)) even near the
+    horizon. Texel (i, j) <-> m = (2 (j + 0.5) / size - 1, 2 (i + 0.5) / size - 1),
+    theta = |m| * 90 degrees (at most 90), phi = atan2(m_y, m_x)."""
+    c = 2 * (np.arange(size) + 0.5) / size - 1
+    mx, my = np.meshgrid(c, c)
+    r = np.minimum(np.hypot(mx, my), 1.0)
+    theta = r * np.pi / 2
+    phi = np.arctan2(my, mx)
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+def map_coordinates(d: np.ndarray) -> np.ndarray:
+    """(N, 2) position in [-1, 1]^2 of unit directions (z >= 0) on the hemisphere map:
+    (x, y) * (2 theta / pi) / sin(theta), continuous at the zenith (limit 2 / pi)."""
+    sin_t = np.hypot(d[:, 0], d[:, 1])
+    theta = np.arccos(np.clip(d[:, 2], -1, 1))
+    scale = np.where(sin_t > 1e-9, (2 * theta / np.pi) / np.maximum(sin_t, 1e-12), 2 / np.pi)
+    return d[:, :2] * scale[:, None]
+
+
+def cell_id_map(vectors: np.ndarray, triangles: np.ndarray, size: int = ID_MAP_SIZE) -> np.ndarray:
+    """(size, size) float32: the cell (interpolation_cells order) of each texel's direction on
+    the hemisphere map, chosen exactly as the decoder chooses (row i is m_y, bottom row first)."""
+    si = SphericalInterpolator(vectors, triangles)
+    d = disc_directions(size).reshape(-1, 3)
+    m = len(si.triangles)
+    out = np.empty(len(d), np.int64)
+    for s in range(0, len(d), 4096):
+        chunk = d[s:s + 4096]
+        bary = np.einsum("tij,nj->nti", si._inverse, chunk)
+        score = bary.min(axis=2)
+        best = np.argmax(score, axis=1)
+        inside = score[np.arange(len(chunk)), best] >= -1e-12
+        ids = best.copy()
+        if (~inside).any():
+            ids[~inside] = m + _nearest_edge(si, chunk[~inside])
+        out[s:s + 4096] = ids
+    return out.reshape(size, size).astype(np.float32)
+
+
+def _nearest_edge(si: SphericalInterpolator, d: np.ndarray) -> np.ndarray:
+    n = si._edge_normal
+    p = d[:, None, :] - np.einsum("ne,ej->nej", d @ n.T, n)
+    ab = np.einsum("eij,nej->nei", si._edge_pinv, p)
+    on_arc = (ab >= 0).all(axis=2) & (ab.sum(axis=2) > 0)
+    cos_arc = np.where(on_arc, np.linalg.norm(p, axis=2), -np.inf)
+    cos_end = np.maximum(d @ si.vectors[si.boundary[:, 0]].T, d @ si.vectors[si.boundary[:, 1]].T)
+    return np.argmax(np.maximum(cos_arc, cos_end), axis=1)
+
+
+def shader_weights(rows: np.ndarray, verts: np.ndarray, id_map: np.ndarray, directions: np.ndarray):
+    """The shader's arithmetic in numpy: (N, 3) vertex indices and weights for directions (N, 3)
+    via the id map (nearest texel) and the cell rows. Used by tests and by the add-on's checks."""
+    d = normalize(directions)
+    d[:, 2] = np.maximum(d[:, 2], 0.0)
+    d = normalize(d)
+    size = id_map.shape[0]
+    m = map_coordinates(d)
+    j = np.clip(np.floor((m[:, 0] + 1) / 2 * size), 0, size - 1).astype(int)
+    i = np.clip(np.floor((m[:, 1] + 1) / 2 * size), 0, size - 1).astype(int)
+    cell = id_map[i, j].astype(int)
+    w = np.clip(np.einsum("nij,nj->ni", rows[cell], d), 0, None)
+    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-20)
+    return verts[cell], w
+
+
+# ----------------------------------------------------------------------------- the atlas
+
+
+class Atlas:
+    """Rectangles in one float RGBA image; `place` returns the rectangle's origin (x, y) in
+    texels, counted from the bottom-left (Blender's pixel order)."""
+
+    def __init__(self, width: int = 4096):
+        self.width = width
+        self.items: list[tuple[str, int, int, np.ndarray]] = []
+        self._x = 0
+        self._y = 0
+        self._row_h = 0
+
+    def place(self, name: str, block: np.ndarray) -> tuple[int, int]:
+        """block: (h, w, 4) float32 with row 0 at the BOTTOM."""
+        h, w = block.shape[:2]
+        if w > self.width:
+            raise ValueError(f"{name}: {w} texels wider than the atlas")
+        if self._x + w > self.width:
+            self._x, self._y, self._row_h = 0, self._y + self._row_h, 0
+        pos = (self._x, self._y)
+        self.items.append((name, *pos, block))
+        self._x += w
+        self._row_h = max(self._row_h, h)
+        return pos
+
+    def image(self) -> np.ndarray:
+        """(H, W, 4) float32, row 0 at the bottom."""
+        height = self._y + self._row_h
+        height += (-height) % 4
+        img = np.zeros((max(height, 4), self.width, 4), np.float32)
+        for _, x, y, block in self.items:
+            img[y:y + block.shape[0], x:x + block.shape[1]] = block
+        return img
+
+
+def flip_rows(stack_image: np.ndarray) -> np.ndarray:
+    """Package images have row 0 at the top; the atlas has row 0 at the bottom."""
+    return np.ascontiguousarray(stack_image[::-1])
+
+
+def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_map_size: int = ID_MAP_SIZE):
+    """Pack what the shader needs into one atlas image.
+
+    load_factors(step, channel) -> (mean (V, L), singular values (c,), spatial (H, W, c),
+    angular (V, L, c)) as stored in the package; `components` is how many the real-time path
+    uses (at most the package's). Returns (image (H, W, 4) row 0 at the bottom, layout).
+
+    Every aging step gets a band of the same shape, stacked bottom-up (band s at
+    y = s * band_height), so a shader picks a step by an offset it computes from the age.
+    In band coordinates (texels, origin bottom-left):
+    - "spatial"[b]: an (H + 2) x (W + 2) block per (channel, block b): texture RGBA = terms
+      4b .. 4b + 3 with a one-texel wrapped border (hardware bilinear then tiles). Term 0 is
+      the constant 1 (for the mean), term k >= 1 is spatial component k - 1 times its singular
+      value. Package texel (row r from the top, column c) sits at (x + 1 + c, y + 1 + H - 1 - r).
+    - "angular"[b]: a V x L block per (channel, block b): (view v, light l) at (x + l, y + v),
+      RGBA = terms 4b .. 4b + 3: term 0 the mean, term k the angular component k - 1.
+    So value = sum over terms of spatial term x angular term, four at a time.
+    Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
+    (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
+    "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
+    """
+    m = manifest
+    H, W = m.height, m.width
+    V, L = len(m.views), len(m.lights)
+    terms = components + 1
+    blocks = (terms + 3) // 4
+    layout = {"components": components, "terms": terms, "blocks": blocks, "resolution": [W, H],
+              "views": V, "lights": L, "id_map_size": id_map_size, "steps": len(m.steps),
+              "ages": [float(st.age) for st in m.steps], "channels": 3}
+    bands = []
+    band_layout = None
+    for s in range(len(m.steps)):
+        band = Atlas(width)
+        entries = {"spatial": [], "angular": []}
+        for ch in range(3):
+            mean, sv, spatial, angular = load_factors(s, ch)
+            c = min(components, len(sv))
+            sp = np.zeros((H, W, blocks * 4), np.float32)
+            sp[:, :, 0] = 1.0
+            sp[:, :, 1:1 + c] = spatial[:, :, :c] * sv[:c]
+            an = np.zeros((V, L, blocks * 4), np.float32)
+            an[:, :, 0] = mean
+            an[:, :, 1:1 + c] = angular[:, :, :c]
+            sp_b, an_b = [], []
+            for b in range(blocks):
+                tex = flip_rows(sp[:, :, 4 * b:4 * b + 4])
+                sp_b.append(band.place(f"spatial {s} {ch} {b}", np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))
+                an_b.append(band.place(f"angular {s} {ch} {b}", an[:, :, 4 * b:4 * b + 4]))
+            entries["spatial"].append(sp_b)
+            entries["angular"].append(an_b)
+        if band_layout is None:
+            band_layout = entries
+        elif entries != band_layout:
+            raise ValueError("every step must have the same layout")
+        bands.append(band.image())
+    band_h = max(b.shape[0] for b in bands)
+    layout.update(band_layout)
+    layout["band_height"] = band_h
+    shared = Atlas(width)
+    for key, dset in (("views", m.views), ("lights", m.lights)):
+        rows, verts = interpolation_cells(dset.vectors, dset.triangles)
+        table = np.zeros((len(rows), 4, 4), np.float32)
+        table[:, :3, :3] = rows
+        table[:, 3, :3] = verts
+        x, y = shared.place(f"cells {key}", table)
+        layout[f"cells_{key}"] = (x, y + band_h * len(bands))
+        ids = cell_id_map(dset.vectors, dset.triangles, id_map_size)
+        x, y = shared.place(f"ids {key}", np.repeat(ids[:, :, None], 4, axis=2))
+        layout[f"ids_{key}"] = (x, y + band_h * len(bands))
+    shared_img = shared.image()
+    image = np.zeros((band_h * len(bands) + shared_img.shape[0], width, 4), np.float32)
+    for s, b in enumerate(bands):
+        image[s * band_h:s * band_h + b.shape[0]] = b
+    image[band_h * len(bands):] = shared_img
+    layout["size"] = [image.shape[1], image.shape[0]]
+    return image, layout
+
+
+def _fetch(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Nearest texel at texel coordinates (x, y) (origin bottom-left): what a Closest lookup reads."""
+    return image[np.clip(np.floor(y).astype(int), 0, image.shape[0] - 1),
+                 np.clip(np.floor(x).astype(int), 0, image.shape[1] - 1)]
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear at texel coordinates (texel centres at +0.5): what a Linear lookup reads."""
+    x0 = np.floor(x - 0.5)
+    y0 = np.floor(y - 0.5)
+    fx, fy = (x - 0.5 - x0)[:, None], (y - 0.5 - y0)[:, None]
+    x0, y0 = x0.astype(int), y0.astype(int)
+    def at(dx, dy):
+        return image[np.clip(y0 + dy, 0, image.shape[0] - 1), np.clip(x0 + dx, 0, image.shape[1] - 1)]
+    return (1 - fx) * (1 - fy) * at(0, 0) + fx * (1 - fy) * at(1, 0) + (1 - fx) * fy * at(0, 1) + fx * fy * at(1, 1)
+
+
+def _cell_weights(image, layout, key, d):
+    """Vertex indices (N, 3) and weights (N, 3): the id-map lookup, then the cell's rows."""
+    size = layout["id_map_size"]
+    ix, iy = layout[f"ids_{key}"]
+    cx, cy = layout[f"cells_{key}"]
+    mc = map_coordinates(d)
+    cell = _fetch(image, ix + (mc[:, 0] + 1) / 2 * size, iy + (mc[:, 1] + 1) / 2 * size)[:, 0]
+    rows = [_fetch(image, np.full(len(d), cx + k + 0.5), cy + cell + 0.5)[:, :3] for k in range(4)]
+    w = np.clip(np.stack([np.sum(rows[k] * d, axis=1) for k in range(3)], 1), 0, None)
+    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-20)
+    return np.rint(rows[3]).astype(int), w
+
+
+def atlas_decode(image: np.ndarray, layout: dict, uv: np.ndarray, view: np.ndarray, light: np.ndarray,
+                 age: np.ndarray) -> np.ndarray:
+    """The shaders' arithmetic replayed in numpy on the atlas: (N, 3) RGB for N queries.
+
+    uv (N, 2) (wrapping), unit view / light (N, 3) in the tangent frame, age (N,). The node
+    group and the OSL shader compute exactly this; tests hold it to tvbtf.decode."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    n = len(uv)
+    def unit(d):
+        d = np.broadcast_to(np.asarray(d, np.float64).reshape(-1, 3), (n, 3)).copy()
+        d[:, 2] = np.maximum(d[:, 2], 0.0)
+        return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-20)
+    view, light = unit(view), unit(light)
+    age = np.broadcast_to(np.asarray(age, np.float64).reshape(-1), (n,))
+    ages = np.asarray(layout["ages"])
+    a = np.clip(age, ages[0], ages[-1])
+    if len(ages) == 1:
+        i0 = np.zeros(n, int)
+        t = np.zeros(n)
+    else:
+        i0 = np.clip(np.searchsorted(ages, a, side="right") - 1, 0, len(ages) - 2)
+        t = np.clip((a - ages[i0]) / (ages[i0 + 1] - ages[i0]), 0, 1)
+    vi, vw = _cell_weights(image, layout, "views", view)
+    li, lw = _cell_weights(image, layout, "lights", light)
+    W, H = layout["resolution"]
+    u = np.mod(uv[:, 0], 1.0)
+    v = np.mod(uv[:, 1], 1.0)
+    out = np.zeros((n, 3))
+    for step_offset, weight in ((0, 1 - t), (1, t)):
+        s = np.minimum(i0 + step_offset, len(ages) - 1)
+        band_y = s * layout["band_height"]
+        for ch in range(3):
+            value = np.zeros(n)
+            for b in range(layout["blocks"]):
+                sx, sy = layout["spatial"][ch][b]
+                spatial = _bilinear(image, sx + 1 + u * W, band_y + sy + 1 + v * H)
+                ax, ay = layout["angular"][ch][b]
+                ang = np.zeros((n, 4))
+                for i in range(3):
+                    for j in range(3):
+                        tap = _fetch(image, ax + li[:, j] + 0.5, band_y + ay + vi[:, i] + 0.5)
+                        ang += (vw[:, i] * lw[:, j])[:, None] * tap
+                value += np.sum(spatial * ang, axis=1)
+            out[:, ch] += weight * value
+    return out.astype(np.float32)

@@ -1,0 +1,68 @@
+"""The renderers' data and arithmetic (tvbtf.format.render_tables), replayed in numpy on the
+very atlas the Blender extension uploads, against the reference decoder."""
+
+import numpy as np
+import pytest
+
+from tvbtf.decode import Decoder
+from tvbtf.directions import dome_subset, spherical_to_vectors
+from tvbtf.format.interp import SphericalInterpolator
+from tvbtf.format.render_tables import atlas_decode, build_atlas, cell_id_map, interpolation_cells, shader_weights
+from tvbtf.package import open_package
+
+
+@pytest.mark.parametrize("dome", ["tiny", "full"])
+def test_cell_lookup_reproduces_the_decoders_weights(dome):
+    d = dome_subset(dome)
+    rows, verts = interpolation_cells(d.vectors, d.triangles)
+    ids = cell_id_map(d.vectors, d.triangles)
+    rng = np.random.default_rng(0)
+    q = spherical_to_vectors(rng.uniform(0, 89, 4000), rng.uniform(0, 360, 4000))
+    q = np.vstack([q, d.vectors])
+    si = SphericalInterpolator(d.vectors, d.triangles)
+    ref_idx, ref_w = si.weights(q)
+    got_idx, got_w = shader_weights(rows, verts, ids, q)
+    dense = lambda idx, w: np.bincount((np.arange(len(q))[:, None] * len(d) + idx).ravel(), w.ravel(),
+                                       minlength=len(q) * len(d)).reshape(len(q), len(d))
+    diff = np.abs(dense(ref_idx, ref_w) - dense(got_idx, got_w)).sum(axis=1)
+    assert np.median(diff) < 1e-9
+    # Within a texel (0.35 degrees) of a cell edge the map may name the neighbouring cell,
+    # whose weights there are off by the distance times the change of slope: small and rare.
+    assert np.percentile(diff, 99) < 0.02 and diff.max() < 0.08
+    np.testing.assert_allclose(dense(got_idx, got_w)[-len(d):], np.eye(len(d)), atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def atlas(random_package):
+    pkg = open_package(random_package)
+    def load(s, ch):
+        f = pkg.factors(s, ch)
+        return f.mean, f.singular_values, f.spatial, f.angular
+    image, layout = build_atlas(pkg.manifest, load, components=5)
+    return pkg, image, layout
+
+
+def test_atlas_decode_agrees_with_the_decoder(atlas):
+    pkg, image, layout = atlas
+    m = pkg.manifest
+    rng = np.random.default_rng(1)
+    n = 3000
+    uv = rng.random((n, 2)) * 3 - 1
+    views = np.vstack([m.views.vectors[rng.integers(len(m.views), size=n // 2)],
+                       spherical_to_vectors(rng.uniform(0, 80, n - n // 2), rng.uniform(0, 360, n - n // 2))])
+    lights = np.vstack([m.lights.vectors[rng.integers(len(m.lights), size=n // 2)],
+                        spherical_to_vectors(rng.uniform(0, 80, n - n // 2), rng.uniform(0, 360, n - n // 2))])
+    ages = rng.uniform(-5, 50, n)
+    want = Decoder(pkg).decode(uv, views, lights, ages)
+    got = atlas_decode(image, layout, uv, views, lights, ages)
+    rel = np.linalg.norm(got - want) / np.linalg.norm(want)
+    assert rel < 2e-3, rel
+    half = n // 2  # measured directions: the cell lookup is exact there
+    np.testing.assert_allclose(got[:half], want[:half], rtol=1e-4, atol=1e-5)
+
+
+def test_atlas_layout_bands_are_identical_per_step(atlas):
+    _, image, layout = atlas
+    assert layout["steps"] == 3 and image.shape[0] >= 3 * layout["band_height"]
+    assert layout["terms"] == 6 and layout["blocks"] == 2
+    assert np.isfinite(image).all()
