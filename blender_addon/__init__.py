@@ -4,9 +4,9 @@ Uses nothing but bpy, mathutils and numpy. The package reader in `tvbtf_format/`
 exact copy of the backend's `tvbtf.format`, placed here by tools/build_extension.py.
 """
 
-from . import operators
+from . import operators, ui
 
-_MODULES = (operators,)
+_MODULES = (operators, ui)
 
 
 def register():

@@ -2,16 +2,18 @@
 
 import bpy
 
-from . import validate_package
+from . import import_package, update_lights, validate_package
 
-classes = (*validate_package.classes,)
+classes = (*validate_package.classes, *import_package.classes, *update_lights.classes)
 
 
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
+    bpy.types.TOPBAR_MT_file_import.append(import_package.menu_import)
 
 
 def unregister():
+    bpy.types.TOPBAR_MT_file_import.remove(import_package.menu_import)
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -1,0 +1,328 @@
+"""The node group that evaluates a package for the scene's lights, in Cycles and EEVEE.
+
+It computes exactly what tvbtf.format.render_tables.atlas_decode computes (the reference
+decoder's interpolation, via the atlas): per light slot, the light direction and distance
+from two helper Empties (light_rig.py), the view and light directions in the tangent frame
+(normal + UV tangent, normalised), the cell lookups and barycentric weights, the 3 x 3
+angular taps and the spatial terms of the two aging steps around Age, and the radiance
+value * E / pi with E the light's irradiance at normal incidence.
+
+Structure, and why:
+- The sum over terms for one colour channel is a node group of its own ("... R/G/B"),
+  instanced per light and aging step: building a node tree from Python slows down with its
+  size (every new link updates the tree), so many small trees build in linear time.
+- Each (light, channel, step) product feeds its own Emission closure, all summed with Add
+  Shader: Cycles compiles each closure's inputs separately, so its SVM stack (a few hundred
+  floats; "out of SVM stack space" renders black) holds one partial sum at a time,
+  however many lights and components there are.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import bpy
+
+GROUP_PREFIX = "TV-BTF "
+
+
+class Graph:
+    """Small helpers that add and link nodes inside one node tree."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        self.nodes = tree.nodes
+        self.links = tree.links
+        self.count = 0
+        self.lookups = 0
+
+    def node(self, kind, **props):
+        n = self.nodes.new(kind)
+        for k, v in props.items():
+            setattr(n, k, v)
+        n.location = (200 * (self.count // 60), -40 * (self.count % 60))
+        self.count += 1
+        return n
+
+    def link(self, out, inp):
+        self.links.new(out, inp)
+
+    def value(self, v):
+        n = self.node("ShaderNodeValue")
+        n.outputs[0].default_value = v
+        return n.outputs[0]
+
+    def math(self, op, a, b=None, c=None, clamp=False):
+        n = self.node("ShaderNodeMath", operation=op, use_clamp=clamp)
+        for i, x in enumerate((a, b, c)):
+            if x is None:
+                continue
+            if isinstance(x, (int, float)):
+                n.inputs[i].default_value = float(x)
+            else:
+                self.link(x, n.inputs[i])
+        return n.outputs[0]
+
+    def vmath(self, op, a, b=None, c=None, out="Vector"):
+        n = self.node("ShaderNodeVectorMath", operation=op)
+        for i, x in enumerate((a, b, c)):
+            if x is None:
+                continue
+            if isinstance(x, (tuple, list)):
+                n.inputs[i].default_value = x
+            else:
+                self.link(x, n.inputs[i])
+        return n.outputs[out] if out == "Value" else n.outputs[0]
+
+    def combine(self, x, y, z=0.0):
+        n = self.node("ShaderNodeCombineXYZ")
+        for i, v in enumerate((x, y, z)):
+            if isinstance(v, (int, float)):
+                n.inputs[i].default_value = float(v)
+            else:
+                self.link(v, n.inputs[i])
+        return n.outputs[0]
+
+    def separate(self, vec):
+        n = self.node("ShaderNodeSeparateXYZ")
+        self.link(vec, n.inputs[0])
+        return n.outputs[0], n.outputs[1], n.outputs[2]
+
+    def dot(self, a, b):
+        return self.vmath("DOT_PRODUCT", a, b, out="Value")
+
+    def normalize(self, v):
+        return self.vmath("NORMALIZE", v)
+
+    def lookup(self, image, x, y, size, linear=False):
+        """(colour socket, alpha socket) of the atlas at texel coordinates (x, y) from the bottom-left."""
+        w, h = size
+        uv = self.combine(self.math("DIVIDE", x, float(w)), self.math("DIVIDE", y, float(h)))
+        tex = self.node("ShaderNodeTexImage", image=image, interpolation="Linear" if linear else "Closest",
+                        extension="EXTEND")
+        self.link(uv, tex.inputs[0])
+        self.lookups += 1
+        return tex.outputs["Color"], tex.outputs["Alpha"]
+
+
+def _new_tree(name: str):
+    old = bpy.data.node_groups.get(name)
+    if old is not None:
+        bpy.data.node_groups.remove(old)
+    return bpy.data.node_groups.new(name, "ShaderNodeTree")
+
+
+BLOCKS_PER_CLOSURE = 4  # 16 terms: the most one closure's inputs may hold on Cycles' SVM stack
+
+
+def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
+    """Node group: channel `ch`'s sum over the terms of `blocks` (four terms each) of spatial
+    x angular, for one aging step (its band's y offset) and one (view, light) pair given as
+    cells and weights."""
+    tree = _new_tree(name)
+    iface = tree.interface
+    for sock in ("View Cells", "View Weights", "Light Cells", "Light Weights"):
+        iface.new_socket(sock, in_out="INPUT", socket_type="NodeSocketVector")
+    for sock in ("U", "V", "Band Y", "Detail"):
+        iface.new_socket(sock, in_out="INPUT", socket_type="NodeSocketFloat")
+    iface.new_socket("Value", in_out="OUTPUT", socket_type="NodeSocketFloat")
+    g = Graph(tree)
+    gin = g.node("NodeGroupInput")
+    gout = g.node("NodeGroupOutput")
+    vi, vw = g.separate(gin.outputs["View Cells"]), g.separate(gin.outputs["View Weights"])
+    li, lw = g.separate(gin.outputs["Light Cells"]), g.separate(gin.outputs["Light Weights"])
+    u, v, band_y, detail = (gin.outputs[k] for k in ("U", "V", "Band Y", "Detail"))
+    atlas = layout["size"]
+    W, H = layout["resolution"]
+    wij = [[g.math("MULTIPLY", vw[i], lw[j]) for j in range(3)] for i in range(3)]
+    rows = [g.math("ADD", vi[i], band_y) for i in range(3)]
+    value = None
+    for b in blocks:
+        ax, ay = layout["angular"][ch][b]
+        acc_c = acc_a = None
+        for i in range(3):
+            y = g.math("ADD", rows[i], ay + 0.5)
+            for j in range(3):
+                col, alpha = g.lookup(image, g.math("ADD", li[j], ax + 0.5), y, atlas)
+                c_term = g.vmath("SCALE", col, None)
+                g.link(wij[i][j], c_term.node.inputs["Scale"])
+                a_term = g.math("MULTIPLY", alpha, wij[i][j])
+                acc_c = c_term if acc_c is None else g.vmath("ADD", acc_c, c_term)
+                acc_a = a_term if acc_a is None else g.math("ADD", acc_a, a_term)
+        sx, sy = layout["spatial"][ch][b]
+        x = g.math("MULTIPLY_ADD", u, float(W), sx + 1.0)
+        y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), sy + 1.0), band_y)
+        col, alpha = g.lookup(image, x, y, atlas, linear=True)
+        terms = list(g.separate(col)) + [alpha]
+        for j in range(4):
+            k = 4 * b + j  # term k (component k - 1) counts min(1, max(0, Detail - k + 1))
+            if k > 0:
+                weight = g.math("MINIMUM", g.math("MAXIMUM", g.math("SUBTRACT", detail, k - 1), 0.0), 1.0)
+                terms[j] = g.math("MULTIPLY", terms[j], weight)
+        dotted = g.math("ADD", g.dot(acc_c, g.combine(*terms[:3])), g.math("MULTIPLY", acc_a, terms[3]))
+        value = dotted if value is None else g.math("ADD", value, dotted)
+    g.link(value, gout.inputs["Value"])
+    tree["tvbtf_lookups"] = g.lookups
+    return tree
+
+
+def _select(g: Graph, values, index):
+    """Piecewise-constant choice values[index] for a float index (0, 1, 2, ...), in math nodes."""
+    out = g.value(float(values[0]))
+    for k in range(1, len(values)):
+        step = g.math("GREATER_THAN", index, k - 0.5)
+        out = g.math("MULTIPLY_ADD", step, float(values[k] - values[k - 1]), out)
+    return out
+
+
+def _to_tangent(g: Graph, vec, T, B, N):
+    x, y, z = g.dot(vec, T), g.dot(vec, B), g.dot(vec, N)
+    z = g.math("MAXIMUM", z, 0.0)
+    return g.normalize(g.combine(x, y, z)), z
+
+
+def _map_coordinates(g: Graph, d):
+    """Azimuthal-equidistant map position of a unit direction (render_tables.map_coordinates)."""
+    x, y, z = g.separate(d)
+    sin_t = g.math("MAXIMUM", g.math("SQRT", g.math("ADD", g.math("MULTIPLY", x, x), g.math("MULTIPLY", y, y))), 1e-9)
+    theta = g.math("ARCCOSINE", g.math("MINIMUM", z, 1.0))
+    scale = g.math("DIVIDE", g.math("MULTIPLY", theta, 2.0 / math.pi), sin_t)
+    return g.math("MULTIPLY", x, scale), g.math("MULTIPLY", y, scale)
+
+
+def _cell_weights(g: Graph, image, layout, key, d):
+    """Vertex indices (3 float sockets) and weights (3 sockets) for a tangent-frame direction."""
+    size = layout["id_map_size"]
+    ix, iy = layout[f"ids_{key}"]
+    cx, cy = layout[f"cells_{key}"]
+    atlas = layout["size"]
+    mx, my = _map_coordinates(g, d)
+    px = g.math("ADD", g.math("MULTIPLY", g.math("ADD", mx, 1.0), size / 2), float(ix))
+    py = g.math("ADD", g.math("MULTIPLY", g.math("ADD", my, 1.0), size / 2), float(iy))
+    cell, _ = g.lookup(image, px, py, atlas)
+    cell_id, _, _ = g.separate(cell)
+    y = g.math("ADD", cell_id, cy + 0.5)
+    rows = [g.lookup(image, cx + k + 0.5, y, atlas)[0] for k in range(4)]
+    w = [g.math("MAXIMUM", g.dot(rows[k], d), 0.0) for k in range(3)]
+    total = g.math("MAXIMUM", g.math("ADD", g.math("ADD", w[0], w[1]), w[2]), 1e-20)
+    weights = [g.math("DIVIDE", wk, total) for wk in w]
+    return list(g.separate(rows[3])), weights
+
+
+def _add_shader(g: Graph, a, b):
+    n = g.node("ShaderNodeAddShader")
+    g.link(a, n.inputs[0])
+    g.link(b, n.inputs[1])
+    return n.outputs[0]
+
+
+def build_group(name: str, image, layout: dict, light_slots: list):
+    """Create (or replace) the node group (and its per-channel groups); returns it.
+
+    light_slots: light_rig.LightSlot objects (a position and an intensity Empty per light)."""
+    n_blocks = layout["blocks"]
+    chunks = [range(b, min(b + BLOCKS_PER_CLOSURE, n_blocks)) for b in range(0, n_blocks, BLOCKS_PER_CLOSURE)]
+    parts = [[channel_group(f"{name} {'RGB'[ch]}{k + 1}", image, layout, ch, chunk) for k, chunk in enumerate(chunks)]
+             for ch in range(3)]
+    tree = _new_tree(name)
+    iface = tree.interface
+    ages = layout["ages"]
+    s_age = iface.new_socket("Age", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_age.default_value = ages[0]
+    s_age.min_value, s_age.max_value = min(ages), max(ages)
+    s_strength = iface.new_socket("Strength", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_strength.default_value = 1.0
+    s_strength.min_value = 0.0
+    s_detail = iface.new_socket("Detail", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_detail.default_value = float(layout["components"])
+    s_detail.min_value, s_detail.max_value = 0.0, float(layout["components"])
+    s_detail.description = "Components the real-time path uses (up to the number baked at import)"
+    iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+    g = Graph(tree)
+    gin = g.node("NodeGroupInput")
+    gout = g.node("NodeGroupOutput")
+    age, strength, detail = gin.outputs["Age"], gin.outputs["Strength"], gin.outputs["Detail"]
+
+    # frame: shading normal, UV tangent made orthonormal, bitangent; the view direction
+    geo = g.node("ShaderNodeNewGeometry")
+    tangent = g.node("ShaderNodeTangent", direction_type="UV_MAP")
+    N = geo.outputs["Normal"]
+    T0 = tangent.outputs["Tangent"]
+    along = g.dot(T0, N)
+    T = g.normalize(g.vmath("SUBTRACT", T0, g.vmath("MULTIPLY", N, g.combine(along, along, along))))
+    B = g.vmath("CROSS_PRODUCT", N, T)
+    view, _ = _to_tangent(g, geo.outputs["Incoming"], T, B, N)
+    u, v, _ = g.separate(g.node("ShaderNodeTexCoord").outputs["UV"])
+    u, v = g.math("FRACT", u), g.math("FRACT", v)
+
+    # the two aging steps around Age and the weight of the later one
+    steps = len(ages)
+    a = g.math("MINIMUM", g.math("MAXIMUM", age, ages[0]), ages[-1])
+    i0 = g.value(0.0)
+    for k in range(1, steps - 1):
+        i0 = g.math("ADD", i0, g.math("GREATER_THAN", a, ages[k] - 1e-9 * max(1.0, abs(ages[k]))))
+    if steps > 1:
+        a0 = _select(g, ages[:-1], i0)
+        a1 = _select(g, ages[1:], i0)
+        t = g.math("DIVIDE", g.math("SUBTRACT", a, a0), g.math("MAXIMUM", g.math("SUBTRACT", a1, a0), 1e-12), clamp=True)
+    else:
+        t = g.value(0.0)
+    band = float(layout["band_height"])
+    band_y = (g.math("MULTIPLY", i0, band), g.math("MULTIPLY", g.math("MINIMUM", g.math("ADD", i0, 1.0), steps - 1), band))
+    step_weight = (g.math("SUBTRACT", 1.0, t), t)
+
+    vi, vw = _cell_weights(g, image, layout, "views", view)
+    view_cells, view_weights = g.combine(*vi), g.combine(*vw)
+    debug = {"view": view, "view_weights": view_weights, "view_cells": view_cells, "normal": N, "tangent": T}
+
+    total = None  # shader socket: the sum of the emissions
+    for slot in light_slots:
+        pos = g.node("ShaderNodeTexCoord", object=slot.position).outputs["Object"]
+        inten_local = g.node("ShaderNodeTexCoord", object=slot.intensity).outputs["Object"]
+        # the intensity Empty sits at (r, g, b) * I in world space: recover that from P - local
+        intensity = g.vmath("SUBTRACT", geo.outputs["Position"], inten_local)
+        to_light = g.vmath("MULTIPLY", pos, (-1.0, -1.0, -1.0))  # the Empty sits at the light
+        dist2 = g.math("MAXIMUM", g.dot(to_light, to_light), 1e-12)
+        light, _ = _to_tangent(g, g.normalize(to_light), T, B, N)
+        lit = g.math("GREATER_THAN", g.dot(to_light, N), 0.0)  # no light from below the surface
+        li, lw = _cell_weights(g, image, layout, "lights", light)
+        light_cells, light_weights = g.combine(*li), g.combine(*lw)
+        debug.setdefault("light", light)
+        debug.setdefault("light_weights", light_weights)
+        # radiance = value * E / pi with E = I / d^2 per colour channel, zero from below
+        irradiance = g.vmath("DIVIDE", intensity, g.combine(dist2, dist2, dist2))
+        scaled = g.vmath("SCALE", irradiance, None)
+        g.link(g.math("MULTIPLY", lit, 1.0 / math.pi), scaled.node.inputs["Scale"])
+        e_rgb = g.separate(scaled)
+        debug.setdefault("irradiance", irradiance)
+        for ch in range(3):
+            for k_step, part in ((k, p) for k in range(2) for p in parts[ch]):
+                node = g.node("ShaderNodeGroup", node_tree=part)
+                for sock, src in (("View Cells", view_cells), ("View Weights", view_weights),
+                                  ("Light Cells", light_cells), ("Light Weights", light_weights),
+                                  ("U", u), ("V", v), ("Band Y", band_y[k_step]), ("Detail", detail)):
+                    g.link(src, node.inputs[sock])
+                value = node.outputs["Value"]
+                debug.setdefault(f"value{ch}{k_step}", g.combine(value, value, value))
+                radiance = g.math("MULTIPLY", g.math("MULTIPLY", value, step_weight[k_step]), e_rgb[ch])
+                rgb = [0.0, 0.0, 0.0]
+                rgb[ch] = radiance
+                emission = g.node("ShaderNodeEmission")
+                g.link(g.combine(*rgb), emission.inputs["Color"])
+                g.link(strength, emission.inputs["Strength"])
+                total = emission.outputs[0] if total is None else _add_shader(g, total, emission.outputs[0])
+    probe = os.environ.get("TVBTF_NODE_PROBE")  # development aid: show an intermediate value
+    if probe in debug:
+        emission = g.node("ShaderNodeEmission")
+        g.link(debug[probe], emission.inputs["Color"])
+        total = emission.outputs[0]
+    if total is None:  # no lights: emit nothing
+        emission = g.node("ShaderNodeEmission")
+        emission.inputs["Strength"].default_value = 0.0
+        total = emission.outputs[0]
+    g.link(total, gout.inputs["Emission"])
+    per_light = 2 * sum(p["tvbtf_lookups"] for ps in parts for p in ps) + 5
+    tree["tvbtf_lookups"] = g.lookups + per_light * len(light_slots)  # texture lookups per shading point
+    tree["tvbtf_lights"] = len(light_slots)
+    return tree

@@ -1,0 +1,23 @@
+"""Rebuild every TV-BTF material's node group for the scene's current lights."""
+
+import bpy
+
+from ..material import rebuild_group, tvbtf_materials
+
+
+class TVBTF_OT_update_lights(bpy.types.Operator):
+    """Make TV-BTF materials respond to the scene's current lights (after adding or removing lights)"""
+
+    bl_idname = "tvbtf.update_lights"
+    bl_label = "Update Lights"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        mats = tvbtf_materials()
+        for mat in mats:
+            rebuild_group(mat, context.scene)
+        self.report({"INFO"}, f"updated {len(mats)} TV-BTF material(s)")
+        return {"FINISHED"}
+
+
+classes = (TVBTF_OT_update_lights,)

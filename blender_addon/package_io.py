@@ -1,0 +1,111 @@
+"""Loading a TV-BTF package into Blender: validation (the vendored reader), EXR pixels through
+Blender's own image loader, and the atlas image the shaders sample.
+
+Uses bpy and numpy only. A package that fails validation raises TvbtfError with the reader's
+message and nothing is added to the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+import zipfile
+
+import bpy
+import numpy as np
+
+from .tvbtf_format.container import open_source, read_manifest
+from .tvbtf_format.errors import PackageError
+from .tvbtf_format.exr_float import write_rgba_float
+from .tvbtf_format.render_tables import build_atlas
+from .tvbtf_format.schema import component_stack_shape, packed_image_size, unpack_components
+
+
+def _image_pixels(path: str, where: str, shape) -> np.ndarray:
+    """(H, W, 4) float32, row 0 at the top (as in the file), of an EXR loaded by Blender."""
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        img.colorspace_settings.name = "Non-Color"
+        w, h = img.size
+        if (h, w) != tuple(shape):
+            raise PackageError(where, f"is {w} x {h} pixels, expected {shape[1]} x {shape[0]}")
+        buf = np.empty(w * h * 4, np.float32)
+        img.pixels.foreach_get(buf)
+    finally:
+        bpy.data.images.remove(img)
+    pixels = buf.reshape(h, w, 4)[::-1]  # Blender stores the bottom row first
+    if not np.isfinite(pixels).all():
+        raise PackageError(where, "holds a non-finite value (NaN or Inf)")
+    return np.ascontiguousarray(pixels)
+
+
+class LoadedPackage:
+    """A validated package extracted to a folder Blender can read images from."""
+
+    def __init__(self, path: str):
+        self.path = path
+        source = open_source(path)
+        try:
+            self.manifest = read_manifest(source, verify=True)
+        finally:
+            source.close()
+        if os.path.isdir(path):
+            self.folder = path
+            self._tmp = None
+        else:
+            # Blender reads images from files: extract the (already validated) members.
+            self._tmp = tempfile.mkdtemp(prefix="tvbtf-")
+            self.folder = self._tmp
+            with zipfile.ZipFile(path) as zf:
+                for ref in self.manifest.files():
+                    target = os.path.join(self.folder, *ref.path.split("/"))
+                    os.makedirs(os.path.dirname(target), exist_ok=True)
+                    with zf.open(ref.path) as src, open(target, "wb") as dst:
+                        shutil.copyfileobj(src, dst)
+                    with open(target, "rb") as f:
+                        if hashlib.sha256(f.read()).hexdigest() != ref.sha256:
+                            raise PackageError(f"{path}!{ref.path}", "SHA-256 does not match manifest.json")
+
+    def factors(self, step: int, channel: int):
+        m = self.manifest
+        entry = m.factor(step, channel)
+        out = {}
+        for role in ("mean", "spatial", "angular"):
+            ref = getattr(entry, role)
+            rows, cols, comps = component_stack_shape(role, m, entry.components)
+            image = _image_pixels(os.path.join(self.folder, *ref.path.split("/")), f"{self.path}!{ref.path}",
+                                  packed_image_size(rows, cols, comps))
+            out[role] = unpack_components(image, rows, comps)
+        return out["mean"][:, :, 0], np.asarray(entry.singular_values), out["spatial"], out["angular"]
+
+    def close(self):
+        if self._tmp:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+def atlas_image(pkg: LoadedPackage, name: str, components: int, save_dir: str | None):
+    """The package's atlas as a float, Non-Color Blender image.
+
+    Written by our own float32 EXR writer (ids and weights need full float; Blender's image
+    saving may pick half floats), next to the .blend (save_dir) or packed into it."""
+    components = max(1, min(components, pkg.manifest.max_components()))
+    pixels, layout = build_atlas(pkg.manifest, pkg.factors, components)
+    folder = save_dir or tempfile.mkdtemp(prefix="tvbtf-atlas-")
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"{bpy.path.clean_name(name)}.exr")
+    write_rgba_float(path, pixels[::-1])  # the atlas is bottom-up, EXR files top-down
+    img = bpy.data.images.load(path, check_existing=False)
+    img.name = name
+    img.colorspace_settings.name = "Non-Color"
+    img.alpha_mode = "CHANNEL_PACKED"
+    if save_dir:
+        try:
+            img.filepath = bpy.path.relpath(path)
+        except ValueError:  # another drive than the .blend: keep the absolute path
+            pass
+    else:
+        img.pack()
+        shutil.rmtree(folder, ignore_errors=True)
+    return img, layout
