@@ -1,4 +1,10 @@
-"""A TV-BTF material: the atlas image, the node group, the material and its Age control."""
+"""A TV-BTF material: the atlas image, the node group, the OSL script, the material and its
+Age control.
+
+The material has two outputs: for EEVEE always the node group; for Cycles the node group
+(path "NODES") or the OSL shader (path "OSL": every baked component, shadow rays; needs
+Cycles' Open Shading Language option, which the render command sets).
+"""
 
 from __future__ import annotations
 
@@ -10,10 +16,12 @@ from . import light_rig, node_builder
 from .package_io import LoadedPackage, atlas_image
 
 AGE_PROPERTY = "tvbtf_age"
+OSL_FILE = os.path.join(os.path.dirname(__file__), "shader_nodes", "tvbtf_btf.osl")
+OSL_TEXT = "tvbtf_btf.osl"
+OSL_LIGHTS = 8  # light slots in the OSL shader
 
 
-def _age_driver(mat, group_node):
-    socket = group_node.inputs["Age"]
+def _drive_from_age(mat, socket, path=f'["{AGE_PROPERTY}"]'):
     socket.driver_remove("default_value")
     fcurve = socket.driver_add("default_value")
     drv = fcurve.driver
@@ -22,24 +30,81 @@ def _age_driver(mat, group_node):
     var.type = "SINGLE_PROP"
     var.targets[0].id_type = "MATERIAL"
     var.targets[0].id = mat
-    var.targets[0].data_path = f'["{AGE_PROPERTY}"]'
+    var.targets[0].data_path = path
+
+
+def osl_text():
+    """The extension's own OSL source as a text datablock (never code from a package)."""
+    text = bpy.data.texts.get(OSL_TEXT)
+    if text is None:
+        text = bpy.data.texts.new(OSL_TEXT)
+    with open(OSL_FILE, encoding="utf-8") as f:
+        source = f.read()
+    if text.as_string() != source:
+        text.clear()
+        text.write(source)
+    return text
+
+
+def _wire_osl(mat, slots):
+    """Connect the Script node to the frame, the age and the light slots."""
+    tree = mat.node_tree
+    script = tree.nodes.get("TV-BTF OSL")
+    if script is None:
+        return
+    nodes, links = tree.nodes, tree.links
+    for node in list(nodes):  # helper nodes of an earlier wiring
+        if node.get("tvbtf_osl_helper"):
+            nodes.remove(node)
+
+    def helper(kind, **props):
+        n = nodes.new(kind)
+        n["tvbtf_osl_helper"] = True
+        n.location = (-700, -200 - 60 * len([x for x in nodes if x.get("tvbtf_osl_helper")]))
+        for k, v in props.items():
+            setattr(n, k, v)
+        return n
+
+    if "Atlas" not in script.inputs:
+        raise RuntimeError("the OSL script has no sockets: Cycles could not compile it (is oslquery available?)")
+    image = bpy.data.images[mat["tvbtf_atlas"]]
+    script.inputs["Atlas"].default_value = bpy.path.abspath(image.filepath)
+    links.new(helper("ShaderNodeTexCoord").outputs["UV"], script.inputs["UV"])
+    links.new(helper("ShaderNodeTangent", direction_type="UV_MAP").outputs["Tangent"], script.inputs["Tangent"])
+    geo = helper("ShaderNodeNewGeometry")
+    links.new(geo.outputs["Incoming"], script.inputs["Incoming"])
+    for k, slot in enumerate(slots[:OSL_LIGHTS], start=1):
+        links.new(helper("ShaderNodeTexCoord", object=slot.position).outputs["Object"], script.inputs[f"Light{k}"])
+        sub = helper("ShaderNodeVectorMath", operation="SUBTRACT")
+        links.new(geo.outputs["Position"], sub.inputs[0])
+        links.new(helper("ShaderNodeTexCoord", object=slot.intensity).outputs["Object"], sub.inputs[1])
+        links.new(sub.outputs[0], script.inputs[f"Intensity{k}"])
+    for k in range(len(slots) + 1, OSL_LIGHTS + 1):
+        script.inputs[f"Intensity{k}"].default_value = (0.0, 0.0, 0.0, 1.0)
+    _drive_from_age(mat, script.inputs["Age"])
+    for name in ("Strength", "Detail"):  # one set of controls: the node group's
+        _drive_from_age(mat, script.inputs[name], f'node_tree.nodes["TV-BTF"].inputs["{name}"].default_value')
 
 
 def rebuild_group(mat, scene=None):
-    """(Re)build the material's node group for the scene's current lights."""
+    """(Re)build the material's node group, and the OSL wiring, for the scene's current lights."""
     scene = scene or bpy.context.scene
     image = bpy.data.images.get(mat["tvbtf_atlas"])
     if image is None:
         raise RuntimeError(f"the atlas image {mat['tvbtf_atlas']!r} of {mat.name!r} is missing")
+    if not image.has_data and not os.path.exists(bpy.path.abspath(image.filepath)):
+        raise RuntimeError(f"the atlas file {image.filepath!r} of {mat.name!r} is missing: import the package again")
     layout = _plain(mat["tvbtf_layout"])
-    slots = light_rig.rig_lights(scene, int(mat.get("tvbtf_max_lights", 4)))
-    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots)
+    max_lights = int(mat.get("tvbtf_max_lights", 4))
+    slots = light_rig.rig_lights(scene, max(max_lights, OSL_LIGHTS if mat.get("tvbtf_cycles_path") == "OSL" else 0))
+    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots[:max_lights])
     node = mat.node_tree.nodes.get("TV-BTF")
     node.node_tree = group
     output = mat.node_tree.nodes.get("TV-BTF output")
     if output is not None:  # a new group's sockets are new: link them again
         mat.node_tree.links.new(node.outputs["Emission"], output.inputs["Surface"])
-    _age_driver(mat, node)
+    _drive_from_age(mat, node.inputs["Age"])
+    _wire_osl(mat, slots)
     return group
 
 
@@ -57,8 +122,13 @@ def _plain(value):
 
 
 def create_material(package_path: str, components: int = 4, max_lights: int = 4, name: str | None = None,
-                    save_dir: str | None = None):
-    """Load and validate a package and build its material; raises TvbtfError before touching the file."""
+                    save_dir: str | None = None, cycles_path: str = "NODES"):
+    """Load and validate a package and build its material; raises TvbtfError before touching the file.
+
+    components: how many the atlas holds (the node path and the OSL shader use them all;
+    the node group's Detail input lowers the node path's count); cycles_path: "NODES" or "OSL"."""
+    if cycles_path not in ("NODES", "OSL"):
+        raise ValueError(f"cycles_path must be NODES or OSL, not {cycles_path!r}")
     pkg = LoadedPackage(package_path)  # validates; raises the reader's message
     try:
         m = pkg.manifest
@@ -76,11 +146,25 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
     out.name = "TV-BTF output"
     group_node = tree.nodes.new("ShaderNodeGroup")
     group_node.name = group_node.label = "TV-BTF"
+    if cycles_path == "OSL":
+        out.target = "EEVEE"
+        osl_out = tree.nodes.new("ShaderNodeOutputMaterial")
+        osl_out.name = "TV-BTF OSL output"
+        osl_out.target = "CYCLES"
+        osl_out.location = (0, -300)
+        script = tree.nodes.new("ShaderNodeScript")
+        script.name = script.label = "TV-BTF OSL"
+        script.mode = "INTERNAL"
+        script.script = osl_text()
+        script.location = (-300, -300)
+        if "Emission" in script.outputs:
+            tree.links.new(script.outputs["Emission"], osl_out.inputs["Surface"])
     mat["tvbtf_package"] = bpy.path.relpath(package_path) if bpy.data.filepath else package_path
     mat["tvbtf_atlas"] = image.name
     mat["tvbtf_group"] = f"{node_builder.GROUP_PREFIX}{name}"
     mat["tvbtf_layout"] = layout
     mat["tvbtf_max_lights"] = max_lights
+    mat["tvbtf_cycles_path"] = cycles_path
     mat["tvbtf_info"] = {
         "material": m.material_name, "unit": m.time_unit, "ages": [s.age for s in m.steps],
         "labels": [s.label for s in m.steps], "components": layout["components"],

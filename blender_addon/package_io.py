@@ -89,23 +89,23 @@ def atlas_image(pkg: LoadedPackage, name: str, components: int, save_dir: str | 
     """The package's atlas as a float, Non-Color Blender image.
 
     Written by our own float32 EXR writer (ids and weights need full float; Blender's image
-    saving may pick half floats), next to the .blend (save_dir) or packed into it."""
+    saving may pick half floats) next to the .blend (save_dir, path stored relative) or, for
+    an unsaved file, into the extension's user folder. Not packed: the OSL shader reads the
+    file itself."""
     components = max(1, min(components, pkg.manifest.max_components()))
     pixels, layout = build_atlas(pkg.manifest, pkg.factors, components)
-    folder = save_dir or tempfile.mkdtemp(prefix="tvbtf-atlas-")
+    folder = save_dir or bpy.utils.extension_path_user(__package__, path="atlases", create=True)
     os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, f"{bpy.path.clean_name(name)}.exr")
+    digest = hashlib.sha256(pixels.tobytes()).hexdigest()[:10]  # re-imports never overwrite an atlas in use
+    path = os.path.join(folder, f"{bpy.path.clean_name(name)}-{digest}.exr")
     write_rgba_float(path, pixels[::-1])  # the atlas is bottom-up, EXR files top-down
     img = bpy.data.images.load(path, check_existing=False)
     img.name = name
     img.colorspace_settings.name = "Non-Color"
     img.alpha_mode = "CHANNEL_PACKED"
-    if save_dir:
+    if bpy.data.filepath:
         try:
             img.filepath = bpy.path.relpath(path)
         except ValueError:  # another drive than the .blend: keep the absolute path
             pass
-    else:
-        img.pack()
-        shutil.rmtree(folder, ignore_errors=True)
     return img, layout

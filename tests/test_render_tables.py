@@ -66,3 +66,24 @@ def test_atlas_layout_bands_are_identical_per_step(atlas):
     assert layout["steps"] == 3 and image.shape[0] >= 3 * layout["band_height"]
     assert layout["terms"] == 6 and layout["blocks"] == 2
     assert np.isfinite(image).all()
+
+
+def test_atlas_directory_row_holds_the_layout(atlas):
+    """The OSL shader reads the layout from the atlas's top row, nothing else: it must say
+    exactly what build_atlas laid out, and atlas_decode driven by it gives the same values."""
+    from tvbtf.format.render_tables import read_directory
+
+    _, image, layout = atlas
+    directory = read_directory(image)
+    for key, value in directory.items():
+        want = layout[key]
+        if isinstance(want, (list, tuple)):
+            want = np.asarray(want).tolist()
+        assert np.asarray(value).tolist() == want, key
+    rng = np.random.default_rng(3)
+    uv = rng.random((200, 2))
+    d = spherical_to_vectors(rng.uniform(0, 80, 200), rng.uniform(0, 360, 200))
+    ages = rng.uniform(0, 40, 200)
+    merged = {**layout, **directory}
+    np.testing.assert_array_equal(atlas_decode(image, merged, uv, d, d[::-1], ages),
+                                  atlas_decode(image, layout, uv, d, d[::-1], ages))

@@ -1,7 +1,7 @@
 """File > Import > TV-BTF, and dropping a .tvbtf onto the viewport."""
 
 import bpy
-from bpy.props import BoolProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..material import create_material
@@ -23,6 +23,12 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
                                         "package, slower; EEVEE compiles slowly above ~8)")
     max_lights: IntProperty(name="Lights", default=4, min=1, max=16,
                             description="How many of the scene's lights (brightest first) the material responds to")
+    cycles_path: EnumProperty(
+        name="Cycles Path", default="NODES",
+        items=(("NODES", "Nodes", "Cycles and EEVEE both use the node group (no shadows from the BTF lights)"),
+               ("OSL", "OSL", "Cycles uses the OSL shader: all lights up to 8, shadow rays; needs Render > "
+                              "Open Shading Language (CPU)")),
+        description="How Cycles reconstructs the material")
     assign: BoolProperty(name="Assign to Selected", default=True,
                          description="Put the material on the selected mesh objects")
 
@@ -31,7 +37,8 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
         if path.endswith("manifest.json"):  # a package folder, picked by its manifest
             path = path[: -len("manifest.json")].rstrip("/\\")
         try:
-            mat = create_material(bpy.path.abspath(path), self.components, self.max_lights)
+            mat = create_material(bpy.path.abspath(path), self.components, self.max_lights,
+                                  cycles_path=self.cycles_path)
         except TvbtfError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

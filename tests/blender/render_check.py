@@ -14,8 +14,10 @@ import tempfile
 import bpy
 import numpy as np
 
-zip_path, package, outdir, cases_json = sys.argv[-5:-1] if sys.argv[-1] in ("CYCLES", "BLENDER_EEVEE") else sys.argv[-4:]
-engine = sys.argv[-1] if sys.argv[-1] in ("CYCLES", "BLENDER_EEVEE") else "CYCLES"
+ENGINES = ("CYCLES", "OSL", "BLENDER_EEVEE")
+zip_path, package, outdir, cases_json = sys.argv[-5:-1] if sys.argv[-1] in ENGINES else sys.argv[-4:]
+path = sys.argv[-1] if sys.argv[-1] in ENGINES else "CYCLES"
+engine = "CYCLES" if path == "OSL" else path
 cases = json.loads(cases_json)
 os.makedirs(outdir, exist_ok=True)
 
@@ -52,6 +54,7 @@ if engine == "CYCLES":
     scene.cycles.filter_width = 0.01
     scene.cycles.device = "CPU"
     scene.cycles.max_bounces = 0
+    scene.cycles.shading_system = path == "OSL"
 else:
     scene.eevee.taa_render_samples = 1
     scene.render.filter_size = 0.0
@@ -66,8 +69,13 @@ scene.world = world
 components = int(os.environ.get("TVBTF_C", "64"))
 import time
 t_import = time.perf_counter()
-result = bpy.ops.tvbtf.import_package(filepath=package, components=components, max_lights=n_lights)
+result = bpy.ops.tvbtf.import_package(filepath=package, components=components, max_lights=n_lights,
+                                      cycles_path="OSL" if path == "OSL" else "NODES")
 mat = plane.data.materials[0]
+if "TVBTF_SHADOWS" in os.environ and "TV-BTF OSL" in mat.node_tree.nodes:
+    mat.node_tree.nodes["TV-BTF OSL"].inputs["Shadows"].default_value = int(os.environ["TVBTF_SHADOWS"])
+if "TVBTF_PROBE" in os.environ:
+    mat.node_tree.nodes["TV-BTF OSL"].inputs["Probe"].default_value = int(os.environ["TVBTF_PROBE"])
 pkg = open_package(package)
 dec = Decoder(pkg, components)
 t_import = time.perf_counter() - t_import

@@ -168,6 +168,8 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
     (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
+    The top row is the directory (layout_directory): the layout as numbers, so a generic
+    shader (the OSL one) reads everything it needs from the image itself.
     """
     m = manifest
     H, W = m.height, m.width
@@ -218,12 +220,59 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
         x, y = shared.place(f"ids {key}", np.repeat(ids[:, :, None], 4, axis=2))
         layout[f"ids_{key}"] = (x, y + band_h * len(bands))
     shared_img = shared.image()
-    image = np.zeros((band_h * len(bands) + shared_img.shape[0], width, 4), np.float32)
+    directory = layout_directory(layout)
+    if len(directory) > width:
+        raise ValueError(f"{len(m.steps)} steps and {blocks} blocks do not fit the atlas directory")
+    rows = band_h * len(bands) + shared_img.shape[0]
+    image = np.zeros((rows + 4, width, 4), np.float32)
     for s, b in enumerate(bands):
         image[s * band_h:s * band_h + b.shape[0]] = b
-    image[band_h * len(bands):] = shared_img
+    image[band_h * len(bands):rows] = shared_img
+    image[-1, :len(directory)] = directory
     layout["size"] = [image.shape[1], image.shape[0]]
     return image, layout
+
+
+DIRECTORY_MAGIC = 7301.0  # first value of the directory row: "this is a TV-BTF atlas"
+
+
+def layout_directory(layout: dict) -> np.ndarray:
+    """(n, 4) float32 texels of the atlas's top row, read by the OSL shader:
+    0: (magic, 1 = directory version, steps, terms)   1: (blocks, id map size, W, H)
+    2: (views, lights, band height, 0)                3: (cells_views x, y, cells_lights x, y)
+    4: (ids_views x, y, ids_lights x, y)
+    5 + ch * blocks + b: (spatial x, y, angular x, y) of channel ch, block b
+    5 + 3 * blocks + s: (age of step s, 0, 0, 0)."""
+    blocks = layout["blocks"]
+    rows = [(DIRECTORY_MAGIC, 1, layout["steps"], layout["terms"]),
+            (blocks, layout["id_map_size"], *layout["resolution"]),
+            (layout["views"], layout["lights"], layout["band_height"], 0),
+            (*layout["cells_views"], *layout["cells_lights"]),
+            (*layout["ids_views"], *layout["ids_lights"])]
+    for ch in range(3):
+        for b in range(blocks):
+            rows.append((*layout["spatial"][ch][b], *layout["angular"][ch][b]))
+    rows += [(age, 0, 0, 0) for age in layout["ages"]]
+    return np.asarray(rows, np.float32)
+
+
+def read_directory(image: np.ndarray) -> dict:
+    """The layout back from an atlas's top row (what the OSL shader reads), for checks."""
+    row = image[-1]
+    if row[0, 0] != DIRECTORY_MAGIC:
+        raise ValueError("not a TV-BTF atlas: no directory in the top row")
+    steps, terms = int(row[0, 2]), int(row[0, 3])
+    blocks, size, W, H = (int(x) for x in row[1])
+    out = {"steps": steps, "terms": terms, "blocks": blocks, "id_map_size": size, "resolution": [W, H],
+           "views": int(row[2, 0]), "lights": int(row[2, 1]), "band_height": int(row[2, 2]),
+           "cells_views": [int(row[3, 0]), int(row[3, 1])], "cells_lights": [int(row[3, 2]), int(row[3, 3])],
+           "ids_views": [int(row[4, 0]), int(row[4, 1])], "ids_lights": [int(row[4, 2]), int(row[4, 3])]}
+    out["spatial"] = [[[int(row[5 + ch * blocks + b, 0]), int(row[5 + ch * blocks + b, 1])] for b in range(blocks)]
+                      for ch in range(3)]
+    out["angular"] = [[[int(row[5 + ch * blocks + b, 2]), int(row[5 + ch * blocks + b, 3])] for b in range(blocks)]
+                      for ch in range(3)]
+    out["ages"] = [float(row[5 + 3 * blocks + s, 0]) for s in range(steps)]
+    return out
 
 
 def _fetch(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
