@@ -13,26 +13,23 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
-# The main job: build a package, inspect it, decode views at several ages, export to Bonn .btf.
+# The main job: simulate small rust and car-paint footage, process each into a package (all
+# stages), measure it against the simulator's ground truth, and render it on a sphere at every
+# measured age and between them (Cycles), with contact sheets; everything lands in $(DEMO)/.
 demo: $(STAMP)
 	mkdir -p $(DEMO)
-	$(BIN)/tvbtf simulate $(DEMO)/footage --material rust --dome tiny --resolution 16 --steps 3 --overwrite
-	$(BIN)/tvbtf calibrate $(DEMO)/footage --json > $(DEMO)/calibration-summary.json
-	$(BIN)/tvbtf register $(DEMO)/footage --resolution 16
-	rm -rf $(DEMO)/rectified
-	$(BIN)/tvbtf rectify $(DEMO)/footage $(DEMO)/rectified --resolution 16 --json > $(DEMO)/rectify-summary.json
-	$(BIN)/tvbtf montage $(DEMO)/footage $(DEMO)/footage-across-ages.png --camera 3 --light 8 --rectified $(DEMO)/rectified
-	$(BIN)/tvbtf process $(DEMO)/footage $(DEMO)/rust-from-footage.tvbtf --resolution 16 --components 32 --overwrite
-	$(BIN)/tvbtf eval $(DEMO)/rust-from-footage.tvbtf --reference $(DEMO)/footage --plots $(DEMO)/plots --json > $(DEMO)/eval.json
-	$(BIN)/tvbtf synth $(DEMO)/rust.tvbtf --material rust --resolution 64 --components 16 --dome full --overwrite
-	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
-	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf --json > $(DEMO)/info.json
-	for age in 0 10 25 40 70; do \
-	  $(BIN)/tvbtf decode $(DEMO)/rust.tvbtf --view 30,90 --light 45,0 --age $$age \
-	    --out $(DEMO)/age-$$age.png --overwrite || exit 1; \
+	for m in rust carpaint; do \
+	  $(BIN)/tvbtf simulate $(DEMO)/$$m-footage --material $$m --dome tiny --resolution 32 --exposures 2 --overwrite || exit 1; \
+	  $(BIN)/tvbtf process $(DEMO)/$$m-footage $(DEMO)/$$m.tvbtf --resolution 32 --components 16 --overwrite || exit 1; \
+	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --reference $(DEMO)/$$m-footage --plots $(DEMO)/$$m-plots --json > $(DEMO)/$$m-eval.json || exit 1; \
+	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 1 --samples 16 \
+	    --resolution 192x192 --components 12 --json > $(DEMO)/$$m-render.json || exit 1; \
 	done
+	$(BIN)/tvbtf montage $(DEMO)/rust-footage $(DEMO)/rust-footage-across-ages.png --camera 3 --light 8
+	$(BIN)/python tools/stack_sheets.py $(DEMO)/contact_sheet.png $(DEMO)/rust-sphere/contact_sheet.png $(DEMO)/carpaint-sphere/contact_sheet.png
+	$(BIN)/tvbtf info $(DEMO)/rust.tvbtf
 	$(BIN)/tvbtf export-btf $(DEMO)/rust.tvbtf $(DEMO)/rust-step2.btf --step 2 --overwrite
-	@echo "demo output in $(DEMO)/"
+	@echo "demo output in $(DEMO)/ (contact_sheet.png: both materials across their ages)"
 
 # The whole test suite, then the Blender extension validated and zipped.
 test: $(STAMP)

@@ -548,6 +548,89 @@ def evaluate(
                      + (f", {raw:.1f} : 1 vs raw footage" if raw else ""))
 
 
+def _theta_phi(text: str, option: str) -> tuple[float, float]:
+    try:
+        theta, phi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise TvbtfError(option, f"{text!r} is not THETA,PHI in degrees (e.g. 60,-90)") from None
+    if not (np.isfinite(theta) and np.isfinite(phi)) or not 0 <= theta < 90:
+        raise TvbtfError(option, f"{text!r}: theta must be finite and in [0, 90) degrees")
+    return theta, phi
+
+
+@app.command()
+def render(
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
+    outdir: Path = typer.Argument(..., help="Folder for the frames (EXR and PNG), contact_sheet.png, render.json."),
+    scene: str = typer.Option("sphere", help="sphere, plane or shaderball."),
+    ages: Optional[str] = typer.Option(None, help="Comma-separated ages (default: the measured ones)."),
+    between: int = typer.Option(0, min=0, max=16, help="Also render this many ages evenly between measured ones."),
+    engine: str = typer.Option("cycles", help="cycles (node path), osl (Cycles with the OSL shader) or eevee."),
+    samples: int = typer.Option(16, min=1, max=4096, help="Samples per pixel."),
+    resolution: str = typer.Option("256x256", help="WxH in pixels."),
+    camera_dir: str = typer.Option("60,-90", help="Camera direction THETA,PHI in degrees."),
+    light_dir: str = typer.Option("45,-40", help="Key light direction THETA,PHI in degrees."),
+    components: int = typer.Option(8, min=1, max=64, help="Components baked for the renderer."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+):
+    """Render a package headless (bpy module, the extension's own code) at several ages."""
+    from .blender_render import blender_output_to_stderr, render_package
+    from .package import open_package
+
+    open_package(package)  # validate before starting Blender
+    try:
+        size = tuple(int(x) for x in resolution.lower().split("x"))
+        assert len(size) == 2 and all(8 <= x <= 8192 for x in size)
+    except (ValueError, AssertionError):
+        raise TvbtfError("--resolution", f"{resolution!r} is not WxH with sides 8..8192") from None
+    age_list = None
+    if ages:
+        try:
+            age_list = [float(a) for a in ages.split(",")]
+        except ValueError:
+            raise TvbtfError("--ages", f"{ages!r} is not a comma-separated list of numbers") from None
+        if not all(np.isfinite(age_list)):
+            raise TvbtfError("--ages", f"{ages!r} holds a non-finite age")
+    if between:
+        measured = sorted(age_list or [float(st.age) for st in open_package(package).manifest.steps])
+        age_list = [float(a) for lo, hi in zip(measured, measured[1:])
+                    for a in np.linspace(lo, hi, between + 2)[:-1]] + [measured[-1]]
+        age_list = [round(a, 6) for a in age_list]
+    with blender_output_to_stderr():
+        report = render_package(package, outdir, scene, age_list, engine, samples, size,
+                                _theta_phi(camera_dir, "--camera-dir"), _theta_phi(light_dir, "--light-dir"),
+                                components)
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        _console().print(f"rendered {len(report['ages'])} frames into {outdir} ({engine}, "
+                         f"{sum(report['render_s']):.1f} s): {outdir / 'contact_sheet.png'}")
+
+
+@app.command()
+def fidelity(
+    engine: str = typer.Option("cycles", help="cycles, osl or eevee."),
+    outdir: Optional[Path] = typer.Option(None, help="Folder for the test renders (default: a temporary one)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+):
+    """Self-check of the renderer on this install: a Lambertian package vs a Diffuse BSDF
+    (lambert_rel_err) and a flat sample vs the reference decoder (decoder_rel_rmse)."""
+    import tempfile
+
+    from .blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
+
+    if engine not in ENGINES:
+        raise TvbtfError("--engine", f"{engine!r} is not one of {', '.join(ENGINES)}")
+    folder = outdir or Path(tempfile.mkdtemp(prefix="tvbtf-fidelity-"))
+    with blender_output_to_stderr():
+        report = run_fidelity(engine, folder)
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        _console().print(f"{engine}: Lambertian vs Diffuse BSDF {100 * report['lambert_rel_err']:.2f} %, "
+                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case); renders in {folder}")
+
+
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass

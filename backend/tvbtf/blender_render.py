@@ -1,0 +1,430 @@
+"""Headless renders of packages with the bpy module and the extension's own code:
+`tvbtf render` (frames at several ages and a contact sheet) and `tvbtf fidelity` (the
+renderer's self-check against a plain Diffuse BSDF and against the reference decoder).
+
+Only this module needs bpy; it is imported by those two commands alone. The extension is
+staged from the repository's blender_addon/ + shader_nodes/ + tvbtf.format (exactly what
+tools/build_extension.py zips) and enabled from there, so what renders is what ships.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .format.errors import TvbtfError
+
+ROOT = Path(__file__).resolve().parents[2]
+ENGINES = ("cycles", "osl", "eevee")
+SCENES = ("sphere", "plane", "shaderball")
+_EXT_MODULE = "tvbtf_local"
+
+
+class blender_output_to_stderr:
+    """Blender prints progress to file descriptor 1 from C; send it to stderr so that a
+    command's --json output on stdout stays parseable."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        return False
+
+
+def _bpy():
+    try:
+        import bpy
+    except ImportError as e:
+        raise TvbtfError("bpy", f"the Blender module is not installed ({e}); pip install bpy==5.0.1") from e
+    return bpy
+
+
+# ----------------------------------------------------------------------------- set-up
+
+
+def stage_extension(out: Path) -> Path:
+    """Copy the extension's sources into out/tvbtf (as the built zip holds them)."""
+    addon = ROOT / "blender_addon"
+    if not addon.is_dir():
+        raise TvbtfError(str(addon), "the Blender extension's sources are not there (a source checkout is needed)")
+    staging = out / "tvbtf"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".*")
+    shutil.copytree(addon, staging, ignore=ignore)
+    shutil.copytree(ROOT / "shader_nodes", staging / "shader_nodes", ignore=ignore)
+    shutil.copytree(ROOT / "backend" / "tvbtf" / "format", staging / "tvbtf_format", ignore=ignore)
+    return staging
+
+
+def reset_blender(engine: str, samples: int, resolution: tuple[int, int]):
+    """An empty scene with the extension enabled and colour management for measurement
+    (Standard view transform, float EXR output, no denoising, no film filter blur)."""
+    if engine not in ENGINES:
+        raise TvbtfError("--engine", f"{engine!r} is not one of {', '.join(ENGINES)}")
+    bpy = _bpy()
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    repo_dir = Path(tempfile.mkdtemp(prefix="tvbtf-ext-"))
+    stage_extension(repo_dir)
+    prefs = bpy.context.preferences.extensions
+    if _EXT_MODULE not in [r.module for r in prefs.repos]:
+        prefs.repos.new(name=_EXT_MODULE, module=_EXT_MODULE, custom_directory=str(repo_dir), source="USER")
+    else:
+        next(r for r in prefs.repos if r.module == _EXT_MODULE).custom_directory = str(repo_dir)
+    addon_utils.enable(f"bl_ext.{_EXT_MODULE}.tvbtf", default_set=True)
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y = resolution
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.image_settings.color_depth = "32"
+    if engine in ("cycles", "osl"):
+        scene.render.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        scene.cycles.samples = samples
+        scene.cycles.use_denoising = False
+        scene.cycles.shading_system = engine == "osl"
+    else:
+        scene.render.engine = "BLENDER_EEVEE"
+        scene.eevee.taa_render_samples = samples
+    world = bpy.data.worlds.new("black")
+    world.color = (0.0, 0.0, 0.0)
+    if world.node_tree is not None:  # 5.0 gives new worlds a grey Background node
+        for node in world.node_tree.nodes:
+            if node.type == "BACKGROUND":
+                node.inputs["Strength"].default_value = 0.0
+    scene.world = world
+    return scene
+
+
+def _sharp_pixels(scene):
+    """One sample per pixel centre, no filter: pixel values comparable with a decoder."""
+    if scene.render.engine == "CYCLES":
+        scene.cycles.samples = 1
+        scene.cycles.pixel_filter_type = "BOX"
+        scene.cycles.filter_width = 0.01
+        scene.cycles.max_bounces = 0
+    else:
+        scene.eevee.taa_render_samples = 1
+        scene.render.filter_size = 0.0
+
+
+def import_package(package: Path, components: int, lights: int, engine: str, name: str | None = None):
+    bpy = _bpy()
+    from bl_ext.tvbtf_local.tvbtf.material import create_material  # the extension's own code
+
+    return create_material(str(package), components=components, max_lights=lights, name=name,
+                           save_dir=tempfile.mkdtemp(prefix="tvbtf-atlas-"),
+                           cycles_path="OSL" if engine == "osl" else "NODES")
+
+
+def _assign(obj, mat):
+    if obj.data.materials:
+        obj.data.materials[0] = mat
+    else:
+        obj.data.materials.append(mat)
+
+
+def _direction(theta_deg: float, phi_deg: float):
+    t, p = math.radians(theta_deg), math.radians(phi_deg)
+    return (math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t))
+
+
+def _aim(obj, direction, distance: float, target=(0.0, 0.0, 0.0), track="-Z"):
+    from mathutils import Vector
+
+    d = Vector(direction).normalized()
+    obj.location = Vector(target) + d * distance
+    obj.rotation_mode = "QUATERNION"
+    obj.rotation_quaternion = (-d).to_track_quat(track, "Y") if track == "-Z" else d.to_track_quat("Z", "Y")
+
+
+def build_scene(kind: str, camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0), light_power: float = 1000.0):
+    """The demo scenes: a UV sphere, a flat square, or a shader ball (sphere on a pedestal);
+    a perspective camera and a point light from the given (theta, phi) in degrees."""
+    if kind not in SCENES:
+        raise TvbtfError("--scene", f"{kind!r} is not one of {', '.join(SCENES)}")
+    bpy = _bpy()
+    scene = bpy.context.scene
+    objects = []
+    if kind in ("sphere", "shaderball"):
+        bpy.ops.mesh.primitive_uv_sphere_add(segments=96, ring_count=48, radius=1.0)
+        ball = bpy.context.active_object
+        bpy.ops.object.shade_smooth()
+        objects.append(ball)
+        if kind == "shaderball":
+            ball.location.z = 1.0
+            bpy.ops.mesh.primitive_cylinder_add(vertices=64, radius=0.7, depth=0.3, location=(0, 0, -0.15 + 0.15))
+            pedestal = bpy.context.active_object
+            grey = bpy.data.materials.new("pedestal")
+            grey.diffuse_color = (0.18, 0.18, 0.18, 1.0)
+            pedestal.data.materials.append(grey)
+    else:
+        bpy.ops.mesh.primitive_plane_add(size=2.0)
+        objects.append(bpy.context.active_object)
+    target = (0.0, 0.0, 1.0 if kind == "shaderball" else 0.0)
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.data.lens = 85.0
+    _aim(cam, _direction(*camera_dir), 7.5 if kind != "plane" else 6.5, target)
+    scene.camera = cam
+    light = bpy.data.objects.new("Key", bpy.data.lights.new("Key", "POINT"))
+    light.data.energy = light_power
+    light.data.shadow_soft_size = 0.0
+    scene.collection.objects.link(light)
+    _aim(light, _direction(*light_dir), 6.0, target, track="Z")
+    return objects
+
+
+# ----------------------------------------------------------------------------- reading renders
+
+
+def _render_pixels(path: str) -> np.ndarray:
+    """(H, W, 3) float32, top row first, of a rendered EXR (read back through Blender)."""
+    bpy = _bpy()
+    img = bpy.data.images.load(path, check_existing=False)
+    w, h = img.size
+    buf = np.empty(w * h * 4, np.float32)
+    img.pixels.foreach_get(buf)
+    bpy.data.images.remove(img)
+    return buf.reshape(h, w, 4)[::-1, :, :3].copy()
+
+
+def _render(scene, path: str) -> tuple[np.ndarray, float]:
+    bpy = _bpy()
+    scene.render.filepath = path
+    t0 = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    return _render_pixels(path), time.perf_counter() - t0
+
+
+def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
+    import cv2
+
+    from .images import linear_to_srgb8
+
+    if exposure is None:
+        exposure = 1.0 / max(float(np.percentile(image, 99.5)), 1e-9)
+    cv2.imwrite(str(path), linear_to_srgb8(np.clip(image * exposure, 0, 1))[:, :, ::-1])
+    return exposure
+
+
+# ----------------------------------------------------------------------------- tvbtf render
+
+
+def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
+                   samples: int = 16, resolution=(256, 256), camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0),
+                   components: int = 8, lights: int = 4, label: str | None = None) -> dict:
+    """Render `package` at each age; writes frame EXRs and PNGs (one exposure for all ages),
+    contact_sheet.png and render.json into outdir. Returns the report."""
+    from .package import open_package
+
+    manifest = open_package(package).manifest
+    measured = [float(s.age) for s in manifest.steps]
+    ages = measured if not ages else [float(a) for a in ages]
+    outdir.mkdir(parents=True, exist_ok=True)
+    scene = reset_blender(engine, samples, resolution)
+    objects = build_scene(scene_kind, camera_dir, light_dir)
+    t0 = time.perf_counter()
+    mat = import_package(package, components, lights, engine)
+    import_s = time.perf_counter() - t0
+    for obj in objects:
+        _assign(obj, mat)
+    frames, times = [], []
+    for age in ages:
+        mat["tvbtf_age"] = age
+        pixels, seconds = _render(scene, str(outdir / f"frame_{age:g}.exr"))
+        frames.append(pixels)
+        times.append(seconds)
+    exposure = 1.0 / max(float(np.percentile(np.stack(frames), 99.5)), 1e-9)
+    for age, pixels in zip(ages, frames):
+        _png(outdir / f"frame_{age:g}.png", pixels, exposure)
+    unit = manifest.time_unit
+    title = label or manifest.material_name
+    sheet = contact_sheet([outdir / f"frame_{a:g}.png" for a in ages],
+                          [f"{title} {a:g} {unit}" + ("" if a in measured else " (interp.)") for a in ages])
+    import cv2
+
+    cv2.imwrite(str(outdir / "contact_sheet.png"), sheet)
+    report = {"package": str(package), "engine": engine, "scene": scene_kind, "ages": ages, "measured_ages": measured,
+              "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
+              "import_s": import_s, "render_s": times, "exposure": exposure,
+              "lookups_per_point": int(_bpy().data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])}
+    (outdir / "render.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def contact_sheet(pngs, labels, tile: int | None = None) -> np.ndarray:
+    """Frames side by side with a label under each (BGR uint8)."""
+    import cv2
+
+    images = [cv2.imread(str(p)) for p in pngs]
+    h, w = images[0].shape[:2]
+    if tile:
+        images = [cv2.resize(im, (tile, tile * h // w), interpolation=cv2.INTER_AREA) for im in images]
+        h, w = images[0].shape[:2]
+    band = max(18, h // 10)
+    cells = []
+    for im, text in zip(images, labels):
+        cell = np.zeros((h + band, w, 3), np.uint8)
+        cell[:h] = im
+        scale = band / 40.0
+        size, _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        cv2.putText(cell, text, (max(2, (w - size[0]) // 2), h + int(band * 0.7)), cv2.FONT_HERSHEY_SIMPLEX,
+                    scale, (235, 235, 235), 1, cv2.LINE_AA)
+        cells.append(cell)
+    return np.concatenate(cells, axis=1)
+
+
+# ----------------------------------------------------------------------------- tvbtf fidelity
+
+
+def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: int = 96) -> dict:
+    """A package made from a Lambertian of `albedo` and a Diffuse BSDF of that albedo, same
+    point light and camera: relative RMSE of the BTF render against the Diffuse one."""
+    from .directions import dome_subset
+    from .materials import make_material
+    from .package import write_package
+    from .synth import synth_content
+
+    bpy = _bpy()
+    pkg_path = workdir / "lambert.tvbtf"
+    if not pkg_path.exists():
+        model = make_material("lambert", 4, albedo=albedo, ages=(0.0,))
+        d = dome_subset("full")
+        write_package(pkg_path, synth_content(model, (0.0,), d, d, 2), overwrite=True)
+    scene = reset_blender(engine, 1, (resolution, resolution))
+    _sharp_pixels(scene)
+    # a square seen from 35 degrees under a point light 50 degrees off the normal: every
+    # light direction within the measured cap (75 degrees), both sides of the square lit unevenly
+    plane = build_scene("plane", camera_dir=(35.0, -90.0), light_dir=(50.0, 30.0), light_power=500.0)[0]
+    reference = bpy.data.materials.new("diffuse")
+    reference.use_nodes = True
+    bsdf = reference.node_tree.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    out = next(n for n in reference.node_tree.nodes if n.type == "OUTPUT_MATERIAL")
+    reference.node_tree.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    _assign(plane, reference)
+    want, _ = _render(scene, str(workdir / f"lambert_diffuse_{engine}.exr"))
+    mat = import_package(pkg_path, 2, 1, engine)
+    _assign(plane, mat)
+    got, _ = _render(scene, str(workdir / f"lambert_btf_{engine}.exr"))
+    inside = want.mean(axis=2) > 0.02 * want.max()
+    exposure = _png(workdir / f"lambert_diffuse_{engine}.png", want)
+    _png(workdir / f"lambert_btf_{engine}.png", got, exposure)
+    err = float(np.linalg.norm(got[inside] - want[inside]) / np.linalg.norm(want[inside]))
+    return {"lambert_rel_err": err, "scale": float(got[inside].sum() / want[inside].sum()),
+            "pixels": int(inside.sum())}
+
+
+DECODER_CASES = (  # (view theta, phi), (light theta, phi), age: measured and in-between
+    ((0.0, 0.0), (30.0, 0.0), 0.0),
+    ((37.5, 30.0), (52.5, -120.0), 10.0),
+    ((20.0, 71.0), (41.0, 200.0), 25.0),
+    ((55.0, 160.0), (33.0, 12.0), 40.0),
+    ((10.0, -35.0), (62.0, 95.0), 33.3),
+)
+
+
+def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
+    """A flat sample seen by an orthographic camera under a sun, each pixel compared with the
+    reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
+    from mathutils import Vector
+
+    from .decode import Decoder
+    from .directions import dome_subset, spherical_to_vectors
+    from .materials import make_material
+    from .package import open_package, write_package
+    from .synth import synth_content
+
+    bpy = _bpy()
+    pkg_path = workdir / "rust.tvbtf"
+    if not pkg_path.exists():
+        model = make_material("rust", 24, seed=3, ages=(0.0, 20.0, 40.0))
+        d = dome_subset("small")
+        write_package(pkg_path, synth_content(model, (0.0, 20.0, 40.0), d, d, components), overwrite=True)
+    scene = reset_blender(engine, 1, (resolution, resolution))
+    _sharp_pixels(scene)
+    bpy.ops.mesh.primitive_plane_add(size=2.0)
+    plane = bpy.context.active_object
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
+    sun.data.energy = 3.0
+    sun.data.angle = 0.0
+    scene.collection.objects.link(sun)
+    cam = bpy.data.objects.new("Ortho", bpy.data.cameras.new("Ortho"))
+    cam.data.type = "ORTHO"
+    cam.data.ortho_scale = 2.2
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    mat = import_package(pkg_path, components, 1, engine)
+    _assign(plane, mat)
+    dec = Decoder(open_package(pkg_path), components)
+    cases = []
+    for k, (view, light, age) in enumerate(DECODER_CASES):
+        v = spherical_to_vectors(*view)[0]
+        l_dir = spherical_to_vectors(*light)[0]
+        cam.location = Vector(v) * 5.0
+        cam.rotation_mode = "QUATERNION"
+        cam.rotation_quaternion = (-Vector(v)).to_track_quat("-Z", "Y")
+        sun.rotation_mode = "QUATERNION"
+        sun.rotation_quaternion = Vector(l_dir).to_track_quat("Z", "Y")  # a sun shines along its -Z
+        mat["tvbtf_age"] = float(age)
+        bpy.ops.tvbtf.update_lights()
+        got, _ = _render(scene, str(workdir / f"decoder_{engine}_case{k}.exr"))
+        # where each pixel's ray meets the plane (orthographic: parallel rays along -v)
+        M = np.array(cam.matrix_world)
+        right, up, origin = M[:3, 0], M[:3, 1], M[:3, 3]
+        s = (np.arange(resolution) + 0.5) / resolution - 0.5
+        X, Y = np.meshgrid(s, -s)
+        P = origin + (X[..., None] * right + Y[..., None] * up) * cam.data.ortho_scale
+        hit = P - (P[..., 2] / v[2])[..., None] * v
+        uv = (hit[..., :2] + 1.0) / 2.0
+        inside = _erode((uv > 0.01).all(-1) & (uv < 0.99).all(-1), 2)
+        want = np.zeros_like(got)
+        want[inside] = dec.decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+        exposure = _png(workdir / f"decoder_{engine}_case{k}_decoder.png", want)
+        _png(workdir / f"decoder_{engine}_case{k}_render.png", got, exposure)
+        rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
+        cases.append({"view": view, "light": light, "age": age, "rel_rmse": rel, "pixels": int(inside.sum())})
+    return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
+
+
+def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
+    """Drop pixels within `pixels` of the mask's border: a rasteriser shades edge pixels of the
+    square at points its geometry interpolation extrapolates, which no decoder query matches."""
+    out = mask.copy()
+    for _ in range(pixels):
+        inner = out.copy()
+        inner[1:] &= out[:-1]
+        inner[:-1] &= out[1:]
+        inner[:, 1:] &= out[:, :-1]
+        inner[:, :-1] &= out[:, 1:]
+        out = inner
+    return out
+
+
+def fidelity(engine: str, workdir: Path) -> dict:
+    workdir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    lam = lambert_check(workdir, engine)
+    dec = decoder_check(workdir, engine)
+    report = {"engine": engine, "lambert_rel_err": lam["lambert_rel_err"], "decoder_rel_rmse": dec["decoder_rel_rmse"],
+              "lambert": lam, "decoder": dec, "seconds": time.perf_counter() - t0, "images": str(workdir)}
+    (workdir / f"fidelity_{engine}.json").write_text(json.dumps(report, indent=1))
+    return report

@@ -1,0 +1,68 @@
+"""Run with the bpy module: what an artist does with the add-on, reported as one JSON line.
+
+argv: GOOD_PACKAGE BAD_PACKAGE WORKDIR
+"""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import bpy
+
+from tvbtf.blender_render import _render, build_scene, reset_blender
+
+good, bad, work = sys.argv[-3:]
+work = Path(work)
+out = {}
+scene = reset_blender("cycles", 1, (48, 48))
+sphere = build_scene("sphere")[0]
+sphere.select_set(True)
+bpy.context.view_layer.objects.active = sphere
+before = (len(bpy.data.materials), len(bpy.data.images), len(bpy.data.node_groups), len(bpy.data.objects))
+try:
+    res = bpy.ops.tvbtf.import_package(filepath=bad)
+    out["bad"] = sorted(res)
+except RuntimeError as e:  # operators that report ERROR raise in background mode
+    out["bad"] = ["CANCELLED"]
+    out["bad_message"] = str(e)
+out["untouched"] = before == (len(bpy.data.materials), len(bpy.data.images), len(bpy.data.node_groups),
+                              len(bpy.data.objects))
+
+out["good"] = sorted(bpy.ops.tvbtf.import_package(filepath=good, components=3))
+mat = sphere.data.materials[0]
+out["material"] = mat.name
+ui = mat.id_properties_ui("tvbtf_age").as_dict()
+out["age_ui"] = {k: ui.get(k) for k in ("min", "max", "description")}
+group = mat.node_tree.nodes["TV-BTF"]
+out["group_age_range"] = [group.node_tree.interface.items_tree["Age"].min_value,
+                          group.node_tree.interface.items_tree["Age"].max_value]
+out["lights_before"] = int(group.node_tree["tvbtf_lights"])
+
+# keyframed Age drives the node input
+mat["tvbtf_age"] = 0.0
+mat.keyframe_insert('["tvbtf_age"]', frame=1)
+mat["tvbtf_age"] = 40.0
+mat.keyframe_insert('["tvbtf_age"]', frame=11)
+scene.frame_set(6)
+out["age_at_frame_6"] = group.inputs["Age"].default_value
+
+# a light added later is picked up by Update Lights
+fill = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "SPOT"))
+fill.location = (-3, -3, 4)
+scene.collection.objects.link(fill)
+out["update"] = sorted(bpy.ops.tvbtf.update_lights())
+out["lights_after"] = int(mat.node_tree.nodes["TV-BTF"].node_tree["tvbtf_lights"])
+
+# save, reload, render the same pixels
+first, _ = _render(scene, str(work / "before_save.exr"))
+blend = work / "scene.blend"
+bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+atlas = bpy.data.images[mat["tvbtf_atlas"]]
+out["atlas_path"] = atlas.filepath
+bpy.ops.wm.open_mainfile(filepath=str(blend))
+scene = bpy.context.scene
+second, _ = _render(scene, str(work / "after_reload.exr"))
+out["reload_max_abs_diff"] = float(abs(first - second).max())
+out["reload_mean"] = float(first.mean())
+print("RESULT " + json.dumps(out))

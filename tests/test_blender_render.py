@@ -1,0 +1,97 @@
+"""Renders through the bpy module with the extension's own code, held to ground truth:
+a Lambertian package against Blender's Diffuse BSDF (absolute scale of light power, falloff
+and colour), and a flat sample against the reference decoder pixel by pixel (Cycles nodes
+and OSL). Every render is kept under test-output/ for a person to look at."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy (Blender module) not installed")
+OUTPUT = ROOT / "test-output"
+
+
+def tvbtf(*args, timeout=900):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    return subprocess.run([sys.executable, "-m", "tvbtf.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@needs_bpy
+@pytest.mark.parametrize("engine", ["cycles", "osl"])
+def test_fidelity_lambert_and_decoder(engine):
+    out = OUTPUT / f"fidelity_{engine}"
+    proc = tvbtf("fidelity", "--engine", engine, "--outdir", out, "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    # 1 %: what remains is the decoder's own barycentric interpolation of cos(theta) over the
+    # 151-direction dome (about 0.6 % at 50 degrees), not the renderer's scale
+    assert report["lambert_rel_err"] < 0.01, report["lambert"]
+    assert abs(report["lambert"]["scale"] - 1) < 0.01, report["lambert"]
+    # the shader does the decoder's arithmetic on float32 tables: far inside 1 %
+    assert report["decoder_rel_rmse"] < 0.01, report["decoder"]
+    assert all(c["pixels"] > 2000 for c in report["decoder"]["cases"])
+    assert (out / f"lambert_btf_{engine}.png").exists() and (out / f"decoder_{engine}_case0_render.png").exists()
+
+
+@needs_bpy
+def test_render_command_frames_between_measured_ages(tmp_path):
+    pkg = tmp_path / "rust.tvbtf"
+    proc = tvbtf("synth", pkg, "--material", "rust", "--dome", "tiny", "--resolution", "24", "--components", "4")
+    assert proc.returncode == 0, proc.stderr
+    out = OUTPUT / "render_sphere"
+    proc = tvbtf("render", pkg, out, "--scene", "sphere", "--ages", "0,15,70", "--samples", "2",
+                 "--resolution", "64x64", "--components", "4", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    assert report["ages"] == [0.0, 15.0, 70.0]
+    import cv2
+    import numpy as np
+
+    frames = [cv2.imread(str(out / f"frame_{a:g}.png")).astype(float) for a in (0, 15, 70)]
+    assert all(f.shape == (64, 64, 3) for f in frames)
+    # the sphere is lit (not black) and the aged frame differs from the fresh one
+    assert all(f[20:44, 20:44].mean() > 10 for f in frames)
+    assert np.abs(frames[2] - frames[0]).mean() > 3
+    sheet = cv2.imread(str(out / "contact_sheet.png"))
+    assert sheet.shape[1] == 3 * 64
+    for a in (0, 15, 70):
+        assert (out / f"frame_{a:g}.exr").stat().st_size > 0
+
+
+@needs_bpy
+def test_render_refuses_bad_options(tmp_path, random_zip):
+    proc = tvbtf("render", random_zip, tmp_path / "o", "--engine", "povray")
+    assert proc.returncode == 2 and "--engine" in proc.stderr and "Traceback" not in proc.stderr
+    proc = tvbtf("render", random_zip, tmp_path / "o", "--resolution", "big")
+    assert proc.returncode == 2 and "--resolution" in proc.stderr
+    proc = tvbtf("render", tmp_path / "missing.tvbtf", tmp_path / "o")
+    assert proc.returncode == 2 and "missing.tvbtf" in proc.stderr
+
+
+@needs_bpy
+def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
+    bad = tmp_path / "broken.tvbtf"
+    bad.write_bytes(random_zip.read_bytes()[:2000])
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "addon_behaviour.py"), str(random_zip),
+                           str(bad), str(tmp_path)], capture_output=True, text=True, timeout=900, env=env)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
+    r = json.loads(lines[-1][7:])
+    assert r["bad"] == ["CANCELLED"] and "broken.tvbtf" in r.get("bad_message", "broken.tvbtf")
+    assert r["untouched"], r
+    assert r["good"] == ["FINISHED"]
+    assert r["age_ui"]["min"] == 0.0 and r["age_ui"]["max"] == 40.0 and "measured" in r["age_ui"]["description"]
+    assert r["group_age_range"] == [0.0, 40.0]
+    assert abs(r["age_at_frame_6"] - 20.0) < 1e-3  # keys 0 -> 40 at frames 1, 11: midway (symmetric Bezier)
+    assert r["update"] == ["FINISHED"] and r["lights_after"] == r["lights_before"] + 1
+    assert r["reload_mean"] > 0 and r["reload_max_abs_diff"] < 1e-5
