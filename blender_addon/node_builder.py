@@ -113,7 +113,7 @@ def _new_tree(name: str):
     return bpy.data.node_groups.new(name, "ShaderNodeTree")
 
 
-BLOCKS_PER_CLOSURE = 4  # 16 terms: the most one closure's inputs may hold on Cycles' SVM stack
+BLOCKS_PER_CLOSURE = 2  # 8 terms per closure: what Cycles' SVM stack holds with room to spare
 
 
 def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
@@ -136,7 +136,11 @@ def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
     atlas = layout["size"]
     W, H = layout["resolution"]
     wij = [[g.math("MULTIPLY", vw[i], lw[j]) for j in range(3)] for i in range(3)]
-    rows = [g.math("ADD", vi[i], band_y) for i in range(3)]
+    # The angular rows depend on the view and step only, so Cycles would merge them across
+    # lights (identical nodes) and keep them alive on its SVM stack from the first light's
+    # closures to the last light's. A term of 1e-20 x the light's cell, which changes no
+    # float32 value, keeps them per light.
+    rows = [g.math("ADD", g.math("MULTIPLY_ADD", li[0], 1e-20, vi[i]), band_y) for i in range(3)]
     value = None
     for b in blocks:
         ax, ay = layout["angular"][ch][b]

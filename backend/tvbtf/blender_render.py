@@ -154,9 +154,17 @@ def _aim(obj, direction, distance: float, target=(0.0, 0.0, 0.0), track="-Z"):
     obj.rotation_quaternion = (-d).to_track_quat(track, "Y") if track == "-Z" else d.to_track_quat("Z", "Y")
 
 
-def build_scene(kind: str, camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0), light_power: float = 1000.0):
-    """The demo scenes: a UV sphere, a flat square, or a shader ball (sphere on a pedestal);
-    a perspective camera and a point light from the given (theta, phi) in degrees."""
+def _tile_uvs(obj, repeat_u: float, repeat_v: float):
+    """Repeat the texture over a mesh (the shaders tile uv with fract)."""
+    for loop_uv in obj.data.uv_layers.active.data:
+        loop_uv.uv = (loop_uv.uv[0] * repeat_u, loop_uv.uv[1] * repeat_v)
+
+
+def build_scene(kind: str, camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0), light_power: float = 1000.0,
+                fill: bool = False):
+    """The demo scenes: a UV sphere (texture repeated 4 x 2 so texels stay square), a flat
+    square, or a shader ball (sphere on a pedestal); a perspective camera and a point light
+    from the given (theta, phi) in degrees, and with `fill` a weaker light near the camera."""
     if kind not in SCENES:
         raise TvbtfError("--scene", f"{kind!r} is not one of {', '.join(SCENES)}")
     bpy = _bpy()
@@ -166,6 +174,7 @@ def build_scene(kind: str, camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0), li
         bpy.ops.mesh.primitive_uv_sphere_add(segments=96, ring_count=48, radius=1.0)
         ball = bpy.context.active_object
         bpy.ops.object.shade_smooth()
+        _tile_uvs(ball, 4.0, 2.0)
         objects.append(ball)
         if kind == "shaderball":
             ball.location.z = 1.0
@@ -188,6 +197,12 @@ def build_scene(kind: str, camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0), li
     light.data.shadow_soft_size = 0.0
     scene.collection.objects.link(light)
     _aim(light, _direction(*light_dir), 6.0, target, track="Z")
+    if fill:
+        fill_light = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "POINT"))
+        fill_light.data.energy = 0.25 * light_power
+        fill_light.data.shadow_soft_size = 0.0
+        scene.collection.objects.link(fill_light)
+        _aim(fill_light, _direction(camera_dir[0] - 10.0, camera_dir[1] + 35.0), 6.0, target, track="Z")
     return objects
 
 
@@ -228,7 +243,7 @@ def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
 
 
 def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
-                   samples: int = 16, resolution=(256, 256), camera_dir=(60.0, -90.0), light_dir=(45.0, -40.0),
+                   samples: int = 16, resolution=(256, 256), camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0),
                    components: int = 8, lights: int = 4, label: str | None = None) -> dict:
     """Render `package` at each age; writes frame EXRs and PNGs (one exposure for all ages),
     contact_sheet.png and render.json into outdir. Returns the report."""
@@ -239,7 +254,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     ages = measured if not ages else [float(a) for a in ages]
     outdir.mkdir(parents=True, exist_ok=True)
     scene = reset_blender(engine, samples, resolution)
-    objects = build_scene(scene_kind, camera_dir, light_dir)
+    objects = build_scene(scene_kind, camera_dir, light_dir, fill=True)
     t0 = time.perf_counter()
     mat = import_package(package, components, lights, engine)
     import_s = time.perf_counter() - t0
@@ -257,7 +272,8 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     unit = manifest.time_unit
     title = label or manifest.material_name
     sheet = contact_sheet([outdir / f"frame_{a:g}.png" for a in ages],
-                          [f"{title} {a:g} {unit}" + ("" if a in measured else " (interp.)") for a in ages])
+                          [f"{a:g} {unit}" + ("" if a in measured else " (interp.)") for a in ages],
+                          title=f"{title} ({engine}; measured ages {', '.join(f'{a:g}' for a in measured)} {unit})")
     import cv2
 
     cv2.imwrite(str(outdir / "contact_sheet.png"), sheet)
@@ -269,8 +285,20 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     return report
 
 
-def contact_sheet(pngs, labels, tile: int | None = None) -> np.ndarray:
-    """Frames side by side with a label under each (BGR uint8)."""
+def _label(cell: np.ndarray, text: str, y0: int, band: int):
+    import cv2
+
+    w = cell.shape[1]
+    scale = band / 40.0
+    while scale > 0.2 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > w - 4:
+        scale *= 0.9
+    size, _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.putText(cell, text, (max(2, (w - size[0]) // 2), y0 + int(band * 0.7)), cv2.FONT_HERSHEY_SIMPLEX,
+                scale, (235, 235, 235), 1, cv2.LINE_AA)
+
+
+def contact_sheet(pngs, labels, tile: int | None = None, title: str | None = None) -> np.ndarray:
+    """Frames side by side with a label under each and an optional title row (BGR uint8)."""
     import cv2
 
     images = [cv2.imread(str(p)) for p in pngs]
@@ -283,12 +311,14 @@ def contact_sheet(pngs, labels, tile: int | None = None) -> np.ndarray:
     for im, text in zip(images, labels):
         cell = np.zeros((h + band, w, 3), np.uint8)
         cell[:h] = im
-        scale = band / 40.0
-        size, _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        cv2.putText(cell, text, (max(2, (w - size[0]) // 2), h + int(band * 0.7)), cv2.FONT_HERSHEY_SIMPLEX,
-                    scale, (235, 235, 235), 1, cv2.LINE_AA)
+        _label(cell, text, h, band)
         cells.append(cell)
-    return np.concatenate(cells, axis=1)
+    sheet = np.concatenate(cells, axis=1)
+    if title:
+        head = np.zeros((band, sheet.shape[1], 3), np.uint8)
+        _label(head, title, 0, band)
+        sheet = np.concatenate([head, sheet], axis=0)
+    return sheet
 
 
 # ----------------------------------------------------------------------------- tvbtf fidelity

@@ -1,0 +1,121 @@
+"""Render cost of the TV-BTF material against a Principled BSDF on the same scene.
+
+Cycles: render time of the BTF material (node path and OSL) / a Principled BSDF, same sphere,
+lights and samples, per (components, lights); the first render includes shader compilation,
+the second is the steady state. EEVEE: first render (material compile on this GPU driver)
+and second render vs components. All in one process, ratios against the baseline run here.
+
+    python bench/bench_render.py [--quick] [--json] [--eevee]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "backend"))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="Fewer configurations (under a minute).")
+    ap.add_argument("--json", action="store_true", help="Print the figures as JSON.")
+    ap.add_argument("--eevee", action="store_true", help="Also time EEVEE (slow on software GL).")
+    args = ap.parse_args()
+
+    import bpy
+
+    from tvbtf.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
+    from tvbtf.directions import dome_subset
+    from tvbtf.materials import make_material
+    from tvbtf.package import write_package
+    from tvbtf.synth import synth_content
+
+    work = Path(tempfile.mkdtemp(prefix="tvbtf-bench-render-"))
+    pkg = work / "rust.tvbtf"
+    comps_max = 16
+    model = make_material("rust", 32, seed=1, ages=(0.0, 10.0, 40.0, 70.0))
+    d = dome_subset("small")
+    write_package(pkg, synth_content(model, (0.0, 10.0, 40.0, 70.0), d, d, comps_max), overwrite=True)
+    size = (96, 96) if args.quick else (192, 192)
+    samples = 4 if args.quick else 16
+    configs = [(4, 1), (8, 4)] if args.quick else [(2, 1), (4, 1), (8, 1), (16, 1), (4, 4), (8, 4), (16, 4)]
+
+    def timed(scene):
+        out = []
+        for k in range(2):
+            scene.render.filepath = str(work / f"frame{k}.exr")
+            t0 = time.perf_counter()
+            bpy.ops.render.render(write_still=True)
+            out.append(time.perf_counter() - t0)
+        return out
+
+    def setup(engine, lights):
+        scene = reset_blender(engine, samples, size)
+        objs = build_scene("sphere")
+        for k in range(1, lights):
+            light = bpy.data.objects.new(f"Extra{k}", bpy.data.lights.new(f"Extra{k}", "POINT"))
+            light.data.energy = 300.0
+            light.location = (4.0 * (-1) ** k, -3.0 + k, 3.0)
+            scene.collection.objects.link(light)
+        return scene, objs[0]
+
+    results = {"resolution": list(size), "samples": samples, "cycles": [], "eevee": []}
+    with blender_output_to_stderr():
+        for engine in ("cycles", "osl"):
+            for comps, lights in configs:
+                scene, sphere = setup(engine, lights)
+                principled = bpy.data.materials.new("principled")
+                principled.use_nodes = True
+                _assign(sphere, principled)
+                base = timed(scene)
+                t0 = time.perf_counter()
+                mat = import_package(pkg, comps, lights, engine)
+                import_s = time.perf_counter() - t0
+                mat["tvbtf_age"] = 5.0  # between two measured steps: both are evaluated (the costly case)
+                _assign(sphere, mat)
+                btf = timed(scene)
+                if engine == "cycles":  # a black frame would mean the SVM stack overflowed
+                    import numpy as np
+                    img = bpy.data.images.load(scene.render.filepath, check_existing=False)
+                    buf = np.empty(len(img.pixels), np.float32)
+                    img.pixels.foreach_get(buf)
+                    bpy.data.images.remove(img)
+                    if not buf.reshape(-1, 4)[:, :3].max() > 0:
+                        raise SystemExit(f"bench_render: c={comps} lights={lights} rendered black")
+                results["cycles"].append({
+                    "path": engine, "components": comps, "lights": lights, "import_s": import_s,
+                    "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
+                    "lookups_per_point": int(bpy.data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])})
+        if args.eevee:
+            for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
+                scene, sphere = setup("eevee", 1)
+                principled = bpy.data.materials.new("principled")
+                principled.use_nodes = True
+                _assign(sphere, principled)
+                base = timed(scene)
+                mat = import_package(pkg, comps, 1, "eevee")
+                mat["tvbtf_age"] = 5.0
+                _assign(sphere, mat)
+                btf = timed(scene)
+                results["eevee"].append({"components": comps, "principled_s": base, "first_s": btf[0], "second_s": btf[1],
+                                         "lookups_per_point": int(bpy.data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])})
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        for r in results["cycles"]:
+            print(f"cycles {r['path']:5s} c={r['components']:2d} lights={r['lights']}: BTF / Principled = "
+                  f"{r['ratio_first']:.2f} (first render) {r['ratio_second']:.2f} (second), "
+                  f"{r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s")
+        for r in results["eevee"]:
+            print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
+                  f"(Principled {r['principled_s'][1]:.2f} s)")
+
+
+if __name__ == "__main__":
+    main()
