@@ -103,6 +103,7 @@ def atlas_image(pkg: LoadedPackage, name: str, components: int, save_dir: str | 
     img.name = name
     img.colorspace_settings.name = "Non-Color"
     img.alpha_mode = "CHANNEL_PACKED"
+    img.use_half_precision = False  # GPU textures default to half floats: ids, weights and PCA terms need float32
     if bpy.data.filepath:
         try:
             img.filepath = bpy.path.relpath(path)

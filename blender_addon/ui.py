@@ -31,6 +31,12 @@ class TVBTF_PT_material(bpy.types.Panel):
         for age, label in zip(info["ages"], info["labels"]):
             box.label(text=f"step: {age:g} {info['unit']}  {label}")
         col.operator("tvbtf.update_lights", icon="LIGHT")
+        scene = context.scene
+        if scene.render.engine == "CYCLES" and mat.get("tvbtf_cycles_path") == "OSL" and not scene.cycles.shading_system:
+            col.label(text="Cycles path is OSL: enable Render > Open Shading Language", icon="ERROR")
+        if scene.render.engine.startswith("BLENDER_EEVEE") and context.preferences.system.anisotropic_filter != "FILTER_0":
+            col.label(text="EEVEE: Preferences > Viewport > Anisotropic Filtering Off reads the tables exactly",
+                      icon="INFO")
 
 
 classes = (TVBTF_PT_material,)

@@ -26,18 +26,22 @@ def tvbtf(*args, timeout=900):
 
 
 @needs_bpy
-@pytest.mark.parametrize("engine", ["cycles", "osl"])
+@pytest.mark.parametrize("engine", ["cycles", "osl", "eevee"])
 def test_fidelity_lambert_and_decoder(engine):
     out = OUTPUT / f"fidelity_{engine}"
     proc = tvbtf("fidelity", "--engine", engine, "--outdir", out, "--json")
+    if engine == "eevee" and proc.returncode != 0 and any(k in proc.stderr for k in ("EGL", "GPU", "OpenGL")):
+        pytest.skip("EEVEE has no GPU context on this machine: " + proc.stderr.strip().splitlines()[-1])
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
-    # 1 %: what remains is the decoder's own barycentric interpolation of cos(theta) over the
-    # 151-direction dome (about 0.6 % at 50 degrees), not the renderer's scale
-    assert report["lambert_rel_err"] < 0.01, report["lambert"]
+    # Cycles 1 %: what remains is the decoder's own barycentric interpolation of cos(theta)
+    # over the 151-direction dome (about 0.6 % at 50 degrees), not the renderer's scale.
+    # EEVEE 3 %: its Diffuse BSDF reference itself is an approximation (measured 2 %).
+    tol = 0.03 if engine == "eevee" else 0.01
+    assert report["lambert_rel_err"] < tol, report["lambert"]
     assert abs(report["lambert"]["scale"] - 1) < 0.01, report["lambert"]
-    # the shader does the decoder's arithmetic on float32 tables: far inside 1 %
-    assert report["decoder_rel_rmse"] < 0.01, report["decoder"]
+    # the shaders do the decoder's arithmetic on float32 tables: far inside 1 % (3 % EEVEE)
+    assert report["decoder_rel_rmse"] < tol, report["decoder"]
     assert all(c["pixels"] > 2000 for c in report["decoder"]["cases"])
     assert (out / f"lambert_btf_{engine}.png").exists() and (out / f"decoder_{engine}_case0_render.png").exists()
 

@@ -102,6 +102,9 @@ def reset_blender(engine: str, samples: int, resolution: tuple[int, int]):
     else:
         scene.render.engine = "BLENDER_EEVEE"
         scene.eevee.taa_render_samples = samples
+        # anisotropic filtering picks coarser mip levels where lookup coordinates jump
+        # (cell ids change between neighbouring pixels), blurring table reads
+        bpy.context.preferences.system.anisotropic_filter = "FILTER_0"
     world = bpy.data.worlds.new("black")
     world.color = (0.0, 0.0, 0.0)
     if world.node_tree is not None:  # 5.0 gives new worlds a grey Background node
