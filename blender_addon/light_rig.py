@@ -17,6 +17,7 @@ from __future__ import annotations
 import bpy
 
 COLLECTION = "TV-BTF Lights"
+RECEIVERS = "TV-BTF Receivers"  # objects whose TV-BTF material shades the rigged lights itself
 SUN_DISTANCE = 1.0e4
 _FOUR_PI = 12.566370614359172
 
@@ -104,4 +105,40 @@ def rig_lights(scene, max_lights: int = 4) -> list[LightSlot]:
     for obj in list(coll.objects):
         if obj.name not in names:
             bpy.data.objects.remove(obj)
+    return slots
+
+
+def link_lights(slots, objects):
+    """Light linking: the rigged lights do not illuminate `objects` (their TV-BTF material
+    computes those lights itself; its Diffuse world term must not count them again). Other
+    lights, the world and indirect light still reach the Diffuse term."""
+    coll = bpy.data.collections.get(RECEIVERS)
+    if coll is None:
+        coll = bpy.data.collections.new(RECEIVERS)
+    for obj in list(coll.objects):
+        if obj not in objects:
+            coll.objects.unlink(obj)
+    for obj in objects:
+        if obj.name not in coll.objects:
+            coll.objects.link(obj)
+    for item in coll.collection_objects:
+        item.light_linking.link_state = "EXCLUDE"
+    rigged = {slot.light for slot in slots}
+    for light in bpy.data.objects:
+        if light.type != "LIGHT":
+            continue
+        if light in rigged:
+            light.light_linking.receiver_collection = coll
+        elif light.light_linking.receiver_collection == coll:
+            light.light_linking.receiver_collection = None
+
+
+def current_slots(scene) -> list[LightSlot]:
+    """The lights that have helper Empties now (without changing anything)."""
+    slots = []
+    for light in scene_lights(scene):
+        pos = bpy.data.objects.get(f"TV-BTF pos {light.name}")
+        inten = bpy.data.objects.get(f"TV-BTF intensity {light.name}")
+        if pos is not None and inten is not None:
+            slots.append(LightSlot(light, pos, inten))
     return slots

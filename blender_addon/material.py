@@ -82,7 +82,7 @@ def _wire_osl(mat, slots):
     for k in range(len(slots) + 1, OSL_LIGHTS + 1):
         script.inputs[f"Intensity{k}"].default_value = (0.0, 0.0, 0.0, 1.0)
     _drive_from_age(mat, script.inputs["Age"])
-    for name in ("Strength", "Detail"):  # one set of controls: the node group's
+    for name in ("Strength", "Detail", "World"):  # one set of controls: the node group's
         _drive_from_age(mat, script.inputs[name], f'node_tree.nodes["TV-BTF"].inputs["{name}"].default_value')
 
 
@@ -96,8 +96,10 @@ def rebuild_group(mat, scene=None):
         raise RuntimeError(f"the atlas file {image.filepath!r} of {mat.name!r} is missing: import the package again")
     layout = _plain(mat["tvbtf_layout"])
     max_lights = int(mat.get("tvbtf_max_lights", 4))
-    slots = light_rig.rig_lights(scene, max(max_lights, OSL_LIGHTS if mat.get("tvbtf_cycles_path") == "OSL" else 0))
-    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots[:max_lights])
+    if mat.get("tvbtf_cycles_path") == "OSL":
+        max_lights = min(max_lights, OSL_LIGHTS)  # both engines handle the same lights
+    slots = light_rig.rig_lights(scene, max_lights)
+    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots)
     node = mat.node_tree.nodes.get("TV-BTF")
     node.node_tree = group
     output = mat.node_tree.nodes.get("TV-BTF output")
@@ -105,7 +107,18 @@ def rebuild_group(mat, scene=None):
         mat.node_tree.links.new(node.outputs["Emission"], output.inputs["Surface"])
     _drive_from_age(mat, node.inputs["Age"])
     _wire_osl(mat, slots)
+    link_receivers(scene, slots)
     return group
+
+
+def link_receivers(scene, slots=None):
+    """Exclude the rigged lights from every object that wears a TV-BTF material (light
+    linking), so that the material's Diffuse world term does not count them again."""
+    if slots is None:
+        slots = light_rig.current_slots(scene)
+    mats = set(tvbtf_materials())
+    users = [o for o in scene.objects if o.type == "MESH" and any(s.material in mats for s in o.material_slots)]
+    light_rig.link_lights(slots, users)
 
 
 def _plain(value):

@@ -141,6 +141,9 @@ def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
     # closures to the last light's. A term of 1e-20 x the light's cell, which changes no
     # float32 value, keeps them per light.
     rows = [g.math("ADD", g.math("MULTIPLY_ADD", li[0], 1e-20, vi[i]), band_y) for i in range(3)]
+    # the same for the spatial lookups, which depend on uv and the step alone: merged across
+    # lights, their terms (3 channels x 2 steps x 4 per block) filled the stack at 4 lights x 16 components
+    per_light_band_y = g.math("MULTIPLY_ADD", li[0], 1e-20, band_y)
     value = None
     for b in blocks:
         ax, ay = layout["angular"][ch][b]
@@ -156,7 +159,7 @@ def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
                 acc_a = a_term if acc_a is None else g.math("ADD", acc_a, a_term)
         sx, sy = layout["spatial"][ch][b]
         x = g.math("MULTIPLY_ADD", u, float(W), sx + 1.0)
-        y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), sy + 1.0), band_y)
+        y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), sy + 1.0), per_light_band_y)
         col, alpha = g.lookup(image, x, y, atlas, linear=True)
         terms = list(g.separate(col)) + [alpha]
         for j in range(4):
@@ -242,11 +245,17 @@ def build_group(name: str, image, layout: dict, light_slots: list):
     s_detail.default_value = float(layout["components"])
     s_detail.min_value, s_detail.max_value = 0.0, float(layout["components"])
     s_detail.description = "Components the real-time path uses (up to the number baked at import)"
+    s_world = iface.new_socket("World", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_world.default_value = 1.0
+    s_world.min_value, s_world.max_value = 0.0, 1.0
+    s_world.description = ("Diffuse response to the world and indirect light (the package's average albedo); "
+                           "the lights the material handles itself are excluded from it by light linking")
     iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
     age, strength, detail = gin.outputs["Age"], gin.outputs["Strength"], gin.outputs["Detail"]
+    world = gin.outputs["World"]
 
     # frame: shading normal, UV tangent made orthonormal, bitangent; the view direction
     geo = g.node("ShaderNodeNewGeometry")
@@ -280,7 +289,23 @@ def build_group(name: str, image, layout: dict, light_slots: list):
     view_cells, view_weights = g.combine(*vi), g.combine(*vw)
     debug = {"view": view, "view_weights": view_weights, "view_cells": view_cells, "normal": N, "tangent": T}
 
-    total = None  # shader socket: the sum of the emissions
+    # world light: a Diffuse BSDF of the texel's average albedo, blended between the two steps
+    W, H = layout["resolution"]
+    ax0, ay0 = layout["albedo"]
+    albedo = None
+    for k_step in range(2):
+        x = g.math("MULTIPLY_ADD", u, float(W), ax0 + 1.0)
+        y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), ay0 + 1.0), band_y[k_step])
+        col, _ = g.lookup(image, x, y, layout["size"], linear=True)
+        scaled = g.vmath("SCALE", col, None)
+        g.link(step_weight[k_step], scaled.node.inputs["Scale"])
+        albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
+    diffuse_scale = g.vmath("SCALE", albedo, None)
+    g.link(g.math("MULTIPLY", world, strength), diffuse_scale.node.inputs["Scale"])
+    diffuse = g.node("ShaderNodeBsdfDiffuse")
+    g.link(diffuse_scale, diffuse.inputs["Color"])
+    g.link(N, diffuse.inputs["Normal"])
+    total = diffuse.outputs[0]  # shader socket: the diffuse term plus the lights' emissions
     for slot in light_slots:
         pos = g.node("ShaderNodeTexCoord", object=slot.position).outputs["Object"]
         inten_local = g.node("ShaderNodeTexCoord", object=slot.intensity).outputs["Object"]
@@ -320,10 +345,6 @@ def build_group(name: str, image, layout: dict, light_slots: list):
     if probe in debug:
         emission = g.node("ShaderNodeEmission")
         g.link(debug[probe], emission.inputs["Color"])
-        total = emission.outputs[0]
-    if total is None:  # no lights: emit nothing
-        emission = g.node("ShaderNodeEmission")
-        emission.inputs["Strength"].default_value = 0.0
         total = emission.outputs[0]
     g.link(total, gout.inputs["Emission"])
     per_light = 2 * sum(p["tvbtf_lookups"] for ps in parts for p in ps) + 5

@@ -24,6 +24,7 @@ class TVBTF_PT_material(bpy.types.Panel):
         if group is not None:
             col.prop(group.inputs["Strength"], "default_value", text="Strength")
             col.prop(group.inputs["Detail"], "default_value", text="Detail")
+            col.prop(group.inputs["World"], "default_value", text="World Light")
         box = col.box()
         box.label(text=f"{info['material']}  ({info['size_mm'][0]:g} x {info['size_mm'][1]:g} mm, "
                        f"{info['resolution'][0]} x {info['resolution'][1]} texels)")

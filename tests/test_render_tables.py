@@ -87,3 +87,28 @@ def test_atlas_directory_row_holds_the_layout(atlas):
     merged = {**layout, **directory}
     np.testing.assert_array_equal(atlas_decode(image, merged, uv, d, d[::-1], ages),
                                   atlas_decode(image, layout, uv, d, d[::-1], ages))
+
+
+def test_world_albedo_of_a_lambertian_is_its_albedo():
+    """The world-light term: a Lambertian of albedo a must give a at every texel and age."""
+    from tvbtf.directions import dome_subset
+    from tvbtf.format.render_tables import atlas_albedo
+    from tvbtf.materials import make_material
+    from tvbtf.package import ChannelFactors  # noqa: F401  (content type used by synth)
+    from tvbtf.synth import synth_content
+
+    d = dome_subset("small")
+    content = synth_content(make_material("lambert", 4, albedo=0.35, ages=(0.0,)), (0.0,), d, d, 2)
+
+    class M:  # the manifest fields build_atlas reads
+        width = height = 4
+        views = lights = d
+        steps = content.steps
+
+    def load(s, ch):
+        f = content.factors[s][ch]
+        return f.mean, f.singular_values, f.spatial, f.angular
+
+    image, layout = build_atlas(M, load, components=2)
+    got = atlas_albedo(image, layout, np.random.default_rng(0).random((50, 2)), 0.0)
+    np.testing.assert_allclose(got, 0.35, rtol=1e-4)

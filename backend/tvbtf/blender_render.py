@@ -141,6 +141,10 @@ def _assign(obj, mat):
         obj.data.materials[0] = mat
     else:
         obj.data.materials.append(mat)
+    if "tvbtf_group" in mat:  # the add-on's light linking follows the material's users
+        from bl_ext.tvbtf_local.tvbtf.material import link_receivers
+
+        link_receivers(_bpy().context.scene)
 
 
 def _direction(theta_deg: float, phi_deg: float):
@@ -327,9 +331,10 @@ def contact_sheet(pngs, labels, tile: int | None = None, title: str | None = Non
 # ----------------------------------------------------------------------------- tvbtf fidelity
 
 
-def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: int = 96) -> dict:
+def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: int = 96, world: float = 0.0) -> dict:
     """A package made from a Lambertian of `albedo` and a Diffuse BSDF of that albedo, same
-    point light and camera: relative RMSE of the BTF render against the Diffuse one."""
+    point light and camera (and, with `world` > 0, a uniform white world of that strength):
+    relative RMSE of the BTF render against the Diffuse one."""
     from .directions import dome_subset
     from .materials import make_material
     from .package import write_package
@@ -343,6 +348,17 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
         write_package(pkg_path, synth_content(model, (0.0,), d, d, 2), overwrite=True)
     scene = reset_blender(engine, 1, (resolution, resolution))
     _sharp_pixels(scene)
+    tag = engine
+    if world > 0:
+        tag = f"{engine}_world"
+        for node in scene.world.node_tree.nodes:
+            if node.type == "BACKGROUND":
+                node.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+                node.inputs["Strength"].default_value = world
+        if engine in ("cycles", "osl"):
+            scene.cycles.samples = 64  # the same random numbers in both renders: the noise mostly cancels
+        else:
+            scene.eevee.taa_render_samples = 16
     # a square seen from 35 degrees under a point light 50 degrees off the normal: every
     # light direction within the measured cap (75 degrees), both sides of the square lit unevenly
     plane = build_scene("plane", camera_dir=(35.0, -90.0), light_dir=(50.0, 30.0), light_power=500.0)[0]
@@ -354,13 +370,13 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
     out = next(n for n in reference.node_tree.nodes if n.type == "OUTPUT_MATERIAL")
     reference.node_tree.links.new(bsdf.outputs[0], out.inputs["Surface"])
     _assign(plane, reference)
-    want, _ = _render(scene, str(workdir / f"lambert_diffuse_{engine}.exr"))
+    want, _ = _render(scene, str(workdir / f"lambert_diffuse_{tag}.exr"))
     mat = import_package(pkg_path, 2, 1, engine)
     _assign(plane, mat)
-    got, _ = _render(scene, str(workdir / f"lambert_btf_{engine}.exr"))
-    inside = want.mean(axis=2) > 0.02 * want.max()
-    exposure = _png(workdir / f"lambert_diffuse_{engine}.png", want)
-    _png(workdir / f"lambert_btf_{engine}.png", got, exposure)
+    got, _ = _render(scene, str(workdir / f"lambert_btf_{tag}.exr"))
+    inside = _erode(want.mean(axis=2) > 0.02 * want.max(), 1) if world == 0 else _plane_mask(scene, plane, resolution)
+    exposure = _png(workdir / f"lambert_diffuse_{tag}.png", want)
+    _png(workdir / f"lambert_btf_{tag}.png", got, exposure)
     err = float(np.linalg.norm(got[inside] - want[inside]) / np.linalg.norm(want[inside]))
     return {"lambert_rel_err": err, "scale": float(got[inside].sum() / want[inside].sum()),
             "pixels": int(inside.sum())}
@@ -452,12 +468,27 @@ def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
     return out
 
 
+def _plane_mask(scene, plane, resolution: int) -> np.ndarray:
+    """Pixels whose centre sees the square (its four corners projected into the camera)."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from matplotlib.path import Path as Polygon
+
+    corners = [world_to_camera_view(scene, scene.camera, plane.matrix_world @ plane.data.vertices[i].co)
+               for i in (0, 1, 3, 2)]  # primitive_plane_add's vertices in order around the square
+    s = (np.arange(resolution) + 0.5) / resolution
+    X, Y = np.meshgrid(s, 1 - s)
+    inside = Polygon([(c.x, c.y) for c in corners]).contains_points(np.stack([X.ravel(), Y.ravel()], 1))
+    return _erode(inside.reshape(resolution, resolution), 1)
+
+
 def fidelity(engine: str, workdir: Path) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     lam = lambert_check(workdir, engine)
+    lam_world = lambert_check(workdir, engine, world=0.5)
     dec = decoder_check(workdir, engine)
-    report = {"engine": engine, "lambert_rel_err": lam["lambert_rel_err"], "decoder_rel_rmse": dec["decoder_rel_rmse"],
-              "lambert": lam, "decoder": dec, "seconds": time.perf_counter() - t0, "images": str(workdir)}
+    report = {"engine": engine, "lambert_rel_err": max(lam["lambert_rel_err"], lam_world["lambert_rel_err"]),
+              "decoder_rel_rmse": dec["decoder_rel_rmse"], "lambert": lam, "lambert_world": lam_world,
+              "decoder": dec, "seconds": time.perf_counter() - t0, "images": str(workdir)}
     (workdir / f"fidelity_{engine}.json").write_text(json.dumps(report, indent=1))
     return report

@@ -49,6 +49,9 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
                         obj.data.materials[0] = mat
                     else:
                         obj.data.materials.append(mat)
+        from ..material import link_receivers
+
+        link_receivers(context.scene)
         self.report({"INFO"}, f"imported {mat.name}: {mat['tvbtf_info']['components']} components, "
                               f"{len(mat['tvbtf_info']['ages'])} aging steps")
         return {"FINISHED"}

@@ -165,6 +165,8 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     - "angular"[b]: a V x L block per (channel, block b): (view v, light l) at (x + l, y + v),
       RGBA = terms 4b .. 4b + 3: term 0 the mean, term k the angular component k - 1.
     So value = sum over terms of spatial term x angular term, four at a time.
+    - "albedo": an (H + 2) x (W + 2) block like a spatial one, RGB = the texel's diffuse albedo
+      for world light (the value averaged over views and lights / the lights' mean cosine).
     Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
     (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
@@ -179,11 +181,15 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     layout = {"components": components, "terms": terms, "blocks": blocks, "resolution": [W, H],
               "views": V, "lights": L, "id_map_size": id_map_size, "steps": len(m.steps),
               "ages": [float(st.age) for st in m.steps], "channels": 3}
+    # diffuse albedo for the world light: the value averaged over all views and lights,
+    # divided by the average cosine of the lights (a Lambertian of albedo a gives a exactly)
+    mean_cos = float(np.mean(np.clip(m.lights.vectors[:, 2], 0.0, None)))
     bands = []
     band_layout = None
     for s in range(len(m.steps)):
         band = Atlas(width)
         entries = {"spatial": [], "angular": []}
+        albedo = np.ones((H, W, 4), np.float32)
         for ch in range(3):
             mean, sv, spatial, angular = load_factors(s, ch)
             c = min(components, len(sv))
@@ -193,6 +199,7 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
             an = np.zeros((V, L, blocks * 4), np.float32)
             an[:, :, 0] = mean
             an[:, :, 1:1 + c] = angular[:, :, :c]
+            albedo[:, :, ch] = np.maximum(sp @ (an.mean(axis=(0, 1)) / mean_cos), 0.0)
             sp_b, an_b = [], []
             for b in range(blocks):
                 tex = flip_rows(sp[:, :, 4 * b:4 * b + 4])
@@ -200,6 +207,7 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
                 an_b.append(band.place(f"angular {s} {ch} {b}", an[:, :, 4 * b:4 * b + 4]))
             entries["spatial"].append(sp_b)
             entries["angular"].append(an_b)
+        entries["albedo"] = band.place(f"albedo {s}", np.pad(flip_rows(albedo), ((1, 1), (1, 1), (0, 0)), mode="wrap"))
         if band_layout is None:
             band_layout = entries
         elif entries != band_layout:
@@ -242,7 +250,8 @@ def layout_directory(layout: dict) -> np.ndarray:
     2: (views, lights, band height, 0)                3: (cells_views x, y, cells_lights x, y)
     4: (ids_views x, y, ids_lights x, y)
     5 + ch * blocks + b: (spatial x, y, angular x, y) of channel ch, block b
-    5 + 3 * blocks + s: (age of step s, 0, 0, 0)."""
+    5 + 3 * blocks + s: (age of step s, 0, 0, 0)
+    5 + 3 * blocks + steps: (albedo x, y, 0, 0)."""
     blocks = layout["blocks"]
     rows = [(DIRECTORY_MAGIC, 1, layout["steps"], layout["terms"]),
             (blocks, layout["id_map_size"], *layout["resolution"]),
@@ -253,6 +262,7 @@ def layout_directory(layout: dict) -> np.ndarray:
         for b in range(blocks):
             rows.append((*layout["spatial"][ch][b], *layout["angular"][ch][b]))
     rows += [(age, 0, 0, 0) for age in layout["ages"]]
+    rows.append((*layout["albedo"], 0, 0))
     return np.asarray(rows, np.float32)
 
 
@@ -272,6 +282,7 @@ def read_directory(image: np.ndarray) -> dict:
     out["angular"] = [[[int(row[5 + ch * blocks + b, 2]), int(row[5 + ch * blocks + b, 3])] for b in range(blocks)]
                       for ch in range(3)]
     out["ages"] = [float(row[5 + 3 * blocks + s, 0]) for s in range(steps)]
+    out["albedo"] = [int(row[5 + 3 * blocks + steps, 0]), int(row[5 + 3 * blocks + steps, 1])]
     return out
 
 
@@ -303,6 +314,24 @@ def _cell_weights(image, layout, key, d):
     w = np.clip(np.stack([np.sum(rows[k] * d, axis=1) for k in range(3)], 1), 0, None)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-20)
     return np.rint(rows[3]).astype(int), w
+
+
+def atlas_albedo(image: np.ndarray, layout: dict, uv: np.ndarray, age: np.ndarray) -> np.ndarray:
+    """(N, 3) world-light albedo the shaders read (bilinear, blended between steps like values)."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    n = len(uv)
+    ages = np.asarray(layout["ages"])
+    a = np.clip(np.broadcast_to(np.asarray(age, np.float64).reshape(-1), (n,)), ages[0], ages[-1])
+    i0 = np.clip(np.searchsorted(ages, a, side="right") - 1, 0, max(len(ages) - 2, 0))
+    t = np.clip((a - ages[i0]) / np.maximum(ages[np.minimum(i0 + 1, len(ages) - 1)] - ages[i0], 1e-12), 0, 1)
+    W, H = layout["resolution"]
+    x0, y0 = layout["albedo"]
+    out = np.zeros((n, 3))
+    for off, weight in ((0, 1 - t), (1, t)):
+        s = np.minimum(i0 + off, len(ages) - 1)
+        px = _bilinear(image, x0 + 1 + np.mod(uv[:, 0], 1) * W, s * layout["band_height"] + y0 + 1 + np.mod(uv[:, 1], 1) * H)
+        out += weight[:, None] * px[:, :3]
+    return out
 
 
 def atlas_decode(image: np.ndarray, layout: dict, uv: np.ndarray, view: np.ndarray, light: np.ndarray,
