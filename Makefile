@@ -23,7 +23,7 @@ demo: $(STAMP)
 	  $(BIN)/tvbtf process $(DEMO)/$$m-footage $(DEMO)/$$m.tvbtf --resolution 32 --components 16 --overwrite || exit 1; \
 	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --reference $(DEMO)/$$m-footage --plots $(DEMO)/$$m-plots --json > $(DEMO)/$$m-eval.json || exit 1; \
 	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 1 --samples 16 \
-	    --resolution 192x192 --components 12 --json > $(DEMO)/$$m-render.json || exit 1; \
+	    --resolution 192x192 --components 12 --world 0.15 --json > $(DEMO)/$$m-render.json || exit 1; \
 	done
 	$(BIN)/tvbtf montage $(DEMO)/rust-footage $(DEMO)/rust-footage-across-ages.png --camera 3 --light 8
 	$(BIN)/python tools/stack_sheets.py $(DEMO)/contact_sheet.png $(DEMO)/rust-sphere/contact_sheet.png $(DEMO)/carpaint-sphere/contact_sheet.png

@@ -115,6 +115,14 @@ def reset_blender(engine: str, samples: int, resolution: tuple[int, int]):
     return scene
 
 
+def _set_world(scene, strength: float):
+    """A uniform white world of `strength` (0: black)."""
+    for node in scene.world.node_tree.nodes:
+        if node.type == "BACKGROUND":
+            node.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+            node.inputs["Strength"].default_value = strength
+
+
 def _sharp_pixels(scene):
     """One sample per pixel centre, no filter: pixel values comparable with a decoder."""
     if scene.render.engine == "CYCLES":
@@ -251,7 +259,7 @@ def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
 
 def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
                    samples: int = 16, resolution=(256, 256), camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0),
-                   components: int = 8, lights: int = 4, label: str | None = None) -> dict:
+                   components: int = 8, lights: int = 4, label: str | None = None, world: float = 0.0) -> dict:
     """Render `package` at each age; writes frame EXRs and PNGs (one exposure for all ages),
     contact_sheet.png and render.json into outdir. Returns the report."""
     from .package import open_package
@@ -262,6 +270,8 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     outdir.mkdir(parents=True, exist_ok=True)
     scene = reset_blender(engine, samples, resolution)
     objects = build_scene(scene_kind, camera_dir, light_dir, fill=True)
+    _set_world(scene, world)
+    scene.render.film_transparent = True  # the world lights the object but is not the backdrop
     t0 = time.perf_counter()
     mat = import_package(package, components, lights, engine)
     import_s = time.perf_counter() - t0
@@ -286,7 +296,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     cv2.imwrite(str(outdir / "contact_sheet.png"), sheet)
     report = {"package": str(package), "engine": engine, "scene": scene_kind, "ages": ages, "measured_ages": measured,
               "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
-              "import_s": import_s, "render_s": times, "exposure": exposure,
+              "import_s": import_s, "render_s": times, "exposure": exposure, "world": world,
               "lookups_per_point": int(_bpy().data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
     return report
@@ -351,10 +361,7 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
     tag = engine
     if world > 0:
         tag = f"{engine}_world"
-        for node in scene.world.node_tree.nodes:
-            if node.type == "BACKGROUND":
-                node.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-                node.inputs["Strength"].default_value = world
+        _set_world(scene, world)
         if engine in ("cycles", "osl"):
             scene.cycles.samples = 64  # the same random numbers in both renders: the noise mostly cancels
         else:

@@ -571,6 +571,7 @@ def render(
     camera_dir: str = typer.Option("60,-90", help="Camera direction THETA,PHI in degrees."),
     light_dir: str = typer.Option("45,-40", help="Key light direction THETA,PHI in degrees."),
     components: int = typer.Option(8, min=1, max=64, help="Components baked for the renderer."),
+    world: float = typer.Option(0.0, min=0.0, max=100.0, help="Strength of a uniform white world (0: black)."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
     """Render a package headless (bpy module, the extension's own code) at several ages."""
@@ -599,7 +600,7 @@ def render(
     with blender_output_to_stderr():
         report = render_package(package, outdir, scene, age_list, engine, samples, size,
                                 _theta_phi(camera_dir, "--camera-dir"), _theta_phi(light_dir, "--light-dir"),
-                                components)
+                                components, world=world)
     if as_json:
         print(json.dumps(report, indent=1))
     else:
