@@ -99,3 +99,4 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     assert abs(r["age_at_frame_6"] - 20.0) < 1e-3  # keys 0 -> 40 at frames 1, 11: midway (symmetric Bezier)
     assert r["update"] == ["FINISHED"] and r["lights_after"] == r["lights_before"] + 1
     assert r["reload_mean"] > 0 and r["reload_max_abs_diff"] < 1e-5
+    assert r["update_missing_atlas"] == ["FINISHED"]

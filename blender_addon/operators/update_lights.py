@@ -14,9 +14,14 @@ class TVBTF_OT_update_lights(bpy.types.Operator):
 
     def execute(self, context):
         mats = tvbtf_materials()
+        updated = 0
         for mat in mats:
-            rebuild_group(mat, context.scene)
-        self.report({"INFO"}, f"updated {len(mats)} TV-BTF material(s)")
+            try:
+                rebuild_group(mat, context.scene)
+                updated += 1
+            except RuntimeError as e:  # a missing atlas image or file: say which, go on with the others
+                self.report({"WARNING"}, str(e))
+        self.report({"INFO"}, f"updated {updated} of {len(mats)} TV-BTF material(s)")
         return {"FINISHED"}
 
 

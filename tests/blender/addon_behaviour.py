@@ -65,4 +65,11 @@ scene = bpy.context.scene
 second, _ = _render(scene, str(work / "after_reload.exr"))
 out["reload_max_abs_diff"] = float(abs(first - second).max())
 out["reload_mean"] = float(first.mean())
+
+# a missing atlas file: Update Lights warns and carries on, nothing crashes
+mat = bpy.data.materials[out["material"]]
+atlas = bpy.data.images[mat["tvbtf_atlas"]]
+os.remove(bpy.path.abspath(atlas.filepath))
+atlas.buffers_free()
+out["update_missing_atlas"] = sorted(bpy.ops.tvbtf.update_lights())
 print("RESULT " + json.dumps(out))
