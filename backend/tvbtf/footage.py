@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -474,6 +475,24 @@ def _dng_bytes(mosaic: np.ndarray, sensor: Sensor) -> bytes:
     return bytes(writer.convert(np.ascontiguousarray(mosaic, dtype=np.uint16)))
 
 
+class _libraw_quiet:
+    """LibRaw prints its own complaints (\"Unexpected end of file\") to file descriptor 2; the
+    error we raise names the file and the problem, so keep stderr to that one line."""
+
+    def __enter__(self):
+        sys.stderr.flush()
+        self._saved = os.dup(2)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        os.close(devnull)
+        return self
+
+    def __exit__(self, *exc):
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        return False
+
+
 def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
     """(H, W) float32 Bayer mosaic in digital numbers from a DNG, 16-bit PNG/TIFF or EXR shot.
 
@@ -489,7 +508,7 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
         import rawpy
 
         try:
-            with rawpy.imread(os.fspath(path)) as raw:
+            with _libraw_quiet(), rawpy.imread(os.fspath(path)) as raw:
                 mosaic = raw.raw_image_visible.astype(np.float32)
                 pattern = raw.raw_pattern
                 desc = raw.color_desc.decode()

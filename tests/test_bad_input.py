@@ -1,0 +1,221 @@
+"""The bad-input catalogue: one case per row, each run through the real command line.
+
+Every case must end with exit status 2, exactly one stderr line `tvbtf: error: <where>:
+<problem>` naming the file (or option) and the problem, no traceback, and no output that
+looks complete. Cases cover packages, Bonn .btf files, footage, rectified data, matrices and
+arguments; more specific behaviour (skip-bad reports, resuming) lives in the stage tests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run(*args, timeout=600):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    return subprocess.run([sys.executable, "-m", "tvbtf.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def assert_refused(proc, *needles):
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("tvbtf: error: "), proc.stderr[-2000:]
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+# ----------------------------------------------------------------------------- packages
+
+
+@pytest.fixture
+def folder_package(random_zip, tmp_path) -> Path:
+    out = tmp_path / "pkg"
+    assert run("convert", random_zip, out).returncode == 0
+    return out
+
+
+def _edit_manifest(pkg: Path, change):
+    path = pkg / "manifest.json"
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+def _set(path, value):
+    def change(m):
+        node = m
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+    return change
+
+
+MANIFEST_CASES = {
+    "newer_format_version": (_set(["format_version"], 99), "format_version"),
+    "nan_age": (lambda m: m["time"]["steps"][1].__setitem__("age", math.nan), "age"),
+    "negative_resolution": (_set(["sample", "resolution"], [-12, 10]), "resolution"),
+    "absurd_resolution": (_set(["sample", "resolution"], [1_000_000, 1_000_000]), "resolution"),
+    "non_monotonic_ages": (lambda m: m["time"]["steps"][2].__setitem__("age", 5.0), "age"),
+    "duplicate_direction": (lambda m: m["views"]["vectors"].__setitem__(1, m["views"]["vectors"][0]), "views"),
+    "non_unit_direction": (lambda m: m["lights"]["vectors"].__setitem__(2, [0.0, 0.0, 2.0]), "lights"),
+    "unknown_field": (lambda m: m.__setitem__("script", "import os"), "script"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MANIFEST_CASES))
+def test_package_manifest_cases(folder_package, case):
+    change, needle = MANIFEST_CASES[case]
+    _edit_manifest(folder_package, change)
+    assert_refused(run("info", folder_package), "manifest.json", needle)
+
+
+def test_package_missing_member(folder_package):
+    (folder_package / "step001" / "G_spatial.exr").unlink()
+    assert_refused(run("info", folder_package), "step001/G_spatial.exr")
+
+
+def test_package_extra_file(folder_package):
+    (folder_package / "step000" / "notes.txt").write_text("hello")
+    assert_refused(run("info", folder_package), "notes.txt")
+
+
+def test_package_member_replaced_by_another(folder_package):
+    shutil.copy(folder_package / "step000" / "R_mean.exr", folder_package / "step000" / "R_spatial.exr")
+    assert_refused(run("info", folder_package), "R_spatial.exr")
+
+
+def test_package_symlinked_member(folder_package, tmp_path):
+    target = folder_package / "step000" / "R_mean.exr"
+    outside = tmp_path / "outside.exr"
+    shutil.move(target, outside)
+    target.symlink_to(outside)
+    assert_refused(run("info", folder_package), "R_mean.exr")
+
+
+def test_package_zero_byte_zip(tmp_path):
+    empty = tmp_path / "empty.tvbtf"
+    empty.write_bytes(b"")
+    assert_refused(run("info", empty), "empty.tvbtf")
+
+
+def test_package_truncated_zip(random_zip, tmp_path):
+    cut = tmp_path / "cut.tvbtf"
+    cut.write_bytes(random_zip.read_bytes()[: random_zip.stat().st_size // 2])
+    assert_refused(run("info", cut), "cut.tvbtf")
+
+
+def test_package_missing(tmp_path):
+    assert_refused(run("info", tmp_path / "nothing.tvbtf"), "nothing.tvbtf")
+
+
+# ----------------------------------------------------------------------------- Bonn .btf
+
+
+def test_bonn_zero_byte(tmp_path):
+    f = tmp_path / "empty.btf"
+    f.write_bytes(b"")
+    assert_refused(run("import-btf", f, tmp_path / "o.tvbtf"), "empty.btf")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+def test_bonn_wrong_signature(tmp_path):
+    f = tmp_path / "other.btf"
+    f.write_bytes(b"!NOTABTF" + bytes(200))
+    assert_refused(run("import-btf", f, tmp_path / "o.tvbtf"), "other.btf")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+def test_bonn_truncated(random_zip, tmp_path):
+    full = tmp_path / "full.btf"
+    assert run("export-btf", random_zip, full, "--step", "1").returncode == 0
+    cut = tmp_path / "cut.btf"
+    cut.write_bytes(full.read_bytes()[: full.stat().st_size - 1000])
+    assert_refused(run("import-btf", cut, tmp_path / "o.tvbtf"), "cut.btf")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+# ----------------------------------------------------------------------------- arguments and outputs
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["decode", "PKG", "--view", "north", "--light", "0,0", "--age", "0", "--out", "OUT.exr"], "--view"),
+    (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "nan", "--out", "OUT.exr"], "age"),
+    (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "0", "--out", "FILE/x.exr"], "afile"),
+    (["export-btf", "PKG", "OUT.btf", "--step", "7"], "step"),
+    (["compress", "MISSING", "OUT"], "missing"),
+    (["assemble", "MISSING", "OUT", "--memory-budget", "1G"], "missing"),
+])
+def test_argument_cases(random_zip, tmp_path, args, needle):
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a folder")
+    subst = {"PKG": str(random_zip), "OUT.exr": str(tmp_path / "o.exr"), "OUT.btf": str(tmp_path / "o.btf"),
+             "OUT": str(tmp_path / "o"), "MISSING": str(tmp_path / "missing"), "FILE/x.exr": str(blocker / "x.exr")}
+    assert_refused(run(*[subst.get(a, a) for a in args]), needle)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("o")]
+
+
+# ----------------------------------------------------------------------------- footage and rectified data
+
+
+@pytest.fixture
+def footage(processed_footage, tmp_path) -> Path:
+    from conftest import clone_tree
+
+    return clone_tree(processed_footage[0], tmp_path / "footage")
+
+
+def _a_shot(footage: Path) -> Path:
+    return sorted((footage / "steps" / "S01").rglob("*_E2.dng"))[3]
+
+
+def test_footage_missing_shot(footage, tmp_path):
+    shot = _a_shot(footage)
+    shot.unlink()
+    assert_refused(run("rectify", footage, tmp_path / "rect", "--resolution", "16"), shot.name, "missing")
+    assert not (tmp_path / "rect" / "index.json").exists()
+
+
+def test_footage_zero_byte_shot(footage, tmp_path):
+    shot = _a_shot(footage)
+    shot.unlink()
+    shot.write_bytes(b"")
+    assert_refused(run("rectify", footage, tmp_path / "rect", "--resolution", "16"), shot.name)
+    assert not (tmp_path / "rect" / "index.json").exists()
+
+
+def test_footage_truncated_dng(footage, tmp_path):
+    shot = _a_shot(footage)
+    data = shot.read_bytes()
+    shot.unlink()
+    shot.write_bytes(data[: len(data) // 3])
+    assert_refused(run("rectify", footage, tmp_path / "rect", "--resolution", "16"), shot.name)
+    assert not (tmp_path / "rect" / "index.json").exists()
+
+
+def test_footage_description_missing(footage, tmp_path):
+    (footage / "footage.json").unlink()
+    assert_refused(run("calibrate", footage), "footage.json")
+
+
+def test_footage_counts_disagree(footage, tmp_path):
+    path = footage / "footage.json"
+    desc = json.loads(path.read_text())
+    path.unlink()
+    last = desc["time"]["steps"][-1]
+    desc["time"]["steps"].append({"age": last["age"] + 10, "label": "later"})  # a step with no shots
+    path.write_text(json.dumps(desc))
+    proc = run("rectify", footage, tmp_path / "rect", "--resolution", "16")
+    assert_refused(proc)
+    assert not (tmp_path / "rect" / "index.json").exists()
