@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_validation import _set  # edit one manifest field by its path
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -51,15 +52,6 @@ def _edit_manifest(pkg: Path, change):
     manifest = json.loads(path.read_text())
     change(manifest)
     path.write_text(json.dumps(manifest))
-
-
-def _set(path, value):
-    def change(m):
-        node = m
-        for key in path[:-1]:
-            node = node[key]
-        node[path[-1]] = value
-    return change
 
 
 MANIFEST_CASES = {
