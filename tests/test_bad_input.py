@@ -211,3 +211,21 @@ def test_footage_counts_disagree(footage, tmp_path):
     proc = run("rectify", footage, tmp_path / "rect", "--resolution", "16")
     assert_refused(proc)
     assert not (tmp_path / "rect" / "index.json").exists()
+
+
+def test_full_disk_leaves_no_package(tmp_path):
+    """A disk that fills up mid-write (simulated by a file-size limit, EFBIG like ENOSPC)."""
+    import resource
+    import signal
+
+    def small_disk():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a failing write() instead of a kill
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    out = tmp_path / "full.tvbtf"
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    proc = subprocess.run([sys.executable, "-m", "tvbtf.cli", "synth", str(out), "--material", "rust", "--dome", "tiny",
+                           "--resolution", "16", "--components", "4"], capture_output=True, text=True, timeout=300,
+                          env=env, preexec_fn=small_disk)
+    assert_refused(proc, "full.tvbtf", "cannot write")
+    assert not list(tmp_path.iterdir())  # neither the package nor a temporary file is left
