@@ -144,7 +144,7 @@ def test_bonn_truncated(random_zip, tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["decode", "PKG", "--view", "north", "--light", "0,0", "--age", "0", "--out", "OUT.exr"], "--view"),
     (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "nan", "--out", "OUT.exr"], "age"),
-    (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "0", "--out", "FILE/x.exr"], "afile"),
+    (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "0", "--out", "FILE/x.exr"], "afile: is not a folder"),
     (["export-btf", "PKG", "OUT.btf", "--step", "7"], "step"),
     (["compress", "MISSING", "OUT"], "missing"),
     (["assemble", "MISSING", "OUT", "--memory-budget", "1G"], "missing"),

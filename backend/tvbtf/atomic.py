@@ -42,6 +42,8 @@ def check_destination(dest: Path, overwrite: bool) -> None:
     if dest.exists() and not overwrite:
         raise TvbtfError(dest, "already exists (use --overwrite to replace it)")
     parent = dest.parent
+    if parent.exists() and not parent.is_dir():
+        raise TvbtfError(parent, "is not a folder (the output's parent must be one)")
     if not parent.is_dir():
         raise TvbtfError(parent, "output folder does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
