@@ -22,7 +22,7 @@ from queue import Queue
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_file
+from .atomic import atomic_file, read_dataset_index
 from .format.errors import TvbtfError
 from .images import read_rgba
 from .rectify import image_name, load_rectified
@@ -168,14 +168,5 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
 
 
 def load_matrices(folder: str | os.PathLike) -> dict:
-    folder = Path(folder)
-    path = folder / MATRICES_NAME
-    if not path.is_file():
-        raise TvbtfError(path, "is missing: not an assembled matrix folder, or its assembly did not finish")
-    doc = json.loads(path.read_text())
-    if doc.get("format") != "tvbtf-matrices":
-        raise TvbtfError(path, "is not a tvbtf matrices index")
-    if doc.get("format_version", 0) > 1:
-        raise TvbtfError(path, f"matrices format {doc['format_version']} is newer than this reader (1)")
-    doc["root"] = str(folder)
-    return doc
+    return read_dataset_index(folder, MATRICES_NAME, "matrices", "matrices",
+                              "not an assembled matrix folder, or its assembly did not finish")

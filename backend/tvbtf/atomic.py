@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import shutil
 import tempfile
@@ -114,3 +115,20 @@ def atomic_file(dest: str | os.PathLike, overwrite: bool = False) -> Iterator[Pa
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def read_dataset_index(folder: str | os.PathLike, name: str, kind: str, title: str, missing: str) -> dict:
+    """The JSON index of a stage's dataset folder, which the stage writes last (so its absence
+    means the stage did not finish), checked for format "tvbtf-<kind>" and version 1; adds
+    "root" = folder. title names the dataset in messages, missing says why the index may be absent."""
+    folder = Path(folder)
+    path = folder / name
+    if not path.is_file():
+        raise TvbtfError(path, f"is missing: {missing}")
+    doc = json.loads(path.read_text())
+    if doc.get("format") != f"tvbtf-{kind}":
+        raise TvbtfError(path, f"is not a tvbtf {title} index")
+    if doc.get("format_version", 0) > 1:
+        raise TvbtfError(path, f"{kind} format {doc['format_version']} is newer than this reader (1)")
+    doc["root"] = str(folder)
+    return doc

@@ -136,7 +136,6 @@ def _sharp_pixels(scene):
 
 
 def import_package(package: Path, components: int, lights: int, engine: str, name: str | None = None):
-    bpy = _bpy()
     from bl_ext.tvbtf_local.tvbtf.material import create_material  # the extension's own code
 
     return create_material(str(package), components=components, max_lights=lights, name=name,
@@ -244,13 +243,13 @@ def _render(scene, path: str) -> tuple[np.ndarray, float]:
 
 
 def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
-    import cv2
-
-    from .images import linear_to_srgb8
+    """Tone-mapped PNG of a linear render (written atomically); returns the exposure used, so
+    images meant for comparison can share it."""
+    from .montage import tone_map, write_png
 
     if exposure is None:
         exposure = 1.0 / max(float(np.percentile(image, 99.5)), 1e-9)
-    cv2.imwrite(str(path), linear_to_srgb8(np.clip(image * exposure, 0, 1))[:, :, ::-1])
+    write_png(path, tone_map(image, 1.0 / exposure))
     return exposure
 
 
@@ -401,7 +400,6 @@ DECODER_CASES = (  # (view theta, phi), (light theta, phi), age: measured and in
 def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
     """A flat sample seen by an orthographic camera under a sun, each pixel compared with the
     reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
-    from mathutils import Vector
 
     from .decode import Decoder
     from .directions import dome_subset, spherical_to_vectors
@@ -435,11 +433,8 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     for k, (view, light, age) in enumerate(DECODER_CASES):
         v = spherical_to_vectors(*view)[0]
         l_dir = spherical_to_vectors(*light)[0]
-        cam.location = Vector(v) * 5.0
-        cam.rotation_mode = "QUATERNION"
-        cam.rotation_quaternion = (-Vector(v)).to_track_quat("-Z", "Y")
-        sun.rotation_mode = "QUATERNION"
-        sun.rotation_quaternion = Vector(l_dir).to_track_quat("Z", "Y")  # a sun shines along its -Z
+        _aim(cam, v, 5.0)
+        _aim(sun, l_dir, 5.0, track="Z")  # a sun shines along its -Z; its location does not matter
         mat["tvbtf_age"] = float(age)
         bpy.ops.tvbtf.update_lights()
         got, _ = _render(scene, str(workdir / f"decoder_{engine}_case{k}.exr"))

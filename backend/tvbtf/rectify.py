@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_file
+from .atomic import atomic_file, read_dataset_index
 from .calibrate import (
     CALIBRATION_NAME, Calibration, distort_pixels, load_calibration, locate_holder, read_bracket, target_mask,
 )
@@ -447,14 +447,5 @@ def _index(footage: Footage, resolution: int, registration, records: list[dict])
 
 
 def load_rectified(folder: str | os.PathLike) -> dict:
-    folder = Path(folder)
-    path = folder / RECTIFIED_NAME
-    if not path.is_file():
-        raise TvbtfError(path, "is missing: not a rectified dataset, or its rectification did not finish")
-    doc = json.loads(path.read_text())
-    if doc.get("format") != "tvbtf-rectified":
-        raise TvbtfError(path, "is not a tvbtf rectified dataset index")
-    if doc.get("format_version", 0) > 1:
-        raise TvbtfError(path, f"rectified format {doc['format_version']} is newer than this reader (1)")
-    doc["root"] = str(folder)
-    return doc
+    return read_dataset_index(folder, RECTIFIED_NAME, "rectified", "rectified dataset",
+                              "not a rectified dataset, or its rectification did not finish")
