@@ -22,7 +22,7 @@ from queue import Queue
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_file, read_dataset_index
+from .atomic import atomic_file, fsync_dir, read_dataset_index, write_text_atomic
 from .format.errors import TvbtfError
 from .images import read_rgba
 from .rectify import image_name, load_rectified
@@ -44,6 +44,15 @@ def plan_blocks(texels: int, columns: int, memory_budget: int) -> tuple[int, int
     cols = int(max(1, min(columns, 1024, (0.6 * memory_budget) // per_image)))
     rows = int(max(1, min(texels, CHUNK_BYTES // (cols * 4))))
     return cols, rows
+
+
+def _fsync_files(folder: Path, names) -> None:
+    for name in names:
+        path = folder / name
+        if path.exists():  # an all-zero chunk may be left unwritten (it reads as the fill value)
+            with open(path, "rb") as f:
+                os.fsync(f.fileno())
+            fsync_dir(path.parent)
 
 
 def _reader(paths, queue: Queue, root: Path):
@@ -87,19 +96,23 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
             raise TvbtfError(out, "holds an unfinished assembly of another rectified dataset")
         cols, rows = previous["block_columns"], previous["chunk_rows"]  # keep the layout already on disk
         settings = previous
-    marker.write_text(json.dumps(settings))
+    write_text_atomic(marker, json.dumps(settings))
     blocks = [(j0, min(columns, j0 + cols)) for j0 in range(0, columns, cols)]
     total = steps * len(blocks)
     done_count = 0
     for s in range(steps):
         arrays = {}
+        # a step with a finished block has complete array metadata; otherwise a kill may have
+        # torn its creation, so it is created afresh
+        started = any((out / PROGRESS_DIR).glob(f"S{s:02d}_B*.json"))
         for ch in CHANNELS:
             path = out / matrix_name(s, ch)
-            if path.exists():
+            if started:
                 arrays[ch] = zarr.open_array(str(path), mode="r+")
             else:
                 arrays[ch] = zarr.create_array(store=str(path), shape=(texels, columns), chunks=(rows, cols),
-                                               dtype="float32", compressors=None, fill_value=0.0)
+                                               dtype="float32", compressors=None, fill_value=0.0, overwrite=True)
+                _fsync_files(path, ["zarr.json"])
         for b, (j0, j1) in enumerate(blocks):
             record = out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json"
             if record.exists():
@@ -130,6 +143,9 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
             thread.join()
             for c, ch in enumerate(CHANNELS):
                 arrays[ch][:, j0:j1] = buffer[c]
+                # the block is recorded as done only once its chunks are on disk
+                encode = arrays[ch].metadata.chunk_key_encoding.encode_chunk_key
+                _fsync_files(out / matrix_name(s, ch), [encode((i, b)) for i in range(-(-texels // rows))])
             stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
                      "energy": np.einsum("cij,cij->cj", buffer, buffer, dtype=np.float64).tolist(),
                      "saturated": saturated.tolist()}

@@ -18,7 +18,7 @@ from typing import Iterator
 from .format.errors import TvbtfError
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -58,7 +58,7 @@ def _replace(tmp: Path, dest: Path) -> None:
         old = dest.with_name(f".{dest.name}.{os.getpid()}.old")
         os.replace(dest, old)
     os.replace(tmp, dest)
-    _fsync_dir(dest.parent)
+    fsync_dir(dest.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -68,7 +68,7 @@ def fsync_tree(root: Path) -> None:
         for name in files:
             with open(os.path.join(dirpath, name), "rb") as f:
                 os.fsync(f.fileno())
-        _fsync_dir(Path(dirpath))
+        fsync_dir(Path(dirpath))
 
 
 @contextlib.contextmanager
@@ -115,6 +115,26 @@ def atomic_file(dest: str | os.PathLike, overwrite: bool = False) -> Iterator[Pa
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_text_atomic(dest: str | os.PathLike, text: str) -> None:
+    """Replace `dest` with `text` durably: a kill leaves the old text or the new, never a part
+    (progress markers are read on the next run, so a torn one would stop every resume)."""
+    with atomic_file(dest, overwrite=True) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def remove_partials(folder: str | os.PathLike, pattern: str = "**/.*.partial") -> int:
+    """Delete the temporary files and folders a killed run left in `folder` (matching `pattern`);
+    returns how many. Only for a folder this run alone writes: a temporary is never read."""
+    removed = 0
+    for path in sorted(Path(folder).glob(pattern), reverse=True):  # children before their folders
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        removed += 1
+    return removed
 
 
 def read_dataset_index(folder: str | os.PathLike, name: str, kind: str, title: str, missing: str) -> dict:

@@ -29,6 +29,34 @@ def _with_init(task, fn, initializer, initargs):
     return fn(task)
 
 
+def _watch_parent(pid: int) -> None:
+    import time
+
+    while True:
+        time.sleep(0.5)
+        try:
+            os.kill(pid, 0)
+            with open(f"/proc/{pid}/stat", "rb") as f:  # a dead parent not yet reaped is a zombie
+                dead = f.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+        except (ProcessLookupError, PermissionError):  # gone, or the pid now belongs to another user
+            dead = True
+        except OSError:  # no /proc: kill(pid, 0) alone decides
+            dead = False
+        if dead:
+            os._exit(3)
+
+
+def _worker_start(parent: int, initializer, initargs) -> None:
+    """A pool worker stops when the process that started it dies: a killed run's workers
+    would otherwise wait on their task queue forever (the queue never reports EOF) or go on
+    writing beside the rerun."""
+    import threading
+
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="watch-parent").start()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 def dask_client(scheduler):
     """A dask.distributed Client for an address ('tcp://host:8786'), or the client given."""
     if scheduler is None or not isinstance(scheduler, str):
@@ -60,5 +88,6 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, initializer: Callable
             yield fn(t)
         return
     ctx = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start,
+                             initargs=(os.getpid(), initializer, initargs)) as pool:
         yield from pool.map(fn, tasks)

@@ -16,6 +16,7 @@ import json
 import os
 from pathlib import Path
 
+from .atomic import remove_partials, write_text_atomic
 from .format.errors import TvbtfError
 
 STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
@@ -48,7 +49,10 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     marker = work / "process.json"
     if marker.exists() and json.loads(marker.read_text()) != settings:
         raise TvbtfError(work, "holds the work of another footage or resolution; remove it or pass --work elsewhere")
-    marker.write_text(json.dumps(settings))
+    write_text_atomic(marker, json.dumps(settings))
+    # what a killed run was writing is redone, so its temporaries are only litter
+    remove_partials(work)
+    remove_partials(out.parent, f".{out.name}.*.partial")
     timings = {}
 
     def stage(name, done: bool, fn, **kw):

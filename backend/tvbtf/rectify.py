@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_file, read_dataset_index
+from .atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
     CALIBRATION_NAME, Calibration, distort_pixels, load_calibration, locate_holder, read_bracket, target_mask,
 )
@@ -362,9 +362,9 @@ def _task(task: tuple) -> dict:
         value, usable, factors = result
         path = out / image_name(step, cam, light)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.partial")
-        write_rgba(tmp, np.concatenate([value, usable[..., None]], -1))
-        os.replace(tmp, path)
+        # a unique temporary name: a worker orphaned by a killed run may still write this shot
+        with atomic_file(path, overwrite=True) as tmp:
+            write_rgba(tmp, np.concatenate([value, usable[..., None]], -1))
         record["factors"][light] = factors.tolist()
         record["done"] += 1
     done = out / PROGRESS_DIR / f"S{step:02d}_C{cam:03d}.json"
@@ -393,7 +393,7 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     marker = out / PROGRESS_DIR / "settings.json"
     if marker.exists() and json.loads(marker.read_text()) != settings:
         raise TvbtfError(out, "holds an unfinished rectification with other settings; remove it or use the same settings")
-    marker.write_text(json.dumps(settings))
+    write_text_atomic(marker, json.dumps(settings))
     tasks = [(s, c) for s in range(len(footage.steps)) for c in range(len(footage.cameras))]
     records = {}
     todo = []

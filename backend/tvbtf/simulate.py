@@ -28,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import __version__
-from .atomic import atomic_file, fsync_tree
+from .atomic import atomic_file, fsync_tree, write_text_atomic
 from .directions import dome_subset
 from .footage import (
     FOOTAGE_NAME, CalibrationShot, Camera, Exposure, Flash, Footage, Holder, LedTarget, Sensor, Step, write_raw,
@@ -463,7 +463,7 @@ def _run_task(task: tuple) -> tuple:
         n = _WORKER.calibration_camera(*args)
     else:
         n = _WORKER.step_camera(*args)
-    done.write_text(str(n))
+    write_text_atomic(done, str(n))
     return task, n
 
 
@@ -499,7 +499,7 @@ def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite
         raise TvbtfError(out.parent, "output folder does not exist")
     (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
     (out / TRUTH_DIR).mkdir(exist_ok=True)
-    marker.write_text(config_text)
+    write_text_atomic(marker, config_text)
     n_views = len(footage.cameras)
     r = config.resolution
     for s in range(len(footage.steps)):

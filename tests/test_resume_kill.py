@@ -1,0 +1,119 @@
+"""`tvbtf process` killed with SIGKILL at ten moments across its stages resumes each time and
+ends with a package byte-identical to an uninterrupted run.
+
+The moments come from a fixed seed: for each kill a stage is drawn (calibrate, register,
+rectify, assemble, compress), the run is watched until that stage is under way (its output
+not yet complete), and killed after a random fraction of the time the stage took in the
+uninterrupted run. Only the main process is killed, as the kernel's OOM killer or a lost
+session would: the worker processes it leaves must stop by themselves, and nothing they
+finish writing may spoil the rerun.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
+KILLS = 10
+OPTIONS = ["--resolution", "8", "--components", "4", "--workers", "2"]
+
+
+@pytest.fixture(scope="module")
+def small_footage(tmp_path_factory) -> Path:
+    """Two aging steps, two exposure levels, 8 x 8 texels: a whole `process` in about a minute."""
+    from tvbtf.simulate import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("killsim") / "footage"
+    simulate(out, SimConfig(material="rust", dome="tiny", steps=2, exposures=2, resolution=8, seed=0))
+    return out
+
+
+def _start(footage: Path, out: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    return subprocess.Popen([sys.executable, "-m", "tvbtf.cli", "process", str(footage), str(out), *OPTIONS, "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+
+
+def _stage_running(work: Path, out: Path) -> str | None:
+    """The stage a run is in, from what is on disk (the same test `process` uses to skip)."""
+    if out.exists():
+        return None
+    for name, done in (("calibrate", work / "calibration.json"), ("register", work / "registration.json"),
+                       ("rectify", work / "rectified" / "rectified.json"),
+                       ("assemble", work / "matrices" / "matrices.json")):
+        if not done.exists():
+            return name
+    return "compress"
+
+
+def _session_alive(sid: int) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == sid and fields[0] != "Z":  # field 6 of stat: the session id
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, tmp_path):
+    # the uninterrupted run, and how long each of its stages took
+    reference = tmp_path / "reference.tvbtf"
+    proc = _start(small_footage, reference)
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stderr[-3000:]
+    seconds = json.loads(stdout)["stage_seconds"]
+
+    rng = random.Random(20261216)
+    plan = sorted((rng.choice(STAGES) for _ in range(KILLS)), key=STAGES.index)
+    out = tmp_path / "killed.tvbtf"
+    work = tmp_path / "killed.tvbtf.work"
+    kills = []
+    for target in plan:
+        if _stage_running(work, out) is not None and STAGES.index(_stage_running(work, out)) > STAGES.index(target):
+            target = _stage_running(work, out)  # that stage is done already: kill in the one under way
+        proc = _start(small_footage, out)
+        deadline = time.monotonic() + 600
+        while (_stage_running(work, out) != target or not (work / "process.json").exists()) and proc.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        if proc.poll() is None:
+            time.sleep(rng.uniform(0.0, 0.8) * max(seconds[target], 0.05))
+        if proc.poll() is not None:  # the last stage was quicker this time: the run is complete
+            assert proc.returncode == 0, proc.stderr.read()[-2000:]
+            break
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        kills.append(target)
+        # the workers it left stop by themselves (their parent is gone), promptly
+        deadline = time.monotonic() + 60
+        while _session_alive(proc.pid):
+            assert time.monotonic() < deadline, f"workers outlived a killed run: {_session_alive(proc.pid)}"
+            time.sleep(0.1)
+        assert not out.exists()  # nothing that looks complete
+        proc.stdout.close()
+        proc.stderr.close()
+    print("killed in", kills, "reference stage seconds", seconds)
+    assert len(kills) >= KILLS - 2, kills
+    assert len(set(kills)) >= 4, kills  # the moments spread across the stages
+
+    if not out.exists():
+        proc = _start(small_footage, out)
+        stdout, stderr = proc.communicate(timeout=900)
+        assert proc.returncode == 0, stderr[-3000:]
+    assert out.read_bytes() == reference.read_bytes()
+    assert not list(tmp_path.glob(".*.partial")), "temporaries of the package were left"
