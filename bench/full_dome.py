@@ -54,14 +54,21 @@ def write_rectified(folder: Path, dome: str, r: int) -> int:
 
 
 def timed(args: list[str]) -> dict:
-    code = ("import resource, sys, time; from tvbtf.cli import main; t = time.perf_counter(); rc = main(sys.argv[1:]); "
-            "print('FIGURES', time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024); sys.exit(rc)")
+    code = ("import sys, time; from tvbtf.cli import main; from tvbtf.memory import peak_resident_bytes; "
+            "t = time.perf_counter(); rc = main(sys.argv[1:]); "
+            "print('FIGURES', time.perf_counter() - t, peak_resident_bytes() / 2 ** 20); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
                           env={**os.environ, "PYTHONPATH": str(ROOT / "backend")})
     if proc.returncode != 0:
         raise SystemExit(proc.stderr)
     _, seconds, rss = proc.stdout.strip().splitlines()[-1].split()
     return {"seconds": float(seconds), "peak_rss_mb": float(rss)}
+
+
+def _megabytes(text: str) -> float:
+    units = {"m": 1, "g": 1024, "t": 1 << 20}
+    t = text.strip().lower().rstrip("b")
+    return float(t[:-1]) * units[t[-1]]
 
 
 def main() -> None:
@@ -82,7 +89,11 @@ def main() -> None:
         make = time.perf_counter() - t0
         a = timed(["assemble", str(tmp / "rect"), str(tmp / "m"), "--memory-budget", args.memory_budget])
         c = timed(["compress", str(tmp / "m"), str(tmp / "p.tvbtf"), "--components", str(args.components),
-                   "--device", args.device])
+                   "--device", args.device, "--memory-budget", args.memory_budget])
+        budget_mb = _megabytes(args.memory_budget)
+        for stage in (a, c):  # the budget bounds the whole process (docs/guarantees.md: within + 10 %)
+            stage["memory_budget_mb"] = budget_mb
+            stage["peak_over_budget"] = stage["peak_rss_mb"] / budget_mb
         rows, cols = r * r, n * n
         matrix_gb = rows * cols * 4 * 3 / 1e9
         scale = (768 * 768) / rows
@@ -98,7 +109,9 @@ def main() -> None:
                            "(block_rows + cols + rows) x (c + c/2 + 10) x 4 B per channel",
                 "assemble_s": a["seconds"] * scale, "compress_s": c["seconds"] * scale,
                 "matrix_gb_3_channels": 768 * 768 * cols * 4 * 3 / 1e9,
-                "compress_peak_rss_mb_estimate": c["peak_rss_mb"] + (768 * 768 - rows) * (args.components * 1.5 + 10) * 4 / 2 ** 20,
+                "compress_peak_rss_mb_note": "compress holds every step's factors (texels x c) and Y = C Q (texels x 1.5c + 10) "
+                                             "besides its row blocks: at 768^2 texels plan for ~"
+                                             f"{(768 * 768) * (args.components * 2.5 + 10) * 20 / 2 ** 20:.0f} MB over the libraries",
             },
         }
     finally:

@@ -229,3 +229,113 @@ def test_full_disk_leaves_no_package(tmp_path):
                           env=env, preexec_fn=small_disk)
     assert_refused(proc, "full.tvbtf", "cannot write")
     assert not list(tmp_path.iterdir())  # neither the package nor a temporary file is left
+
+
+def test_footage_shot_of_another_bit_depth(footage, tmp_path):
+    """A 16-bit shot in footage that declares a 14-bit sensor."""
+    import numpy as np
+    from tvbtf.footage import _dng_bytes, load_footage
+
+    desc_path = footage / "footage.json"
+    desc = json.loads(desc_path.read_text())
+    desc_path.unlink()
+    desc["sensor"]["bits"] = 14  # what the simulated sensor is: white level 16383
+    desc_path.write_text(json.dumps(desc))
+    sensor = load_footage(footage).sensor
+    shot = _a_shot(footage)
+    shot.unlink()
+    shot.write_bytes(_dng_bytes(np.full((sensor.height, sensor.width), 60000, np.uint16), sensor))
+    assert_refused(run("rectify", footage, tmp_path / "rect", "--resolution", "16"), shot.name, "14-bit")
+    assert not (tmp_path / "rect" / "index.json").exists()
+
+
+@pytest.fixture
+def rectified(processed_footage, tmp_path) -> Path:
+    from conftest import clone_tree
+
+    return clone_tree(processed_footage[1], tmp_path / "rect")
+
+
+def _an_image(rect: Path) -> Path:
+    return rect / "S01" / "V004" / "L007.exr"
+
+
+def test_rectified_image_with_nan(rectified, tmp_path):
+    import numpy as np
+    from tvbtf.images import read_rgba, write_rgba
+
+    image = _an_image(rectified)
+    pixels = read_rgba(image.read_bytes(), str(image))
+    pixels[3, 5, 1] = np.nan
+    image.unlink()
+    write_rgba(image, pixels)
+    assert_refused(run("assemble", rectified, tmp_path / "m"), "L007.exr", "NaN")
+    assert not (tmp_path / "m" / "matrices.json").exists()
+
+
+def test_rectified_image_of_the_wrong_size(rectified, tmp_path):
+    import numpy as np
+    from tvbtf.images import write_rgba
+
+    image = _an_image(rectified)
+    image.unlink()
+    write_rgba(image, np.ones((8, 8, 4), np.float32))
+    assert_refused(run("assemble", rectified, tmp_path / "m"), "L007.exr", "8 x 8")
+    assert not (tmp_path / "m" / "matrices.json").exists()
+
+
+def test_rectified_index_missing(rectified, tmp_path):
+    (rectified / "rectified.json").unlink()
+    assert_refused(run("assemble", rectified, tmp_path / "m"), "rectified.json", "missing")
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.fixture
+def matrices(processed_footage, tmp_path_factory) -> Path:
+    from tvbtf.assemble import assemble
+
+    out = tmp_path_factory.mktemp("bad_matrices") / "m"
+    assemble(processed_footage[1], out, memory_budget=64 << 20)
+    return out
+
+
+def test_matrices_from_a_newer_version(matrices, tmp_path):
+    import shutil as sh
+
+    m = tmp_path / "m"
+    sh.copytree(matrices, m)
+    doc = json.loads((m / "matrices.json").read_text())
+    doc["format_version"] = 7
+    (m / "matrices.json").write_text(json.dumps(doc))
+    assert_refused(run("compress", m, tmp_path / "o.tvbtf"), "matrices.json", "newer")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+def test_matrices_with_an_array_missing(matrices, tmp_path):
+    import shutil as sh
+
+    m = tmp_path / "m"
+    sh.copytree(matrices, m)
+    sh.rmtree(m / "S01_G.zarr")
+    assert_refused(run("compress", m, tmp_path / "o.tvbtf"), "S01_G.zarr")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+def test_matrices_with_a_torn_chunk(matrices, tmp_path):
+    import shutil as sh
+
+    m = tmp_path / "m"
+    sh.copytree(matrices, m)
+    chunk = sorted((m / "S02_B.zarr" / "c").rglob("*"))[-1]
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    assert_refused(run("compress", m, tmp_path / "o.tvbtf"), "S02_B.zarr")
+    assert not (tmp_path / "o.tvbtf").exists()
+
+
+def test_unwritable_output_folder(random_zip, tmp_path):
+    """A folder no one may create files in, root included (the permission bits would not stop root)."""
+    assert_refused(run("convert", random_zip, "/proc/tvbtf-out.tvbtf"), "/proc", "cannot write")
+
+
+def test_memory_budget_that_is_not_a_size(tmp_path):
+    assert_refused(run("assemble", tmp_path, tmp_path / "o", "--memory-budget", "lots"), "--memory-budget", "lots")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 
 from tvbtf.assemble import assemble, load_matrices
+from tvbtf.directions import dome_subset
 from tvbtf.evaluate import evaluate_package
 from tvbtf.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca
 
@@ -93,46 +93,63 @@ def test_resumed_assembly_is_bit_identical(processed_footage, tmp_path):
     np.testing.assert_array_equal(m[:, 3 * 25 + 7], img[:, :, 2].ravel())
 
 
-def _peak_rss_mb(args, run: bool = True) -> float:
-    """Peak RSS of `tvbtf ARGS` in a fresh process (or of just importing what it imports)."""
-    call = "rc = main(sys.argv[1:])" if run else "import tvbtf.assemble, zarr, OpenEXR; rc = 0"
-    code = ("import resource, sys; from tvbtf.cli import main; " + call + "; "
-            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024); sys.exit(rc)")
+def _peak_rss_mb(args) -> tuple[float, subprocess.CompletedProcess]:
+    """Peak RSS (MiB) of `tvbtf ARGS` in a fresh process: the kernel's high-water mark of its
+    memory map (VmHWM; ru_maxrss would carry over the forking pytest's size across exec)."""
+    code = ("import sys; from tvbtf.cli import main; from tvbtf.memory import peak_resident_bytes; "
+            "rc = main(sys.argv[1:]); print('PEAK', peak_resident_bytes() / 2 ** 20); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=600,
                           env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "backend")})
-    assert proc.returncode == 0, proc.stderr
-    return float(proc.stdout.strip().splitlines()[-1].split()[1])
+    peak = [line for line in proc.stdout.splitlines() if line.startswith("PEAK")]
+    return (float(peak[-1].split()[1]) if peak else 0.0), proc
 
 
 def test_memory_budget_holds(tmp_path):
-    """Peak RSS of assemble grows with the budget, not with the data: a 160 MB dataset assembled
-    with a 32 MB budget stays within baseline + budget + 10 %."""
+    """`--memory-budget` bounds the whole process: assembling 180 MB of images and compressing
+    the matrices peak within the budget + 10 %, however small the budget; a budget below what
+    the process needs is refused up front with the figure it needs."""
     from tvbtf.images import write_rgba
     from tvbtf.rectify import RECTIFIED_NAME, image_name
 
     rect = tmp_path / "rect"
     rng = np.random.default_rng(0)
-    r, n = 128, 25
+    r = 128
+    d = dome_subset("tiny")
+    n = len(d)
     for v in range(n):
         for l in range(n):
             p = rect / image_name(0, v, l)
             p.parent.mkdir(parents=True, exist_ok=True)
             write_rgba(p, rng.random((r, r, 4), dtype=np.float32))
-    dirs = np.tile([[0.0, 0.0, 1.0]], (n, 1)).tolist()
+    angles = d.angles_deg().tolist()
     index = {"format": "tvbtf-rectified", "format_version": 1, "resolution": [r, r], "size_mm": [50, 50],
-             "views": dirs, "lights": dirs, "views_deg": [[0, 0]] * n, "lights_deg": [[0, 0]] * n,
+             "views": d.vectors.tolist(), "lights": d.vectors.tolist(), "views_deg": angles, "lights_deg": angles,
              "time": {"unit": "min", "steps": [{"age": 0, "label": ""}]}, "shots": {"total": n * n, "done": n * n, "skipped": 0},
              "skipped": [], "registration": [], "step_cameras": [], "exposure_factors": {}}
     (rect / RECTIFIED_NAME).write_text(json.dumps(index))
-    imports = _peak_rss_mb([], run=False)
-    small = _peak_rss_mb(["assemble", rect, tmp_path / "m1", "--memory-budget", "16M"])
-    big_budget = _peak_rss_mb(["assemble", rect, tmp_path / "m2", "--memory-budget", "48M"])
-    data_mb = r * r * 3 * 4 * n * n / 2 ** 20
-    assert data_mb > 100
-    # above what the libraries take to load, memory follows the budget (+10 %, and a few MB of
-    # read-ahead and statistics), not the 160 MB of data
-    assert small - imports < 16 * 1.1 + 24, (imports, small)
-    assert big_budget - small < (48 - 16) * 1.1 + 8, (small, big_budget)
+    assert r * r * 3 * 4 * n * n / 2 ** 20 > 100  # more data than the budgets below leave for buffers
+
+    for budget in (160, 300):
+        peak, proc = _peak_rss_mb(["assemble", rect, tmp_path / f"m{budget}", "--memory-budget", f"{budget}M"])
+        assert proc.returncode == 0, proc.stderr
+        assert peak <= 1.1 * budget, (budget, peak)
+    peak, proc = _peak_rss_mb(["assemble", rect, tmp_path / "m64", "--memory-budget", "64M"])
+    assert proc.returncode == 2 and "--memory-budget: 64.0 MiB is too small" in proc.stderr, proc.stderr
+    assert "give at least" in proc.stderr and not (tmp_path / "m64").exists()
+
+    # compression: torch alone takes ~250 MiB, so the budget sits just above what it must hold
+    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "p.tvbtf", "--components", "24",
+                               "--memory-budget", "340M"])
+    assert proc.returncode == 0, proc.stderr
+    assert peak <= 1.1 * 340, peak
+    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "q.tvbtf", "--memory-budget", "200M"])
+    assert proc.returncode == 2 and "--memory-budget: 200.0 MiB is too small for compressing" in proc.stderr, proc.stderr
+    assert not (tmp_path / "q.tvbtf").exists()
+    # the matrices are the same whatever the budget (only their chunking differs)
+    import zarr
+    a = zarr.open_array(str(tmp_path / "m160" / "S00_G.zarr"), mode="r")
+    b = zarr.open_array(str(tmp_path / "m300" / "S00_G.zarr"), mode="r")
+    np.testing.assert_array_equal(a[:], b[:])
 
 
 def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):

@@ -25,25 +25,38 @@ from . import __version__
 from .atomic import atomic_file, fsync_dir, read_dataset_index, write_text_atomic
 from .format.errors import TvbtfError
 from .images import read_rgba
+from .memory import buffer_bytes
 from .rectify import image_name, load_rectified
 
 MATRICES_NAME = "matrices.json"
 PROGRESS_DIR = ".assemble"
 CHANNELS = ("R", "G", "B")
 CHUNK_BYTES = 8 << 20
+QUEUE_IMAGES = 8  # decoded images read ahead of the writer
+ENERGY_ROWS = 256
 
 
 def matrix_name(step: int, channel: str) -> str:
     return f"S{step:02d}_{channel}.zarr"
 
 
-def plan_blocks(texels: int, columns: int, memory_budget: int) -> tuple[int, int]:
+def plan_blocks(texels: int, columns: int, buffer_bytes: int) -> tuple[int, int]:
     """(columns per block, rows per chunk): the image buffer of one block (3 channels, float32)
-    takes at most ~60 % of the budget; chunks are ~8 MB."""
+    takes at most `buffer_bytes`; chunks are ~8 MB."""
     per_image = texels * len(CHANNELS) * 4
-    cols = int(max(1, min(columns, 1024, (0.6 * memory_budget) // per_image)))
+    cols = int(max(1, min(columns, 1024, buffer_bytes // per_image)))
     rows = int(max(1, min(texels, CHUNK_BYTES // (cols * 4))))
     return cols, rows
+
+
+def _column_energy(buffer: np.ndarray) -> np.ndarray:
+    """Sum of squares per channel and column in float64, a few rows at a time (a float64 copy
+    of the whole block would double the memory the budget allows)."""
+    energy = np.zeros((buffer.shape[0], buffer.shape[2]))
+    for r0 in range(0, buffer.shape[1], ENERGY_ROWS):
+        part = buffer[:, r0:r0 + ENERGY_ROWS].astype(np.float64)
+        energy += np.einsum("cij,cij->cj", part, part)
+    return energy
 
 
 def _fsync_files(folder: Path, names) -> None:
@@ -66,8 +79,11 @@ def _reader(paths, queue: Queue, root: Path):
 
 
 def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_budget: int = 2 << 30,
-             progress=None) -> dict:
-    """Build the matrices of every step and channel into `out` (resumable); returns matrices.json."""
+             progress=None, budget_scope: str = "buffers") -> dict:
+    """Build the matrices of every step and channel into `out` (resumable); returns matrices.json.
+
+    memory_budget: in the "buffers" scope, 60 % of it holds the block of images; in the
+    "process" scope (the CLI's), it bounds the whole process (tvbtf.memory)."""
     import zarr
 
     index = load_rectified(rectified_dir)
@@ -86,7 +102,18 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         raise TvbtfError(out, "already holds finished matrices; remove it or choose another folder")
     if out.exists() and any(out.iterdir()) and not (out / PROGRESS_DIR).is_dir():
         raise TvbtfError(out, "exists and is not an unfinished assembly; choose an empty or new folder")
-    cols, rows = plan_blocks(texels, columns, memory_budget)
+    per_image = texels * len(CHANNELS) * 4
+    if budget_scope == "buffers":
+        buffer = int(0.6 * memory_budget)
+    else:
+        # besides the block: the read-ahead queue (decoded images and their file bytes), the
+        # chunk copies zarr makes while writing, and a block of the energy sum in float64
+        held = (QUEUE_IMAGES + 1) * texels * 4 * 4 * 2 + 3 * CHUNK_BYTES + len(CHANNELS) * ENERGY_ROWS * 1024 * 8
+        free = buffer_bytes(memory_budget, budget_scope, held, 2 * per_image, f"assembling {r} x {r} images")
+        # zarr encodes all chunks of a channel's column block at once (measured: about two
+        # copies of that channel's part of the block), so the block gets 3/5 of what is free
+        buffer = int(free * 3 / 5)
+    cols, rows = plan_blocks(texels, columns, buffer)
     settings = {"rectified": str(root.resolve()), "block_columns": cols, "chunk_rows": rows}
     (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
     marker = out / PROGRESS_DIR / "settings.json"
@@ -123,7 +150,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
             buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
             saturated = np.zeros(j1 - j0, np.int64)
             paths = [root / image_name(s, j // n_l, j % n_l) for j in range(j0, j1)]
-            queue: Queue = Queue(maxsize=8)
+            queue: Queue = Queue(maxsize=QUEUE_IMAGES)
             thread = threading.Thread(target=_reader, args=(paths, queue, root), daemon=True)
             thread.start()
             k = 0
@@ -147,7 +174,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
                 encode = arrays[ch].metadata.chunk_key_encoding.encode_chunk_key
                 _fsync_files(out / matrix_name(s, ch), [encode((i, b)) for i in range(-(-texels // rows))])
             stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
-                     "energy": np.einsum("cij,cij->cj", buffer, buffer, dtype=np.float64).tolist(),
+                     "energy": _column_energy(buffer).tolist(),
                      "saturated": saturated.tolist()}
             with atomic_file(record, overwrite=True) as tmp:
                 tmp.write_text(json.dumps(stats))

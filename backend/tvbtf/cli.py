@@ -431,7 +431,7 @@ def _memory(text: str, option: str) -> int:
 def assemble(
     rectified: Path = typer.Argument(..., help="Rectified dataset folder (tvbtf rectify)."),
     out: Path = typer.Argument(..., help="Output folder of matrices (zarr); an unfinished one is resumed."),
-    memory_budget: str = typer.Option("2G", help="Memory for image buffers, e.g. 512M, 4G."),
+    memory_budget: str = typer.Option("2G", help="Peak memory of this process, e.g. 512M, 4G (sets the image blocks)."),
 ):
     """Build the (texels x views*lights) matrix of every step and channel, reading each image once."""
     from rich.progress import Progress
@@ -441,7 +441,8 @@ def assemble(
     budget = _memory(memory_budget, "--memory-budget")
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("assembling column blocks", total=None)
-        doc = run(rectified, out, budget, progress=lambda d, t: progress.update(task, completed=d, total=t))
+        doc = run(rectified, out, budget, progress=lambda d, t: progress.update(task, completed=d, total=t),
+                  budget_scope="process")
     _console().print(f"wrote {out}: {len(doc['matrices'])} steps x 3 channels of {doc['rows']} x {doc['columns']}")
 
 
@@ -456,6 +457,7 @@ def compress(
     material: Optional[str] = typer.Option(None, help="Material name [default: the folder's name]."),
     compare_decorrelated: bool = typer.Option(False, help="Also report the error of a YCoCg compression."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address for the row-block passes."),
+    memory_budget: str = typer.Option("2G", help="Peak memory of this process, e.g. 512M, 4G (sets the row blocks)."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
     as_json: bool = typer.Option(False, "--json", help="Print the compression report as JSON."),
 ):
@@ -467,8 +469,10 @@ def compress(
         raise TvbtfError("--method", f"{method!r} is not one of auto, gram, subspace, empca")
     if device != "cpu" and not device.startswith("cuda"):
         raise TvbtfError("--device", f"{device!r} is not cpu or cuda")
+    budget = _memory(memory_budget, "--memory-budget")
     report = compress_matrices(matrices, out, components, method, device, passes, material,
-                               overwrite=overwrite, compare_decorrelated=compare_decorrelated, scheduler=scheduler)
+                               overwrite=overwrite, compare_decorrelated=compare_decorrelated, scheduler=scheduler,
+                               memory_budget=budget, budget_scope="process")
     if as_json:
         print(json.dumps(report, indent=1))
     else:
@@ -486,7 +490,7 @@ def process(
     resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side of the sample."),
     work: Optional[Path] = typer.Option(None, help="Work folder of the stages [default: OUT.work]."),
     workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
-    memory_budget: str = typer.Option("2G", help="Memory for assembling matrices, e.g. 512M, 4G."),
+    memory_budget: str = typer.Option("2G", help="Peak memory of assemble and compress, e.g. 512M, 4G."),
     method: str = typer.Option("auto", help="PCA method: auto, gram, subspace, empca."),
     device: str = typer.Option("cpu", help="cpu or cuda for the PCA."),
     no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
@@ -517,7 +521,8 @@ def process(
                 progress.update(tasks[name], state=state)
 
         report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
-                     material, overwrite, not no_register, stage_progress=update, scheduler=scheduler)
+                     material, overwrite, not no_register, stage_progress=update, scheduler=scheduler,
+                     budget_scope="process")
     if as_json:
         print(json.dumps(report, indent=1))
     else:

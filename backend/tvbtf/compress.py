@@ -58,13 +58,18 @@ def factorize_dense(btf: np.ndarray, components: int) -> ChannelFactors:
 def compress_matrices(matrices_dir, out, components: int, method: str = "auto", device: str = "cpu",
                       passes: int = 3, material: str | None = None, description: str = "",
                       block_rows: int = 8192, overwrite: bool = False, progress=None,
-                      compare_decorrelated: bool = False, scheduler: str | None = None) -> dict:
+                      compare_decorrelated: bool = False, scheduler: str | None = None,
+                      memory_budget: int | None = None, budget_scope: str = "buffers") -> dict:
     """Compress assembled matrices (tvbtf assemble) into a package; returns the report.
 
     Per step and RGB channel: mean over texels per column, PCA by `method` (tvbtf.pca), the
     factors written as a package at `out`. The report gives per step and channel the method,
     passes over the data, seconds and the relative error ||M - M_c|| / ||M||, computed exactly
-    from the singular values and the column energies folded in during assembly."""
+    from the singular values and the column energies folded in during assembly.
+
+    memory_budget, when given, sets the row blocks instead of `block_rows`: in the "buffers"
+    scope it is the memory for one block, in the "process" scope (the CLI's) the whole
+    process's peak, results and the method's factors included (tvbtf.memory)."""
     import time
     from pathlib import Path
 
@@ -85,6 +90,12 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     sums = np.load(root / doc["column_sums"])
     energy = np.load(root / doc["column_energy"])
     rows = doc["rows"]
+    for names in doc["matrices"]:
+        for name in names:
+            check_matrix(root / name, rows, n_v * n_l)
+    if memory_budget is not None:
+        block_rows = plan_row_blocks(rows, n_v * n_l, len(doc["matrices"]), components, method, device,
+                                     memory_budget, budget_scope)
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
@@ -129,6 +140,59 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     if isinstance(scheduler, str) and client is not None:
         client.close()
     return {"package": str(out), "components": components, "device": device, "steps": steps_report}
+
+
+def check_matrix(path, rows: int, cols: int) -> None:
+    """Refuse, before any pass, a matrix array that is missing, of another shape or type, or
+    with a chunk file of the wrong size (a torn write: assembly stores chunks uncompressed)."""
+    import zarr
+
+    from .format.errors import TvbtfError
+
+    if not (path / "zarr.json").is_file():
+        raise TvbtfError(path, "is missing (or not a zarr array): rerun `tvbtf assemble`")
+    try:
+        array = zarr.open_array(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a malformed zarr.json
+        raise TvbtfError(path / "zarr.json", f"is not a readable zarr array ({type(e).__name__}: {e})") from None
+    if array.shape != (rows, cols) or array.dtype != np.float32 or array.compressors:
+        raise TvbtfError(path, f"is a {array.dtype} {'x'.join(map(str, array.shape))} array, matrices.json says "
+                               f"float32 {rows}x{cols}, stored uncompressed")
+    size = int(np.prod(array.chunks)) * 4
+    for chunk in (path / "c").rglob("*"):
+        if chunk.is_file() and chunk.stat().st_size != size:
+            raise TvbtfError(chunk, f"holds {chunk.stat().st_size} bytes, a chunk of this array holds {size}")
+
+
+def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: str, device: str,
+                    memory_budget: int, budget_scope: str) -> int:
+    """Rows per block so that compression stays within the budget (see compress_matrices).
+
+    Counted: the factors of every step and channel, held until the package is written; the
+    method's own matrices (for subspace iteration the basis, its update and QR workspace on
+    the columns, and the projection Y = C Q with its float64 copies on the rows; for the Gram
+    method the Gram matrix, its eigenvectors and workspace); per block row the block as read
+    and centred (two float32 copies), and the chunk zarr decodes on the way."""
+    from .assemble import CHUNK_BYTES
+    from .memory import buffer_bytes
+    from .pca import choose_method
+
+    c = min(components, rows, cols)
+    method = choose_method(rows, cols, c, device) if method == "auto" else method
+    k = min(c + c // 2 + 10, rows, cols) if method == "subspace" else c
+    results = steps * 3 * (rows * c + cols * (c + 1)) * 4 + steps * 3 * cols * 8 * 2
+    if method == "gram":
+        factors = 4 * cols * cols * 8 + rows * c * (4 + 8)
+    else:
+        factors = 6 * cols * k * 8 + rows * k * (4 + 8 + 8) + rows * c * 8
+    per_row = cols * 4 * 2 + k * 8
+    least = per_row * min(rows, 64)
+    free = buffer_bytes(memory_budget, budget_scope, results + factors + 2 * CHUNK_BYTES, least,
+                        f"compressing {steps} x 3 matrices of {rows} x {cols} into {c} components ({method})")
+    # a power of two: the blocks (hence the float sums, hence the package's bytes) stay the
+    # same when a rerun's process holds a little more or less memory
+    fit = max(64, free // per_row)
+    return int(min(rows, 1 << (int(fit).bit_length() - 1)))
 
 
 # RGB -> YCoCg: luminance and two chroma channels, exactly invertible, decorrelating for most materials

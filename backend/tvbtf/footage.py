@@ -546,6 +546,11 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
                                f"{sensor.width} x {sensor.height}")
     if not np.isfinite(mosaic).all():
         raise TvbtfError(path, "holds NaN or Inf values")
+    top = float(mosaic.max()) if mosaic.size else 0.0
+    if top > 2 ** sensor.bits - 1:
+        # a shot of another bit depth (e.g. a 16-bit file in 14-bit footage) would pass as
+        # never clipped, and its exposure would be off by the ratio of the ranges
+        raise TvbtfError(path, f"holds values up to {top:.0f}, beyond the {sensor.bits}-bit range footage.json declares")
     return mosaic
 
 

@@ -29,8 +29,9 @@ def work_folder(out: Path, work: Path | None) -> Path:
 def process(footage_dir, out, components: int = 16, resolution: int = 64, work=None, workers: int = 0,
             memory_budget: int = 2 << 30, method: str = "auto", device: str = "cpu", skip_bad: bool = False,
             material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
-            scheduler=None) -> dict:
-    """Run every stage not yet done; returns the compression report with the stage timings."""
+            scheduler=None, budget_scope: str = "buffers") -> dict:
+    """Run every stage not yet done; returns the compression report with the stage timings.
+    memory_budget bounds assemble and compress (scope: tvbtf.memory; the CLI's is "process")."""
     import time
 
     from .assemble import MATRICES_NAME, assemble
@@ -79,12 +80,13 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
                           progress=progress_for("rectify"), scheduler=scheduler))
     mats = work / "matrices"
     stage("assemble", (mats / MATRICES_NAME).exists(),
-          lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble")))
+          lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope))
     t0 = time.perf_counter()
     if stage_progress:
         stage_progress("compress", "running", None)
     report = compress_matrices(mats, out, components, method, device, material=material or Path(footage_dir).name,
-                               description=footage.generator, overwrite=overwrite, scheduler=scheduler)
+                               description=footage.generator, overwrite=overwrite, scheduler=scheduler,
+                               memory_budget=memory_budget, budget_scope=budget_scope)
     timings["compress"] = time.perf_counter() - t0
     if stage_progress:
         stage_progress("compress", "done", None)
