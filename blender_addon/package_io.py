@@ -18,13 +18,18 @@ import numpy as np
 
 from .tvbtf_format.container import open_source, read_manifest
 from .tvbtf_format.errors import PackageError
-from .tvbtf_format.exr_float import write_rgba_float
+from .tvbtf_format.exr_float import read_data_window, write_rgba_float
 from .tvbtf_format.render_tables import build_atlas
 from .tvbtf_format.schema import component_stack_shape, packed_image_size, unpack_components
 
 
 def _image_pixels(path: str, where: str, shape) -> np.ndarray:
     """(H, W, 4) float32, row 0 at the top (as in the file), of an EXR loaded by Blender."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if read_data_window(head, where) != tuple(shape):  # before Blender allocates what it declares
+        h, w = read_data_window(head, where)
+        raise PackageError(where, f"is {w} x {h} pixels, expected {shape[1]} x {shape[0]}")
     img = bpy.data.images.load(path, check_existing=False)
     try:
         img.colorspace_settings.name = "Non-Color"

@@ -48,3 +48,35 @@ def write_rgba_float(path: str, image: np.ndarray) -> None:
         for y in range(h):
             f.write(struct.pack("<ii", y, line_bytes))
             f.write(planar[y].tobytes())
+
+
+def read_data_window(data: bytes, source: str) -> tuple[int, int]:
+    """(height, width) from an OpenEXR header, parsed without decoding any pixel.
+
+    The extension calls this before handing a package's image to Blender's loader, which
+    would allocate whatever a hostile header declares; a checksum in the manifest proves
+    nothing, since whoever wrote the file wrote the manifest too."""
+    from .errors import PackageError
+
+    if len(data) < 8 or struct.unpack_from("<i", data, 0)[0] != _MAGIC:
+        raise PackageError(source, "is not an OpenEXR image (bad magic number)")
+    pos, end = 8, min(len(data), 1 << 20)  # real headers are a few hundred bytes
+    while pos < end:
+        if data[pos] == 0:
+            break
+        name_end = data.find(b"\0", pos, min(end, pos + 256))
+        kind_end = data.find(b"\0", name_end + 1, min(end, name_end + 257)) if name_end >= 0 else -1
+        if kind_end < 0 or kind_end + 5 > end:
+            break
+        name = data[pos:name_end]
+        (size,) = struct.unpack_from("<i", data, kind_end + 1)
+        payload = kind_end + 5
+        if size < 0 or payload + size > end:
+            break
+        if name == b"dataWindow" and size == 16:
+            x0, y0, x1, y1 = struct.unpack_from("<iiii", data, payload)
+            if x1 < x0 or y1 < y0:
+                raise PackageError(source, f"has an empty or inverted data window ({x0}, {y0})-({x1}, {y1})")
+            return y1 - y0 + 1, x1 - x0 + 1
+        pos = payload + size
+    raise PackageError(source, "has a malformed OpenEXR header (no readable dataWindow)")
