@@ -57,7 +57,6 @@ def test_rectified_dataset_layout(processed_footage):
     assert len(index["views"]) == len(index["lights"]) == 25 and len(index["time"]["steps"]) == 3
     img = read_rgba((rect / image_name(2, 7, 11)).read_bytes(), "x")
     assert img.shape == (16, 16, 4) and np.isfinite(img).all() and set(np.unique(img[:, :, 3])) <= {0.0, 1.0}
-    assert not (rect / ".rectify").exists() or True  # progress records may stay for resumption
     assert not list(rect.rglob("*.partial"))
 
 
