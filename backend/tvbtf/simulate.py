@@ -347,6 +347,9 @@ def expose(electrons_mean: np.ndarray, iso: float, sensor: Sensor, rng: np.rando
 # ----------------------------------------------------------------------------- workers
 
 
+LIGHT_CHUNK = 8  # flashes whose reflectance a worker computes at once
+
+
 class _Worker:
     """Per-process state: the dome, the material, and per-step caches."""
 
@@ -367,7 +370,8 @@ class _Worker:
         self.geo = step_geometry(self.truth, step)
         self.state = self.material.state(self.footage.steps[step].age)
         self.light_dirs = np.stack([self.geo.to_sample_dir(f) for f in self.truth.flash_position_m])
-        self.shadows = np.stack([shadow_map(self.state, l) for l in self.light_dirs])
+        # float32: the cache of a step holds one map per flash (at the full dome, 151 x R^2)
+        self.shadows = np.stack([shadow_map(self.state, l) for l in self.light_dirs]).astype(np.float32)
 
     def step_camera(self, step: int, cam: int) -> int:
         """Render every light and exposure for one camera at one step; write shots and truth."""
@@ -375,18 +379,20 @@ class _Worker:
         f, t, cfg = self.footage, self.truth, self.config
         view = CameraView(f, t, cam, self.geo, self.scene, cfg.resolution, cfg.supersample)
         view_dir = self.geo.to_sample_dir(camera_centre(view.R, view.t))
-        images = reflectance(self.state, view_dir, self.light_dirs, self.shadows)  # (L, R, R, 3)
         truth_path = self.out / TRUTH_DIR / f"btf_S{step:02d}.npy"
         gt = np.load(truth_path, mmap_mode="r+")
-        gt[cam] = images
-        gt.flush()
-        del gt
         gain = np.array(t.cameras[cam].gain_rgb)
         factors = np.empty((len(f.flashes), len(f.exposures)), dtype=np.float64)
         written = 0
         for light in range(len(f.flashes)):
+            if light % LIGHT_CHUNK == 0:
+                # a few flashes at a time: reflectance's temporaries grow with the lights it is
+                # given, and a whole dome's worth at once grew a worker by ~10 x R^2 x flashes bytes
+                chunk = slice(light, min(len(f.flashes), light + LIGHT_CHUNK))
+                images = reflectance(self.state, view_dir, self.light_dirs[chunk], self.shadows[chunk])
+                gt[cam, chunk] = images
             flash = np.array(t.flash_position_m[light])
-            rel = view.radiance(flash, images[light])
+            rel = view.radiance(flash, images[light - chunk.start])
             rel *= np.array(t.flash_tint_rgb[light]) * t.flash_power[light] * gain
             mosaic = mosaic_rgb(rel)
             for e, exp in enumerate(f.exposures):
@@ -401,6 +407,8 @@ class _Worker:
                 write_raw(tmp, dn, f.sensor, f.raw_format)
                 os.replace(tmp, path)
                 written += 1
+        gt.flush()
+        del gt
         exposure = np.load(self.out / TRUTH_DIR / f"exposure_S{step:02d}.npy", mmap_mode="r+")
         exposure[cam] = factors
         exposure.flush()
