@@ -78,7 +78,8 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--components", type=int, default=32)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--memory-budget", default="4G")
+    ap.add_argument("--memory-budget", default="4G", help="--memory-budget of compress (and of assemble)")
+    ap.add_argument("--assemble-budget", help="--memory-budget of assemble [default: --memory-budget]")
     ap.add_argument("--keep", type=Path, help="keep the data here (for a GPU run of the same)")
     args = ap.parse_args()
     dome, r = ("small", 64) if args.quick else ("full", args.resolution)
@@ -87,13 +88,14 @@ def main() -> None:
         t0 = time.perf_counter()
         n = write_rectified(tmp / "rect", dome, r)
         make = time.perf_counter() - t0
-        a = timed(["assemble", str(tmp / "rect"), str(tmp / "m"), "--memory-budget", args.memory_budget])
+        a = timed(["assemble", str(tmp / "rect"), str(tmp / "m"), "--memory-budget",
+                   args.assemble_budget or args.memory_budget])
         c = timed(["compress", str(tmp / "m"), str(tmp / "p.tvbtf"), "--components", str(args.components),
                    "--device", args.device, "--memory-budget", args.memory_budget])
-        budget_mb = _megabytes(args.memory_budget)
-        for stage in (a, c):  # the budget bounds the whole process (docs/guarantees.md: within + 10 %)
-            stage["memory_budget_mb"] = budget_mb
-            stage["peak_over_budget"] = stage["peak_rss_mb"] / budget_mb
+        for stage, budget in ((a, args.assemble_budget or args.memory_budget), (c, args.memory_budget)):
+            # the budget bounds the whole process (docs/guarantees.md: within + 10 %)
+            stage["memory_budget_mb"] = _megabytes(budget)
+            stage["peak_over_budget"] = stage["peak_rss_mb"] / stage["memory_budget_mb"]
         rows, cols = r * r, n * n
         matrix_gb = rows * cols * 4 * 3 / 1e9
         scale = (768 * 768) / rows

@@ -531,15 +531,35 @@ def process(
 
 @app.command("eval")
 def evaluate(
-    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip."),
-    reference: Path = typer.Option(..., help="Simulated footage (its ground truth) or a rectified dataset."),
+    package: Path = typer.Argument(..., help="Package folder or .tvbtf zip (with --holdout: or simulated footage)."),
+    reference: Optional[Path] = typer.Option(None, help="Simulated footage (its ground truth) or a rectified dataset."),
     plots: Optional[Path] = typer.Option(None, help="Folder for PNG plots: spectrum, error vs c, error maps."),
+    holdout: Optional[int] = typer.Option(None, help="Leave out this middle step and predict it from its "
+                                                     "neighbours, linearly and time-warped."),
+    sharpness: float = typer.Option(1.0, min=0.1, max=100.0, help="Transition sharpness of the warped prediction."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ):
     """Quality of a package against a reference: PSNR and relative RMSE per step and channel,
-    error as a function of c, compression ratios."""
+    error as a function of c, compression ratios. With --holdout: how well linear and
+    time-warped interpolation predict a measured step (PSNR, SSIM, state accuracy)."""
     from .evaluate import evaluate_package
 
+    if holdout is not None:
+        from .holdout import holdout as run_holdout
+
+        report = run_holdout(package, holdout, sharpness)
+        if as_json:
+            print(json.dumps(report, indent=1))
+            return
+        _console().print(f"{package}: step {holdout} (age {report['age']:g} {report['unit']}) from its neighbours, "
+                         f"{100 * report['changed_fraction']:.1f} % of the texels changing")
+        for mode in ("linear", "warped"):
+            r = report[mode]
+            _console().print(f"  {mode:>6}: PSNR {r['psnr_db']:.2f} dB, SSIM {r['ssim']:.4f}, "
+                             f"state accuracy {100 * r['state_accuracy']:.1f} %")
+        return
+    if reference is None:
+        raise TvbtfError("--reference", "is required (or pass --holdout K)")
     result = evaluate_package(package, reference, plots)
     if as_json:
         print(json.dumps(result, indent=1))

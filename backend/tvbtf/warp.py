@@ -1,0 +1,140 @@
+"""Per-texel time warping between two measured aging steps: each texel changes when it changes.
+
+Linear interpolation fades every texel at the same pace (a new scratch as a ghost, rust as a
+veil). Here each texel gets, per interval between neighbouring steps, an onset (the fraction
+of the interval at which it is half-way between its two measured states) and a transition
+width; its weight toward the later step at interval fraction tau is
+
+    w = clip((tau - onset) / width + 1/2, 0, 1)
+
+so onset 1/2 with width 1 is exactly linear (what texels that do not change keep).
+
+Estimated from the two steps alone, from how aging spreads:
+- texels whose appearance changed markedly (Otsu threshold on the per-texel change) are
+  split into connected regions;
+- a region next to texels that already look like its end state grows out of them: a
+  front moving at a uniform pace, onset = d_new / (d_new + d_old), the distances to the
+  nearest texel already in the new state and the nearest texel still in the old one;
+- a region with no such neighbour nucleated inside the interval: it grows from its core,
+  onset = 1 - d_old / rho_max (the widest nucleus started at the interval's beginning, all
+  fronts moving at one pace);
+- a thin region (at most two texels across: a scratch) appears at once, regions one by one
+  at evenly spread onsets, most pronounced first; which one comes first is not in the data.
+Widths: the time a front takes to cross the edge blur of a texel (about 1.5 texels), at
+least MIN_WIDTH; `sharpness` divides them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
+MIN_WIDTH = 0.04
+NOISE_FACTOR = 4.0
+THIN_TEXELS = 2.0  # regions at most this far from their border everywhere are scratches
+MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
+# unimodal spread splits at about 2/pi = 0.64: a normal distribution at its median)
+
+
+@dataclass
+class IntervalWarp:
+    onset: np.ndarray  # (H, W) fraction of the interval
+    width: np.ndarray  # (H, W) fraction of the interval, in (0, 1]
+    changed: np.ndarray  # (H, W) bool: texels that change distinctly in this interval
+    kinds: dict  # how many regions of each kind: front, nucleus, scratch
+
+    def weight(self, tau: float, sharpness: float = 1.0) -> np.ndarray:
+        """(H, W) weight of the later step at interval fraction tau."""
+        width = np.where(self.changed, np.clip(self.width / max(sharpness, 1e-6), 1e-6, 1.0), 1.0)
+        return np.clip((tau - self.onset) / width + 0.5, 0.0, 1.0)
+
+
+def change_magnitude(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) RMS difference over the samples (H, W, N) of two steps."""
+    return np.sqrt(np.mean((np.asarray(b, np.float64) - np.asarray(a, np.float64)) ** 2, axis=-1))
+
+
+def otsu_threshold(values: np.ndarray, bins: int = 256) -> tuple[float, float]:
+    """(threshold, separation): Otsu's threshold of `values` and the share of their variance
+    that the two classes explain (near 1: two distinct groups; small: one spread)."""
+    v = values.ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi - lo <= 1e-12 * max(1.0, abs(hi)):
+        return hi, 0.0
+    hist, edges = np.histogram(v, bins=bins, range=(lo, hi))
+    p = hist / hist.sum()
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    w0 = np.cumsum(p)
+    m0 = np.cumsum(p * centres)
+    total_mean = m0[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (total_mean * w0 - m0) ** 2 / (w0 * (1 - w0))
+    between = np.nan_to_num(between[:-1])
+    i = int(np.argmax(between))
+    var = float(v.var())
+    return float(edges[i + 1]), float(between[i] / var) if var > 0 else 0.0
+
+
+def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
+    """The warp of the interval from step samples a to b, each (H, W, N) (N: values of the
+    texel over views, lights and channels, the same for both)."""
+    from scipy import ndimage
+
+    h, w = a.shape[:2]
+    onset = np.full((h, w), 0.5)
+    width = np.ones((h, w))
+    change = change_magnitude(a, b)
+    # Otsu separates a change that covers a good part of the sample; a few changed texels
+    # among many (new scratches) barely move its measure, so they count when they stand
+    # clear of the noise floor (the least-changed tenth of the texels)
+    otsu, separation = otsu_threshold(change)
+    floor = NOISE_FACTOR * float(np.quantile(change, 0.1))
+    threshold = max(otsu, floor) if separation >= MIN_SEPARATION else floor
+    changed = change > threshold
+    kinds = {"front": 0, "nucleus": 0, "scratch": 0}
+    if not changed.any() or changed.all():
+        return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds)
+    # unchanged texels that already look like the changed ones' end state are where it spreads from
+    new_centre = b[changed].mean(axis=0)
+    old_centre = a[changed].mean(axis=0)
+    still = ~changed
+    # (within the change threshold of the end state: nearer to it than to the start is not enough)
+    to_new = np.sqrt(np.mean((a - new_centre) ** 2, axis=-1))
+    to_old = np.sqrt(np.mean((a - old_centre) ** 2, axis=-1))
+    source = still & (to_new < to_old) & (to_new < threshold)
+    old = still & ~source
+    far = float(h + w)
+    d_new = ndimage.distance_transform_edt(~source) if source.any() else np.full((h, w), np.inf)
+    d_old = ndimage.distance_transform_edt(~old) if old.any() else np.full((h, w), far)
+    labels, count = ndimage.label(changed, structure=np.ones((3, 3)))
+    nucleus_radius = [float(d_old[labels == i + 1].max()) for i in range(count)]
+    fronts = [i for i in range(count) if float(d_new[labels == i + 1].min()) <= 1.5]
+    thin = [i for i in range(count) if i not in fronts and nucleus_radius[i] <= THIN_TEXELS]
+    nuclei = [i for i in range(count) if i not in fronts and i not in thin]
+    rho_max = max([nucleus_radius[i] for i in nuclei], default=1.0)
+    for i in fronts:
+        m = labels == i + 1
+        dn, do = d_new[m], d_old[m]
+        total = dn + do
+        onset[m] = np.clip(np.where(np.isfinite(do) & (do < far), dn / total, dn / dn.max()), 0.0, 1.0)
+        width[m] = np.clip(EDGE_TEXELS / total, MIN_WIDTH, 1.0)
+    for i in nuclei:
+        m = labels == i + 1
+        onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0)
+        width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
+    # scratches one by one, most pronounced first, at onsets spread evenly over the interval
+    order = sorted(thin, key=lambda i: (-float(change[labels == i + 1].mean()), i))
+    for rank, i in enumerate(order):
+        m = labels == i + 1
+        onset[m] = (rank + 0.5) / len(order)
+        width[m] = min(MIN_WIDTH, 0.5 / len(order))
+    kinds.update(front=len(fronts), nucleus=len(nuclei), scratch=len(thin))
+    return IntervalWarp(onset, width, changed, kinds)
+
+
+def blend(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(H, W, ...) values between steps a and b with per-texel weights (H, W) of b."""
+    w = weight.reshape(weight.shape + (1,) * (a.ndim - 2))
+    return (1 - w) * a + w * b

@@ -1,0 +1,80 @@
+"""Per-texel time warping (tvbtf.warp) and `tvbtf eval --holdout`, against analytic fronts and
+the simulated rust."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tvbtf.warp import estimate_interval, otsu_threshold
+
+
+def _disc_steps(radius_a: float, radius_b: float, size: int = 48):
+    """A dark disc on a bright plate growing from radius_a to radius_b (2 samples per texel)."""
+    y, x = np.mgrid[0:size, 0:size]
+    r = np.hypot(x - size / 2 + 0.5, y - size / 2 + 0.5)
+    plate = lambda radius: np.where(r[..., None] < radius, [0.1, 0.05], [0.8, 0.9])  # noqa: E731
+    return plate(radius_a), plate(radius_b), r
+
+
+def test_a_growing_front_is_timed_by_distance():
+    a, b, r = _disc_steps(6, 18)
+    warp = estimate_interval(a, b)
+    assert warp.kinds["front"] == 1 and warp.changed.sum() == ((r >= 6) & (r < 18)).sum()
+    ring = warp.changed
+    # onset rises linearly from the old edge (radius 6) to the new one (18)
+    expected = (r[ring] - 6) / 12
+    assert np.abs(warp.onset[ring] - expected).mean() < 0.06
+    # half-way through the interval the disc has radius 12 (+- a texel), not a half-dark veil
+    w = warp.weight(0.5)
+    dark = w > 0.5
+    inside = r < 11
+    outside = r > 13
+    assert dark[ring & inside].all() and not dark[ring & outside].any()
+    assert np.isin(np.round(w[ring & (inside | outside)], 6), [0.0, 1.0]).mean() > 0.6  # mostly settled
+
+
+def test_unchanged_texels_stay_linear_and_noise_changes_nothing():
+    rng = np.random.default_rng(0)
+    a = rng.normal(0.5, 0.01, (32, 32, 8))
+    b = a + rng.normal(0, 0.01, a.shape)
+    warp = estimate_interval(a, b)
+    assert not warp.changed.any()
+    np.testing.assert_allclose(warp.weight(0.3), 0.3)
+
+
+def test_otsu_separates_two_groups():
+    values = np.concatenate([np.full(900, 0.1), np.full(100, 0.9)])
+    t, separation = otsu_threshold(values)
+    assert 0.1 < t < 0.9 and separation > 0.95
+
+
+@pytest.fixture(scope="module")
+def rust_synth(tmp_path_factory):
+    from tvbtf.directions import dome_subset
+    from tvbtf.materials import make_material, material_ages
+    from tvbtf.package import write_package
+    from tvbtf.synth import synth_content
+
+    d = dome_subset("tiny")
+    material = make_material("rust", 48, seed=0)
+    content = synth_content(material, material_ages("rust"), d, d, components=24)
+    return write_package(tmp_path_factory.mktemp("warp") / "rust.tvbtf", content)
+
+
+def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
+    """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil
+    (measured 21.7 vs 19.9 dB, SSIM 0.87 vs 0.78, state 82 vs 38 %)."""
+    report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "2", "--json", check=True).stdout)
+    lin, war = report["linear"], report["warped"]
+    assert report["tau"] == pytest.approx(0.5) and report["changed_fraction"] > 0.3
+    assert war["psnr_db"] > lin["psnr_db"] + 1.0
+    assert war["ssim"] > lin["ssim"] + 0.05
+    assert war["state_accuracy"] > lin["state_accuracy"] + 0.3
+
+
+def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):
+    proc = tvbtf_cli("eval", rust_synth, "--holdout", "3")
+    assert proc.returncode == 2 and "--holdout: 3 is not a middle step" in proc.stderr
