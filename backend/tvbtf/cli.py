@@ -603,7 +603,7 @@ def render(
     from .blender_render import blender_output_to_stderr, render_package
     from .package import open_package
 
-    open_package(package)  # validate before starting Blender
+    manifest = open_package(package).manifest  # validated before Blender starts
     try:
         size = tuple(int(x) for x in resolution.lower().split("x"))
         assert len(size) == 2 and all(8 <= x <= 8192 for x in size)
@@ -618,7 +618,7 @@ def render(
         if not all(np.isfinite(age_list)):
             raise TvbtfError("--ages", f"{ages!r} holds a non-finite age")
     if between:
-        measured = sorted(age_list or [float(st.age) for st in open_package(package).manifest.steps])
+        measured = sorted(age_list or [float(st.age) for st in manifest.steps])
         age_list = [float(a) for lo, hi in zip(measured, measured[1:])
                     for a in np.linspace(lo, hi, between + 2)[:-1]] + [measured[-1]]
         age_list = [round(a, 6) for a in age_list]
