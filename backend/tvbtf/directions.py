@@ -7,7 +7,7 @@ writer and the Bonn .btf import all take their directions from here.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 from .format.schema import DirectionSet, triangulation_problem
 
@@ -56,7 +56,10 @@ def triangulate(vectors: np.ndarray) -> np.ndarray:
         raise ValueError("a direction set needs at least 3 directions")
     centre = v.mean(axis=0)
     centre /= np.linalg.norm(centre)
-    hull = ConvexHull(np.vstack([v, -centre]))
+    try:
+        hull = ConvexHull(np.vstack([v, -centre]))
+    except QhullError:  # all equal, or all on one great circle: no cap to triangulate
+        raise ValueError("directions are degenerate (coincident, or all on one great circle)") from None
     pole = len(v)
     faces = [f for f in hull.simplices if pole not in f]
     tris = []

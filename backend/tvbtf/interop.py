@@ -9,6 +9,7 @@ model and, where needed, the light cosine into the factors and re-orthogonalises
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -94,17 +95,30 @@ def bonn_to_content(btf: BonnBTF, source: str, material: str, age: float = 0.0, 
             mean += U @ col_mean
             lefts.append(U)
             rights.append(SxV - col_mean)
+        if not lefts:  # a colour transform row of zeros: this channel is its constant mean
+            lefts, rights = [np.zeros((n_v * n_l, 1))], [np.zeros((w * h, 1))]
         if btf.cosine_flag == 0:  # data without the light cosine: put it in, as packages define
             mean = mean * cos_light
             lefts = [L * cos_light[:, None] for L in lefts]
-        angular, sigma, spatial = _thin_svd(np.concatenate(lefts, axis=1), np.concatenate(rights, axis=1), components)
+        try:
+            angular, sigma, spatial = _thin_svd(np.concatenate(lefts, axis=1), np.concatenate(rights, axis=1),
+                                                components)
+        except np.linalg.LinAlgError as e:
+            raise PackageError(source, f"factors of output channel {'RGB'[j]} cannot be decomposed ({e})") from None
         spatial = spatial.reshape(h, w, -1)[::-1]  # file rows count from the bottom
+        with np.errstate(over="ignore"):
+            mean32 = mean.reshape(n_v, n_l).astype(np.float32)
+        if not (np.isfinite(mean32).all() and np.isfinite(sigma).all()):
+            raise PackageError(source, f"output channel {'RGB'[j]} overflows float32 after the colour model "
+                                       f"(mean up to {np.abs(mean).max():.3g})")
         rows.append(ChannelFactors(
-            mean=mean.reshape(n_v, n_l).astype(np.float32), singular_values=sigma,
+            mean=mean32, singular_values=sigma,
             spatial=np.ascontiguousarray(spatial, dtype=np.float32),
             angular=angular.reshape(n_v, n_l, -1).astype(np.float32),
         ))
-    width_mm = size_mm if size_mm else (w / btf.pixels_per_mm if btf.pixels_per_mm > 0 else float(w))
+    ppmm = float(btf.pixels_per_mm)
+    usable = math.isfinite(ppmm) and ppmm > 0 and 0 < w / ppmm < math.inf
+    width_mm = size_mm if size_mm else (w / ppmm if usable else float(w))
     return PackageContent(
         material_name=material, size_mm=(width_mm, width_mm * h / w), views=views, lights=lights,
         time_unit=unit, steps=[TimeStep(float(age), label)], factors=[rows],
@@ -130,6 +144,7 @@ def _thin_svd(left: np.ndarray, right: np.ndarray, components: int | None):
 
 
 def _directions(angles: np.ndarray, source: str, what: str):
+    angles = angles.astype(np.float64)  # in float32 a huge angle in degrees overflows to Inf
     vectors = spherical_to_vectors(np.degrees(angles[:, 0]), np.degrees(angles[:, 1]))
     if (vectors[:, 2] <= 0).any():
         raise PackageError(source, f"has a {what} direction at or below the horizon (theta >= 90 degrees)")

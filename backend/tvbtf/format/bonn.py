@@ -195,6 +195,8 @@ def parse_bonn(buf, source: str = "<btf>") -> BonnBTF:
     color_model = c.i32("colour model")
     color_mean = c.array("<f4", 3, "colour mean")
     color_transform = c.array("<f4", 9, "colour transform").reshape(3, 3)
+    if not (np.isfinite(color_mean).all() and np.isfinite(color_transform).all()):
+        raise PackageError(source, "colour mean or transform holds NaN or Inf")
     rows_expected = n_views * len(lights)
     cols_expected = width * height
     channels = []
@@ -211,9 +213,10 @@ def parse_bonn(buf, source: str = "<btf>") -> BonnBTF:
             raise PackageError(source, f"{what} is {rows} x {cols}, expected (views x lights) {rows_expected} "
                                        f"x (width x height) {cols_expected}")
         c.need((k + rows * k + cols * k) * dtype.itemsize, f"{what} factors")
-        S = c.array(dtype, k, f"{what} S").astype(np.float32)
-        U = c.array(dtype, rows * k, f"{what} U").reshape(rows, k).astype(np.float32)
-        SxV = c.array(dtype, cols * k, f"{what} SxV").reshape(cols, k).astype(np.float32)
+        with np.errstate(over="ignore"):  # doubles beyond float32 become Inf, refused just below
+            S = c.array(dtype, k, f"{what} S").astype(np.float32)
+            U = c.array(dtype, rows * k, f"{what} U").reshape(rows, k).astype(np.float32)
+            SxV = c.array(dtype, cols * k, f"{what} SxV").reshape(cols, k).astype(np.float32)
         for name, a in (("S", S), ("U", U), ("SxV", SxV)):
             if not np.isfinite(a).all():
                 raise PackageError(source, f"{what} {name} holds NaN or Inf")

@@ -12,10 +12,11 @@ import json
 import os
 import stat
 import zipfile
+import zlib
 from typing import BinaryIO, Iterator
 
 from .errors import PackageError
-from .schema import MANIFEST_NAME, MAX_FILE_BYTES, Manifest, check_member_path, parse_manifest
+from .schema import MANIFEST_NAME, MAX_FILE_BYTES, Manifest, check_member_path, clip, parse_manifest
 
 PACKAGE_SUFFIX = ".tvbtf"
 MAX_MANIFEST_BYTES = 32 * 2**20
@@ -25,6 +26,12 @@ MAX_PACKAGE_BYTES = 256 * 2**30
 MAX_COMPRESSION_RATIO = 200
 _RATIO_FLOOR_BYTES = 1 << 20
 _READ_BLOCK = 1 << 20
+_LOCAL_HEADER_BYTES = 30
+# Flag bits zipfile cannot read (compressed patch data, strong encryption): refused up front.
+_UNSUPPORTED_FLAGS = 0x20 | 0x40
+# What zipfile raises for a corrupt member: bad headers or CRC, deflate errors, a short file,
+# a header name that is not UTF-8.
+_ZIP_READ_ERRORS = (zipfile.BadZipFile, zlib.error, UnicodeDecodeError, OSError, EOFError)
 
 
 class PackageSource:
@@ -49,11 +56,18 @@ class PackageSource:
         size = self.size(name)
         if size > limit:
             raise PackageError(self.display(name), f"is {size} bytes, more than the limit of {limit}")
+        # In blocks: one read(limit) allocates `limit` bytes up front, whatever the data holds.
+        blocks, got = [], 0
         with self.open(name) as f:
-            data = f.read(limit + 1)
-        if len(data) > limit:
+            while got <= limit:
+                block = f.read(min(_READ_BLOCK, limit + 1 - got))
+                if not block:
+                    break
+                blocks.append(block)
+                got += len(block)
+        if got > limit:
             raise PackageError(self.display(name), f"is larger than the limit of {limit} bytes")
-        return data
+        return b"".join(blocks)
 
     def sha256(self, name: str) -> str:
         digest = hashlib.sha256()
@@ -108,29 +122,52 @@ class ZipSource(PackageSource):
         self.path = os.fspath(path)
         try:
             self._zip = zipfile.ZipFile(self.path)
-        except (zipfile.BadZipFile, zipfile.LargeZipFile) as e:
-            raise PackageError(self.path, f"is not a valid .tvbtf zip archive ({e})") from None
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, UnicodeDecodeError) as e:
+            raise PackageError(self.path, f"is not a valid .tvbtf zip archive ({clip(str(e))})") from None
+        except NotImplementedError as e:  # a newer zip specification version than zipfile reads
+            raise PackageError(self.path, f"uses unsupported zip features ({clip(str(e))})") from None
         except OSError as e:
             raise PackageError(self.path, f"cannot be read ({e.strerror or e})") from None
+        try:
+            self._check_entries(os.fstat(self._zip.fp.fileno()).st_size)
+        except BaseException:
+            self._zip.close()
+            raise
+
+    def _check_entries(self, archive_bytes: int) -> None:
         self._infos: dict[str, zipfile.ZipInfo] = {}
         total = 0
         for info in self._zip.infolist():
             name = info.filename
+            if name.endswith("/"):
+                check_member_path(name.rstrip("/"), self.path, "zip entry")
+            else:
+                check_member_path(name, self.path, "zip entry")
             kind = (info.external_attr >> 16) & 0o170000
             if kind == stat.S_IFLNK:
                 raise PackageError(self.display(name), "is a symbolic link; packages may not contain links")
             if info.flag_bits & 0x1:
                 raise PackageError(self.display(name), "is encrypted")
+            if info.flag_bits & _UNSUPPORTED_FLAGS:
+                raise PackageError(self.display(name), f"uses unsupported zip flags 0x{info.flag_bits:x}")
             if name.endswith("/"):
-                check_member_path(name.rstrip("/"), self.path, "zip entry")
                 continue
-            check_member_path(name, self.path, "zip entry")
             if name in self._infos:
                 raise PackageError(self.display(name), "appears twice in the zip")
             if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
                 raise PackageError(self.display(name), f"uses unsupported zip compression {info.compress_type}")
             if info.file_size > MAX_FILE_BYTES:
                 raise PackageError(self.display(name), f"declares {info.file_size} bytes, more than the limit")
+            # sizes are only claims: the compressed bytes must lie inside the archive, and a
+            # stored member is exactly as long as its compressed bytes
+            end = info.header_offset + _LOCAL_HEADER_BYTES + info.compress_size
+            if info.header_offset < 0 or end > archive_bytes:
+                raise PackageError(self.display(name), f"declares {info.compress_size} compressed bytes at offset "
+                                                       f"{info.header_offset}, past the end of the archive "
+                                                       f"({archive_bytes} bytes)")
+            if info.compress_type == zipfile.ZIP_STORED and info.file_size != info.compress_size:
+                raise PackageError(self.display(name), f"is stored uncompressed but declares {info.file_size} bytes "
+                                                       f"for {info.compress_size} stored")
             if (info.file_size > _RATIO_FLOOR_BYTES
                     and info.file_size > MAX_COMPRESSION_RATIO * max(info.compress_size, 1)):
                 raise PackageError(self.display(name), f"expands {info.file_size // max(info.compress_size, 1)}:1, "
@@ -161,14 +198,14 @@ class ZipSource(PackageSource):
     def read_bytes(self, name: str, limit: int) -> bytes:
         try:
             return super().read_bytes(name, limit)
-        except (zipfile.BadZipFile, OSError, EOFError) as e:
-            raise PackageError(self.display(name), f"cannot be read from the zip ({e})") from None
+        except _ZIP_READ_ERRORS as e:
+            raise PackageError(self.display(name), f"cannot be read from the zip ({clip(str(e))})") from None
 
     def sha256(self, name: str) -> str:
         try:
             return super().sha256(name)
-        except (zipfile.BadZipFile, OSError, EOFError) as e:
-            raise PackageError(self.display(name), f"cannot be read from the zip ({e})") from None
+        except _ZIP_READ_ERRORS as e:
+            raise PackageError(self.display(name), f"cannot be read from the zip ({clip(str(e))})") from None
 
     def close(self) -> None:
         self._zip.close()

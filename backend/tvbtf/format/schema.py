@@ -48,6 +48,7 @@ MAX_STEPS = 4096
 MAX_CHANNELS = 4
 MAX_TEXT = 4096
 MAX_FILE_BYTES = 64 * 2**30
+MAX_PATH_CHARS = 256
 UNIT_TOLERANCE = 1e-6
 
 _PATH_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*(/[A-Za-z0-9_][A-Za-z0-9_.-]*)*$")
@@ -193,6 +194,23 @@ def unpack_components(image: np.ndarray, rows: int, components: int) -> np.ndarr
 # ----------------------------------------------------------------------------- parsing
 
 
+def clip(text: str, limit: int = 80) -> str:
+    """`text` cut to `limit` characters, so that a hostile value cannot flood a one-line message."""
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _show(value: Any) -> str:
+    """A value as a message shows it: scalars by repr (clipped), containers by kind and size only
+    (a repr of a big or deeply nested one would be huge, or recurse too deep)."""
+    if isinstance(value, list):
+        return f"a list of {len(value)} entries"
+    if isinstance(value, dict):
+        return f"an object of {len(value)} fields"
+    if isinstance(value, int) and value.bit_length() > 256:
+        return f"an integer of {value.bit_length()} bits"
+    return clip(repr(value))
+
+
 class _Fields:
     """Typed access to a JSON object that reports the dotted field path on every error."""
 
@@ -224,14 +242,14 @@ class _Fields:
 
     def const(self, value: Any, where: str, expected: str) -> str:
         if value != expected:
-            self.fail(where, f"must be {expected!r}, not {value!r}")
+            self.fail(where, f"must be {expected!r}, not {_show(value)}")
         return value
 
     def integer(self, value: Any, where: str, lo: int, hi: int) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             self.fail(where, f"must be an integer, not {type(value).__name__}")
         if not lo <= value <= hi:
-            self.fail(where, f"{value} is outside [{lo}, {hi}]")
+            self.fail(where, f"{_show(value)} is outside [{lo}, {hi}]")
         return value
 
     def number(self, value: Any, where: str, positive: bool = False) -> float:
@@ -255,7 +273,8 @@ class _Fields:
 def _join(where: str, key: Any) -> str:
     if isinstance(key, int):
         return f"{where}[{key}]"
-    return f"{where}.{key}" if where else str(key)
+    key = clip(str(key), 40)
+    return f"{where}.{key}" if where else key
 
 
 def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
@@ -315,9 +334,9 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
     for i, c in enumerate(raw_channels):
         c = f.text(c, f"channels[{i}]")
         if not _CHANNEL_RE.match(c):
-            f.fail(f"channels[{i}]", f"{c!r} is not a valid channel name")
+            f.fail(f"channels[{i}]", f"{_show(c)} is not a valid channel name")
         if c in channels:
-            f.fail(f"channels[{i}]", f"duplicate channel {c!r}")
+            f.fail(f"channels[{i}]", f"duplicate channel {_show(c)}")
         channels.append(c)
 
     model = f.obj(data["model"], "model", {"type", "definition", "packing"})
@@ -336,7 +355,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         f.obj(entry, where, {"step", "channel", "components", "singular_values", *ROLES})
         if entry["step"] != step or entry["channel"] != channel:
             f.fail(where, f"expected step {step} channel {channel!r} here (step-major, channels in order), "
-                          f"found step {entry['step']!r} channel {entry['channel']!r}")
+                          f"found step {_show(entry['step'])} channel {_show(entry['channel'])}")
         comps = f.integer(entry["components"], f"{where}.components", 1, MAX_COMPONENTS)
         sv_raw = f.array(entry["singular_values"], f"{where}.singular_values", MAX_COMPONENTS)
         if len(sv_raw) != comps:
@@ -352,7 +371,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
             refs[role] = _parse_file(f, entry[role], f"{where}.{role}")
             other = seen_paths.setdefault(refs[role].path, f"{where}.{role}")
             if other != f"{where}.{role}":
-                f.fail(f"{where}.{role}.path", f"{refs[role].path!r} is already used by {other}")
+                f.fail(f"{where}.{role}.path", f"{_show(refs[role].path)} is already used by {other}")
         factors.append(FactorEntry(step, channel, comps, sv, refs["mean"], refs["spatial"], refs["angular"]))
 
     return Manifest(
@@ -367,7 +386,7 @@ def _parse_file(f: _Fields, value: Any, where: str) -> FileRef:
     path = f.text(value["path"], f"{where}.path")
     check_member_path(path, f.source, f"{where}.path")
     if not path.endswith(".exr"):
-        f.fail(f"{where}.path", f"{path!r} is not an .exr file")
+        f.fail(f"{where}.path", f"{_show(path)} is not an .exr file")
     digest = f.text(value["sha256"], f"{where}.sha256")
     if not _SHA_RE.match(digest):
         f.fail(f"{where}.sha256", "must be 64 lowercase hexadecimal digits")
@@ -377,12 +396,14 @@ def _parse_file(f: _Fields, value: Any, where: str) -> FileRef:
 
 def check_member_path(path: str, source: str, where: str = "path") -> str:
     """Refuse anything but a plain relative POSIX path inside the package."""
+    if len(path) > MAX_PATH_CHARS:
+        raise PackageError(source, f"{where}: {_show(path)} is longer than {MAX_PATH_CHARS} characters")
     if "\\" in path or path.startswith("/") or re.match(r"^[A-Za-z]:", path):
-        raise PackageError(source, f"{where}: {path!r} is not a relative POSIX path")
+        raise PackageError(source, f"{where}: {_show(path)} is not a relative POSIX path")
     if any(part in ("", ".", "..") for part in path.split("/")):
-        raise PackageError(source, f"{where}: {path!r} leaves the package or has empty components")
+        raise PackageError(source, f"{where}: {_show(path)} leaves the package or has empty components")
     if not _PATH_RE.match(path):
-        raise PackageError(source, f"{where}: {path!r} has characters outside [A-Za-z0-9_.-/]")
+        raise PackageError(source, f"{where}: {_show(path)} has characters outside [A-Za-z0-9_.-/]")
     return path
 
 
@@ -399,9 +420,8 @@ def _parse_directions(f: _Fields, value: Any, where: str) -> DirectionSet:
             f.fail(f"{where}.vectors[{i}]", f"is not a unit vector (length {length:.9g})")
         if vectors[i, 2] <= 0:
             f.fail(f"{where}.vectors[{i}]", "points below the sample's tangent plane (z <= 0)")
-    dots = vectors @ vectors.T - np.eye(len(vectors)) * 4.0
-    i, j = np.unravel_index(np.argmax(dots), dots.shape)
-    if dots[i, j] > 1.0 - 1e-9:
+    i, j, closest = _closest_pair(vectors)
+    if closest > 1.0 - 1e-9:
         f.fail(f"{where}.vectors[{max(i, j)}]", f"duplicates {where}.vectors[{min(i, j)}]")
     raw_tri = f.array(value["triangles"], f"{where}.triangles", 2 * MAX_DIRECTIONS, 1)
     triangles = np.empty((len(raw_tri), 3), dtype=np.int64)
@@ -412,6 +432,21 @@ def _parse_directions(f: _Fields, value: Any, where: str) -> DirectionSet:
     if problem:
         f.fail(f"{where}.triangles", problem)
     return DirectionSet(name, vectors, triangles)
+
+
+def _closest_pair(vectors: np.ndarray, block: int = 256) -> tuple[int, int, float]:
+    """(i, j, dot) of the two most nearly equal directions (i != j), a block of rows at a time:
+    the whole n x n matrix would take 128 MiB per copy at MAX_DIRECTIONS."""
+    n = len(vectors)
+    best = (0, 0, -2.0)
+    for start in range(0, n, block):
+        dots = vectors[start:start + block] @ vectors.T
+        rows = np.arange(len(dots))
+        dots[rows, start + rows] = -4.0
+        i, j = divmod(int(np.argmax(dots)), n)
+        if dots[i, j] > best[2]:
+            best = (start + i, j, float(dots[i, j]))
+    return best
 
 
 def triangulation_problem(vectors: np.ndarray, triangles: np.ndarray) -> str | None:
