@@ -78,3 +78,65 @@ def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
 def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):
     proc = tvbtf_cli("eval", rust_synth, "--holdout", "3")
     assert proc.returncode == 2 and "--holdout: 3 is not a middle step" in proc.stderr
+
+
+# ----------------------------------------------------------------------------- in packages
+
+
+def test_package_stores_the_maps_and_older_packages_still_read(rust_synth, random_zip):
+    from tvbtf.package import open_package
+    from tvbtf.warp import estimate_warps
+
+    with open_package(rust_synth) as pkg:
+        assert pkg.manifest.format_version == 2 and len(pkg.manifest.time_warp) == 3
+        factors = [[pkg.factors(s, c) for c in range(3)] for s in range(4)]
+        np.testing.assert_array_equal(pkg.time_warp(1), estimate_warps(factors)[1])  # float32 maps, exact
+    with open_package(random_zip) as old:  # written without maps: still version 1
+        assert old.manifest.format_version == 1 and not old.has_time_warp
+
+
+def test_a_version_1_manifest_cannot_carry_maps(rust_synth, tmp_path):
+    from tvbtf.format.errors import PackageError
+    from tvbtf.format.schema import parse_manifest
+    import zipfile
+
+    doc = json.loads(zipfile.ZipFile(rust_synth).read("manifest.json"))
+    doc["format_version"] = 1
+    with pytest.raises(PackageError, match="time_warp: unknown field"):
+        parse_manifest(doc)
+    doc["format_version"] = 2
+    doc["time_warp"]["intervals"].pop()
+    with pytest.raises(PackageError, match="one per interval"):
+        parse_manifest(doc)
+
+
+def test_warped_decoding_is_exact_at_measured_ages_and_follows_the_maps(rust_synth):
+    from tvbtf.decode import Decoder
+    from tvbtf.format.interp import texel_centres_uv
+    from tvbtf.package import open_package
+    from tvbtf.warp import ramp_weight
+
+    with open_package(rust_synth) as pkg:
+        linear, warped = Decoder(pkg), Decoder(pkg, mode="warped", sharpness=2.0)
+        view, light = np.array([0.3, -0.2, 0.93]), np.array([-0.4, 0.1, 0.91])
+        view, light = view / np.linalg.norm(view), light / np.linalg.norm(light)
+        for age in pkg.manifest.ages:
+            np.testing.assert_array_equal(warped.decode_image(view, light, age), linear.decode_image(view, light, age))
+        # between 10 and 40 min: per texel, the blend of the two steps the maps say
+        a, b = (linear.decode_image(view, light, t).astype(np.float64) for t in (10.0, 40.0))
+        maps = pkg.time_warp(1)
+        w = ramp_weight(0.3, maps[..., 0], maps[..., 1], maps[..., 2], 2.0)[..., None]
+        image = warped.decode_image(view, light, 19.0)
+        np.testing.assert_allclose(image, (1 - w) * a + w * b, atol=2e-6)
+        # point queries at texel centres agree with the image
+        m = pkg.manifest
+        uv = texel_centres_uv(m.width, m.height).reshape(-1, 2)
+        points = warped.decode(uv, view, light, 19.0).reshape(image.shape)
+        np.testing.assert_allclose(points, image, atol=2e-6)
+        assert np.abs(image - linear.decode_image(view, light, 19.0)).max() > 0.02  # it does change something
+
+
+def test_warped_needs_maps(random_zip, tvbtf_cli, tmp_path):
+    proc = tvbtf_cli("decode", random_zip, "--view", "0,0", "--light", "30,0", "--age", "5",
+                     "--out", tmp_path / "o.exr", "--interpolation", "warped")
+    assert proc.returncode == 2 and "has no time-warp maps" in proc.stderr, proc.stderr

@@ -113,6 +113,9 @@ def decode(
     age: float = typer.Option(..., help="Age in the package's time unit (clamped to the measured range)."),
     out: Path = typer.Option(..., help="Output image: .exr (linear float) or .png (sRGB preview)."),
     components: Optional[int] = typer.Option(None, min=1, help="Use only the first C components."),
+    interpolation: str = typer.Option("linear", help="Between steps: linear, or warped (per-texel onsets; "
+                                                     "packages of format version 2)."),
+    sharpness: float = typer.Option(1.0, min=0.1, max=100.0, help="Transition sharpness of warped interpolation."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Decode the package's W x H image for one view, light and age (reference decoder)."""
@@ -126,7 +129,7 @@ def decode(
     if out.suffix.lower() not in (".exr", ".png"):
         raise TvbtfError(out, "output must end in .exr or .png")
     with open_package(package) as pkg:
-        image = Decoder(pkg, components).decode_image(v, l, age)
+        image = Decoder(pkg, components, interpolation, sharpness).decode_image(v, l, age)
     write_image(out, image, overwrite=overwrite)
     _console().print(f"wrote {out} ({image.shape[1]} x {image.shape[0]}, max {image.max():.4g})")
 

@@ -79,6 +79,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     from .format.schema import TimeStep
     from .package import PackageContent, write_package
     from .pca import RowBlocks, relative_error, run_pca, set_threads
+    from .warp import estimate_warps
 
     set_threads()
     doc = load_matrices(matrices_dir)
@@ -135,7 +136,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     content = PackageContent(
         material_name=material or root.name, size_mm=tuple(doc["size_mm"]), views=views, lights=lights,
         time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
-        factors=factors, material_description=description)
+        factors=factors, material_description=description,
+        time_warp=estimate_warps(factors) if len(factors) > 1 else None)
     write_package(out, content, overwrite=overwrite)
     if isinstance(scheduler, str) and client is not None:
         client.close()

@@ -1,9 +1,11 @@
 """The reference decoder: the definition of a package's appearance.
 
 decode(package, uv, view_dir, light_dir, age) -> linear RGB reflectance factor, with
-bilinear (wrapping) spatial, barycentric angular (3 view x 3 light taps) and linear
-temporal interpolation, all weights from tvbtf.format.interp. The Blender shaders must
-agree with this function; tests hold them to it.
+bilinear (wrapping) spatial, barycentric angular (3 view x 3 light taps) and temporal
+interpolation, all weights from tvbtf.format.interp: `linear` (every texel at the same pace)
+or `warped` (per-texel onsets and widths stored in the package, format version 2; the maps
+are sampled bilinearly at uv like the spatial factors, then tvbtf.warp.ramp_weight). The
+Blender shaders must agree with this function; tests hold them to it.
 """
 
 from __future__ import annotations
@@ -14,16 +16,29 @@ from .format.interp import SphericalInterpolator, bilinear_taps, temporal_weight
 from .package import ChannelFactors, Package
 
 _CHUNK = 65536
+MODES = ("linear", "warped")
 
 
 class Decoder:
     """Evaluates a package at arbitrary queries; keeps the interpolators and loaded factors."""
 
-    def __init__(self, package: Package, components: int | None = None):
+    def __init__(self, package: Package, components: int | None = None, mode: str = "linear",
+                 sharpness: float = 1.0):
+        from .format.errors import TvbtfError
+
         self.package = package
         m = package.manifest
         self.manifest = m
         self.components = components
+        if mode not in MODES:
+            raise TvbtfError("--interpolation", f"{mode!r} is not one of {', '.join(MODES)}")
+        if mode == "warped" and not package.has_time_warp:
+            raise TvbtfError(package.path, "has no time-warp maps: warped interpolation needs a package written "
+                                           "with them (format version 2, tvbtf compress/process/synth)")
+        if not (np.isfinite(sharpness) and sharpness > 0):
+            raise TvbtfError("--sharpness", f"{sharpness} is not a positive number")
+        self.mode = mode
+        self.sharpness = float(sharpness)
         self.views = SphericalInterpolator(m.views.vectors, m.views.triangles)
         self.lights = (self.views if m.lights.vectors.shape == m.views.vectors.shape
                        and np.array_equal(m.lights.vectors, m.views.vectors)
@@ -65,6 +80,8 @@ class Decoder:
         sp_idx, sp_w = bilinear_taps(uv, m.width, m.height)
         ang_idx, ang_w = self.angular_taps(view_dir, light_dir)
         i0, i1, t = temporal_weights(m.ages, age)
+        if self.mode == "warped":
+            t = self._warped(i0, i1, t, sp_idx, sp_w)
         out = np.zeros((len(uv), len(m.channels)), dtype=np.float64)
         for step in np.union1d(i0[t < 1], i1[t > 0]):
             weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
@@ -75,14 +92,32 @@ class Decoder:
                 out[rows, ch] += weight[rows] * value
         return out.astype(np.float32)
 
+    def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
+        """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""
+        from .warp import ramp_weight
+
+        out = np.array(t, dtype=np.float64)
+        for interval in np.unique(i0[i1 > i0]):
+            rows = np.flatnonzero((i0 == interval) & (i1 > i0))
+            maps = self.package.time_warp(int(interval)).reshape(-1, 3)
+            o, w, c = (np.einsum("nt,nt->n", sp_w[rows], maps[sp_idx[rows], k]) for k in range(3))
+            out[rows] = ramp_weight(t[rows], o, w, c, self.sharpness)
+        return out
+
     def decode_image(self, view_dir, light_dir, age) -> np.ndarray:
         """(H, W, channels) float32: the package's image for one view, light and age, at texel centres."""
         m = self.manifest
         ang_idx, ang_w = self.angular_taps(np.reshape(view_dir, (1, 3)), np.reshape(light_dir, (1, 3)))
         i0, i1, t = temporal_weights(m.ages, age)
         image = np.zeros((m.height, m.width, len(m.channels)), dtype=np.float64)
-        for step, weight in ((int(i0[0]), 1.0 - t[0]), (int(i1[0]), t[0])):
-            if weight == 0:
+        later = np.full((m.height, m.width), t[0])
+        if self.mode == "warped" and i1[0] > i0[0]:
+            from .warp import ramp_weight
+
+            maps = self.package.time_warp(int(i0[0]))
+            later = ramp_weight(t[0], maps[..., 0], maps[..., 1], maps[..., 2], self.sharpness)
+        for step, weight in ((int(i0[0]), 1.0 - later), (int(i1[0]), later)):
+            if not weight.any():
                 continue
             for ch in range(len(m.channels)):
                 f = self._factors(step, ch)
@@ -108,6 +143,7 @@ def _evaluate(f: ChannelFactors, sp_idx, sp_w, ang_idx, ang_w) -> np.ndarray:
     return mean + np.einsum("nc,nc->n", spatial * f.singular_values, angular)
 
 
-def decode(package: Package, uv, view_dir, light_dir, age, components: int | None = None) -> np.ndarray:
+def decode(package: Package, uv, view_dir, light_dir, age, components: int | None = None, mode: str = "linear",
+           sharpness: float = 1.0) -> np.ndarray:
     """Linear RGB (N, channels) float32 reflectance factor of `package` at N queries (see Decoder.decode)."""
-    return Decoder(package, components).decode(uv, view_dir, light_dir, age)
+    return Decoder(package, components, mode, sharpness).decode(uv, view_dir, light_dir, age)

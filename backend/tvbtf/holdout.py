@@ -20,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .format.errors import TvbtfError
-from .warp import blend, estimate_interval
+from .warp import blend, estimate_interval, sample_columns, step_values
 
-SAMPLE_COLUMNS = 256  # (view, light) pairs per channel that describe a texel's appearance
 FRONTAL_LIGHTS = 8
 
 
@@ -65,9 +64,7 @@ class _Steps:
             self.unit = m.time_unit
             self.views, self.lights = np.asarray(m.views.vectors), np.asarray(m.lights.vectors)
         n_v, n_l = len(self.views), len(self.lights)
-        rng = np.random.default_rng(seed)
-        total = n_v * n_l
-        sample = rng.choice(total, size=min(SAMPLE_COLUMNS, total), replace=False)
+        sample = sample_columns(n_v, n_l, seed)
         self.frontal_view, self.frontal_lights = _frontal_columns(self.views, self.lights)
         frontal = [self.frontal_view * n_l + l for l in self.frontal_lights]
         self.columns = np.concatenate([frontal, np.setdiff1d(sample, frontal)]).astype(int)
@@ -75,21 +72,13 @@ class _Steps:
 
     def values(self, step: int) -> np.ndarray:
         n_l = len(self.lights)
-        v, l = self.columns // n_l, self.columns % n_l
         if self.package is None:
             from .evaluate import texel_area_average
 
             btf = self.truth.btf[step]
-            cols = [texel_area_average(np.asarray(btf[vi, li])) for vi, li in zip(v, l)]
+            cols = [texel_area_average(np.asarray(btf[c // n_l, c % n_l])) for c in self.columns]
             return np.stack(cols, axis=2).astype(np.float64)
-        out = []
-        for ch in range(3):
-            f = self.package.factors(step, ch)
-            h, w, c = f.spatial.shape
-            scaled = f.spatial.reshape(h * w, c).astype(np.float64) * f.singular_values
-            ang = f.angular.reshape(-1, c)[self.columns].astype(np.float64)
-            out.append((scaled @ ang.T + f.mean.reshape(-1)[self.columns]).reshape(h, w, -1))
-        return np.stack(out, axis=-1)
+        return step_values([self.package.factors(step, ch) for ch in range(3)], self.columns)
 
 
 def ssim(x: np.ndarray, y: np.ndarray, data_range: float) -> float:

@@ -23,7 +23,7 @@ from .images import read_rgba, write_rgba
 from .format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
 from .format.errors import PackageError, TvbtfError
 from .format.schema import (
-    MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep,
+    MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
     component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
     unpack_components,
 )
@@ -72,6 +72,8 @@ class PackageContent:
     factors: Sequence[Sequence[ChannelFactors]]  # [step][channel]
     channels: Sequence[str] = ("R", "G", "B")
     material_description: str = ""
+    # per interval between steps, (H, W, 3) onset, width, changed (tvbtf.warp); None: linear only
+    time_warp: Sequence[np.ndarray] | None = None
 
 
 def _file_name(step: int, channel: str, role: str) -> str:
@@ -127,16 +129,47 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
                 refs[role] = FileRef(rel, _sha256_file(path), path.stat().st_size)
             entries.append(FactorEntry(s, channel, f.components, tuple(float(x) for x in f.singular_values),
                                        refs["mean"], refs["spatial"], refs["angular"]))
+    warps = []
+    if content.time_warp is not None:
+        if len(content.time_warp) != len(content.steps) - 1:
+            raise ValueError(f"{len(content.time_warp)} time-warp maps for {len(content.steps) - 1} intervals")
+        for i, maps in enumerate(content.time_warp):
+            maps = np.asarray(maps, dtype=np.float32)
+            problem = _warp_problem(maps, (height, width))
+            if problem:
+                raise ValueError(f"time-warp map {i} {problem}")
+            rel = f"warp/interval{i:03d}.exr"
+            path = folder / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_rgba(path, np.concatenate([maps, np.ones((height, width, 1), np.float32)], -1))  # float: onsets
+            warps.append(WarpEntry(i, FileRef(rel, _sha256_file(path), path.stat().st_size)))
     manifest = Manifest(
         material_name=content.material_name, material_description=content.material_description,
         size_mm=tuple(float(x) for x in content.size_mm), resolution=(width, height),
         views=content.views, lights=content.lights, time_unit=content.time_unit,
         steps=tuple(content.steps), channels=tuple(content.channels), factors=tuple(entries),
-        generator=f"tvbtf {__version__}",
+        generator=f"tvbtf {__version__}", time_warp=tuple(warps),
     )
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read
     (folder / MANIFEST_NAME).write_text(text, encoding="utf-8")
+
+
+def _warp_problem(maps: np.ndarray, hw) -> str | None:
+    """What is wrong with a time-warp map, if anything: it must be (H, W, 3) of onset in
+    [0, 1], width in (0, 1] and changed 0 or 1."""
+    problem = None
+    if maps.shape != (*hw, 3):
+        problem = f"has shape {maps.shape}, expected {(*hw, 3)}"
+    elif not np.isfinite(maps).all():
+        problem = "holds NaN or Inf"
+    elif maps[..., 0].min() < 0 or maps[..., 0].max() > 1:
+        problem = "has an onset outside [0, 1]"
+    elif maps[..., 1].min() <= 0 or maps[..., 1].max() > 1:
+        problem = "has a width outside (0, 1]"
+    elif not np.isin(maps[..., 2], (0.0, 1.0)).all():
+        problem = "has a changed flag other than 0 or 1"
+    return problem
 
 
 def _check_factor_shapes(f: ChannelFactors, hw, views: int, lights: int, step: int, channel: str) -> None:
@@ -218,9 +251,42 @@ class Package:
         )
 
     def check_all(self) -> None:
-        """Load every factor once (shapes, finite values), without keeping them."""
+        """Load every factor and time-warp map once (shapes, finite values), without keeping them."""
         for entry in self.manifest.factors:
             self._load(entry)
+        for w in self.manifest.time_warp:
+            self._load_warp(w.interval)
+
+    @property
+    def has_time_warp(self) -> bool:
+        return bool(self.manifest.time_warp)
+
+    def time_warp(self, interval: int) -> np.ndarray:
+        """(H, W, 3) float64 onset, width, changed of the interval between steps `interval` and
+        `interval + 1` (format version 2); PackageError if the package has none."""
+        key = (interval, "time_warp")
+        if key not in self._cache:
+            self._cache[key] = self._load_warp(interval)
+        return self._cache[key]
+
+    def _load_warp(self, interval: int) -> np.ndarray:
+        m = self.manifest
+        if not m.time_warp:
+            raise PackageError(self.path, "has no time-warp maps (format version 1, or written without them)")
+        ref = m.time_warp[interval].file
+        where = self.source.display(ref.path)
+        data = self.source.read_bytes(ref.path, ref.bytes)
+        if hashlib.sha256(data).hexdigest() != ref.sha256:
+            raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
+        try:
+            image = read_rgba(data, where, (m.height, m.width))
+        except TvbtfError as e:
+            raise PackageError(e.source, e.problem) from None
+        maps = image[:, :, :3].astype(np.float64)
+        problem = _warp_problem(maps, (m.height, m.width))
+        if problem:
+            raise PackageError(where, problem)
+        return maps
 
     def bytes_on_disk(self) -> int:
         if os.path.isdir(self.path):

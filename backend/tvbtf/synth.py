@@ -29,6 +29,7 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
                   progress=None) -> PackageContent:
     """PackageContent of `material` at `ages`, exact rank-`components` PCA per step and channel."""
     from .compress import factorize_dense
+    from .warp import estimate_warps
 
     factors = []
     for age in ages:
@@ -41,6 +42,7 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
         material_name=material.name, size_mm=(material.size_mm, material.size_mm), views=views, lights=lights,
         time_unit=material.unit, steps=[TimeStep(float(a), f"{a:g} {material.unit}") for a in ages],
         factors=factors, material_description=f"{material.description()} (tvbtf synth, seed {material.seed})",
+        time_warp=estimate_warps(factors) if len(factors) > 1 else None,
     )
 
 

@@ -5,9 +5,11 @@ veil). Here each texel gets, per interval between neighbouring steps, an onset (
 of the interval at which it is half-way between its two measured states) and a transition
 width; its weight toward the later step at interval fraction tau is
 
-    w = clip((tau - onset) / width + 1/2, 0, 1)
+    w = clip((tau - lo) / (hi - lo), 0, 1)
 
-so onset 1/2 with width 1 is exactly linear (what texels that do not change keep).
+clipped to the interval: the ramp runs from lo = max(0, onset - width/2) to
+hi = min(1, onset + width/2), so every texel is exactly at its measured state at both ends,
+and onset 1/2 with width 1 is exactly linear (what texels that do not change keep).
 
 Estimated from the two steps alone, from how aging spreads:
 - texels whose appearance changed markedly (Otsu threshold on the per-texel change) are
@@ -47,8 +49,20 @@ class IntervalWarp:
 
     def weight(self, tau: float, sharpness: float = 1.0) -> np.ndarray:
         """(H, W) weight of the later step at interval fraction tau."""
-        width = np.where(self.changed, np.clip(self.width / max(sharpness, 1e-6), 1e-6, 1.0), 1.0)
-        return np.clip((tau - self.onset) / width + 0.5, 0.0, 1.0)
+        return ramp_weight(tau, self.onset, self.width, self.changed.astype(np.float64), sharpness)
+
+    def maps(self) -> np.ndarray:
+        """(H, W, 3) float32 onset, width, changed: what a package stores per interval."""
+        return np.stack([self.onset, self.width, self.changed], -1).astype(np.float32)
+
+
+def ramp_weight(tau, onset, width, changed, sharpness: float = 1.0):
+    """Weight of the later step at interval fraction tau for (possibly interpolated) maps;
+    sharpness narrows the ramps of changing texels. The definition packages store (docs/format.md)."""
+    width = width / (1.0 + changed * (sharpness - 1.0))
+    lo = np.maximum(0.0, onset - width / 2)
+    hi = np.minimum(1.0, onset + width / 2)
+    return np.clip((tau - lo) / np.maximum(hi - lo, 1e-9), 0.0, 1.0)
 
 
 def change_magnitude(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -138,3 +152,37 @@ def blend(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """(H, W, ...) values between steps a and b with per-texel weights (H, W) of b."""
     w = weight.reshape(weight.shape + (1,) * (a.ndim - 2))
     return (1 - w) * a + w * b
+
+
+SAMPLE_COLUMNS = 256  # (view, light) pairs per channel that describe a texel's appearance
+
+
+def sample_columns(views: int, lights: int, seed: int = 0) -> np.ndarray:
+    """A fixed random subset of flat (view * L + light) columns, the same for every step."""
+    total = views * lights
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(total, size=min(SAMPLE_COLUMNS, total), replace=False))
+
+
+def step_values(channel_factors, columns: np.ndarray) -> np.ndarray:
+    """(H, W, columns, channels) float64: one step's reconstructed values at flat columns,
+    from its ChannelFactors (one per channel)."""
+    out = []
+    for f in channel_factors:
+        h, w, c = f.spatial.shape
+        scaled = f.spatial.reshape(h * w, c).astype(np.float64) * f.singular_values
+        ang = f.angular.reshape(-1, c)[columns].astype(np.float64)
+        out.append((scaled @ ang.T + f.mean.reshape(-1)[columns]).reshape(h, w, -1))
+    return np.stack(out, axis=-1)
+
+
+def estimate_warps(factors, seed: int = 0) -> list[np.ndarray]:
+    """(H, W, 3) maps (onset, width, changed) for every interval of a package's factors
+    ([step][channel] ChannelFactors), estimated from the compressed steps themselves, so the
+    warp follows exactly what a renderer shows."""
+    v, l = factors[0][0].angular.shape[:2]
+    columns = sample_columns(v, l, seed)
+    values = [step_values(per_channel, columns) for per_channel in factors]
+    h, w = values[0].shape[:2]
+    return [estimate_interval(a.reshape(h, w, -1), b.reshape(h, w, -1)).maps()
+            for a, b in zip(values, values[1:])]

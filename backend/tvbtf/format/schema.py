@@ -16,7 +16,16 @@ import numpy as np
 from .errors import PackageError
 
 FORMAT_NAME = "tvbtf"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # the newest this reader understands; writers use the oldest that holds the content
+# Version 2 adds the optional `time_warp` (per-texel onsets between steps); a package without
+# one is still written as version 1, which every reader since the first understands.
+TIME_WARP_MODEL = "per-texel-ramp"
+TIME_WARP_DEFINITION = (
+    "between steps i and i+1, at fraction tau = (age - age_i) / (age_i+1 - age_i): "
+    "d = width / (1 + changed * (sharpness - 1)), lo = max(0, onset - d/2), hi = min(1, onset + d/2), "
+    "w = clip((tau - lo) / (hi - lo), 0, 1) per texel, "
+    "value = (1 - w) * value_i + w * value_i+1; onset, width, changed = R, G, B of the interval's "
+    "image (bilinear at uv, like the spatial factors); linear interpolation is w = tau")
 MANIFEST_NAME = "manifest.json"
 
 COLOR_SPACE = "linear-rec709"
@@ -111,6 +120,14 @@ class FactorEntry:
         return (self.mean, self.spatial, self.angular)
 
 
+@dataclass(frozen=True)
+class WarpEntry:
+    """The time-warp image of the interval between steps `interval` and `interval + 1`."""
+
+    interval: int
+    file: FileRef
+
+
 @dataclass(frozen=True, eq=False)
 class Manifest:
     material_name: str
@@ -125,6 +142,7 @@ class Manifest:
     factors: tuple[FactorEntry, ...]  # step-major, then channel in `channels` order
     generator: str = ""
     format_version: int = FORMAT_VERSION
+    time_warp: tuple[WarpEntry, ...] = ()  # one per interval between steps, or none
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -147,7 +165,7 @@ class Manifest:
         return self._index[(step, channel)]
 
     def files(self) -> list[FileRef]:
-        return [ref for entry in self.factors for ref in entry.files()]
+        return [ref for entry in self.factors for ref in entry.files()] + [w.file for w in self.time_warp]
 
     def hdr_bytes(self) -> int:
         """Bytes of the float32 HDR data the package encodes (all texels, directions, channels, steps)."""
@@ -292,7 +310,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
                                  f"understands ({FORMAT_VERSION}); update tvbtf")
     top = {"format", "format_version", "generator", "material", "sample", "color_space", "value",
            "frame", "views", "lights", "time", "channels", "model", "factors"}
-    f.obj(data, "", top)
+    f.obj(data, "", top, optional={"time_warp"} if version >= 2 else set())
     generator = f.text(data["generator"], "generator", allow_empty=True)
 
     material = f.obj(data["material"], "material", {"name", "description"})
@@ -374,10 +392,30 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
                 f.fail(f"{where}.{role}.path", f"{_show(refs[role].path)} is already used by {other}")
         factors.append(FactorEntry(step, channel, comps, sv, refs["mean"], refs["spatial"], refs["angular"]))
 
+    warps = []
+    if "time_warp" in data:
+        warp = f.obj(data["time_warp"], "time_warp", {"model", "definition", "intervals"})
+        f.const(warp["model"], "time_warp.model", TIME_WARP_MODEL)
+        f.text(warp["definition"], "time_warp.definition")
+        raw = f.array(warp["intervals"], "time_warp.intervals", MAX_STEPS)
+        if len(raw) != len(steps) - 1:
+            f.fail("time_warp.intervals", f"has {len(raw)} entries, expected one per interval between "
+                                          f"steps ({len(steps) - 1})")
+        for i, entry in enumerate(raw):
+            where = f"time_warp.intervals[{i}]"
+            f.obj(entry, where, {"from_step", "file"})
+            if entry["from_step"] != i:
+                f.fail(f"{where}.from_step", f"must be {i} (intervals in order), found {_show(entry['from_step'])}")
+            ref = _parse_file(f, entry["file"], f"{where}.file")
+            other = seen_paths.setdefault(ref.path, f"{where}.file")
+            if other != f"{where}.file":
+                f.fail(f"{where}.file.path", f"{_show(ref.path)} is already used by {other}")
+            warps.append(WarpEntry(i, ref))
+
     return Manifest(
         material_name=name, material_description=description, size_mm=size_mm, resolution=resolution,
         views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
-        factors=tuple(factors), generator=generator, format_version=version,
+        factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
     )
 
 
@@ -507,9 +545,9 @@ def manifest_to_dict(m: Manifest) -> dict:
     def ref(r: FileRef) -> dict:
         return {"path": r.path, "sha256": r.sha256, "bytes": r.bytes}
 
-    return {
+    doc = {
         "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
+        "format_version": 2 if m.time_warp else 1,
         "generator": m.generator,
         "material": {"name": m.material_name, "description": m.material_description},
         "sample": {"size_mm": [float(s) for s in m.size_mm], "resolution": [int(r) for r in m.resolution]},
@@ -528,3 +566,7 @@ def manifest_to_dict(m: Manifest) -> dict:
             for e in m.factors
         ],
     }
+    if m.time_warp:
+        doc["time_warp"] = {"model": TIME_WARP_MODEL, "definition": TIME_WARP_DEFINITION,
+                            "intervals": [{"from_step": w.interval, "file": ref(w.file)} for w in m.time_warp]}
+    return doc
