@@ -331,12 +331,14 @@ class CarPaint(Material):
         self._px = (x + 0.5) * self.texel_mm
         self._py = size_mm - (y + 0.5) * self.texel_mm
         # Each step after the first adds a batch of scratches, appearing abruptly at that step's age.
+        # Widths of 0.6-1.6 mm (key scratches, deep swirl marks): finer ones vanish in texels of
+        # about 1 mm, the sampling of a 50 mm sample at 32-64 texels.
         self.scratches = []
         for k in range(1, len(self.ages)):
             for _ in range(self.SCRATCHES_PER_STEP):
                 self.scratches.append(dict(
                     age=self.ages[k], centre=rng.uniform(-size_mm, 2 * size_mm, 2), radius=rng.uniform(15, 70),
-                    start=rng.uniform(0, 2 * np.pi), span=rng.uniform(0.25, 0.9), width=rng.uniform(0.12, 0.35)))
+                    start=rng.uniform(0, 2 * np.pi), span=rng.uniform(0.25, 0.9), width=rng.uniform(0.6, 1.6)))
 
     def scratch_maps(self, age: float) -> tuple[np.ndarray, np.ndarray]:
         """Scratch cover (H, W) in [0, 1] and the groove direction angle (H, W) in radians."""
