@@ -137,11 +137,11 @@ def test_memory_budget_holds(tmp_path):
     assert proc.returncode == 2 and "--memory-budget: 64.0 MiB is too small" in proc.stderr, proc.stderr
     assert "give at least" in proc.stderr and not (tmp_path / "m64").exists()
 
-    # compression: torch alone takes ~250 MiB, so the budget sits just above what it must hold
+    # compression: torch alone takes ~270 MiB, so the budget sits a little above what it must hold
     peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "p.tvbtf", "--components", "24",
-                               "--memory-budget", "340M"])
+                               "--memory-budget", "400M"])
     assert proc.returncode == 0, proc.stderr
-    assert peak <= 1.1 * 340, peak
+    assert peak <= 1.1 * 400, peak
     peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "q.tvbtf", "--memory-budget", "200M"])
     assert proc.returncode == 2 and "--memory-budget: 200.0 MiB is too small for compressing" in proc.stderr, proc.stderr
     assert not (tmp_path / "q.tvbtf").exists()

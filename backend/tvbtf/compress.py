@@ -183,6 +183,10 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
     method = choose_method(rows, cols, c, device) if method == "auto" else method
     k = min(c + c // 2 + 10, rows, cols) if method == "subspace" else c
     results = steps * 3 * (rows * c + cols * (c + 1)) * 4 + steps * 3 * cols * 8 * 2
+    # the time-warp estimation after the PCA: its per-texel maps and a few strips of samples
+    from .warp import STRIP_BYTES, WORKING_BYTES_PER_TEXEL
+
+    results += rows * WORKING_BYTES_PER_TEXEL + 6 * STRIP_BYTES
     if method == "gram":
         factors = 4 * cols * cols * 8 + rows * c * (4 + 8)
     else:

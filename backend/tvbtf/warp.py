@@ -34,6 +34,8 @@ import numpy as np
 
 EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
 MIN_WIDTH = 0.04
+STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
+WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
 THIN_TEXELS = 2.0  # regions at most this far from their border everywhere are scratches
 MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
@@ -99,7 +101,11 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     h, w = a.shape[:2]
     onset = np.full((h, w), 0.5)
     width = np.ones((h, w))
-    change = change_magnitude(a, b)
+    # a and b are read a strip of rows at a time (they may be lazy: LazyStep); everything
+    # held for the whole sample is a few scalars per texel
+    rows = max(1, STRIP_BYTES // max(1, w * a.shape[2] * 8))
+    strips = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
+    change = np.concatenate([change_magnitude(a[r0:r1], b[r0:r1]) for r0, r1 in strips])
     # Otsu separates a change that covers a good part of the sample; a few changed texels
     # among many (new scratches) barely move its measure, so they count when they stand
     # clear of the noise floor (the least-changed tenth of the texels)
@@ -111,12 +117,18 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     if not changed.any() or changed.all():
         return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds)
     # unchanged texels that already look like the changed ones' end state are where it spreads from
-    new_centre = b[changed].mean(axis=0)
-    old_centre = a[changed].mean(axis=0)
+    new_sum, old_sum = 0.0, 0.0
+    for r0, r1 in strips:
+        m = changed[r0:r1]
+        new_sum = new_sum + np.asarray(b[r0:r1], np.float64)[m].sum(axis=0)
+        old_sum = old_sum + np.asarray(a[r0:r1], np.float64)[m].sum(axis=0)
+    new_centre, old_centre = new_sum / changed.sum(), old_sum / changed.sum()
     still = ~changed
     # (within the change threshold of the end state: nearer to it than to the start is not enough)
-    to_new = np.sqrt(np.mean((a - new_centre) ** 2, axis=-1))
-    to_old = np.sqrt(np.mean((a - old_centre) ** 2, axis=-1))
+    to_new = np.concatenate([np.sqrt(np.mean((np.asarray(a[r0:r1], np.float64) - new_centre) ** 2, axis=-1))
+                             for r0, r1 in strips])
+    to_old = np.concatenate([np.sqrt(np.mean((np.asarray(a[r0:r1], np.float64) - old_centre) ** 2, axis=-1))
+                             for r0, r1 in strips])
     source = still & (to_new < to_old) & (to_new < threshold)
     old = still & ~source
     far = float(h + w)
@@ -176,13 +188,33 @@ def step_values(channel_factors, columns: np.ndarray) -> np.ndarray:
     return np.stack(out, axis=-1)
 
 
+class LazyStep:
+    """A step's samples (H, W, columns x channels), reconstructed from its factors a strip of
+    rows at a time when sliced (`step[r0:r1]`): at 768 x 768 texels the whole would be GBs."""
+
+    def __init__(self, channel_factors, columns: np.ndarray):
+        self.factors = channel_factors
+        self.columns = columns
+        h, w, _ = channel_factors[0].spatial.shape
+        self.shape = (h, w, len(columns) * len(channel_factors))
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        out = []
+        for f in self.factors:
+            spatial = f.spatial[rows]
+            r, w, c = spatial.shape
+            scaled = spatial.reshape(r * w, c).astype(np.float64) * f.singular_values
+            ang = f.angular.reshape(-1, c)[self.columns].astype(np.float64)
+            out.append((scaled @ ang.T + f.mean.reshape(-1)[self.columns]).reshape(r, w, -1))
+        return np.concatenate(out, axis=-1)
+
+
 def estimate_warps(factors, seed: int = 0) -> list[np.ndarray]:
     """(H, W, 3) maps (onset, width, changed) for every interval of a package's factors
     ([step][channel] ChannelFactors), estimated from the compressed steps themselves, so the
-    warp follows exactly what a renderer shows."""
+    warp follows exactly what a renderer shows. Memory: a few scalars per texel, plus two
+    strips of rows (LazyStep)."""
     v, l = factors[0][0].angular.shape[:2]
     columns = sample_columns(v, l, seed)
-    values = [step_values(per_channel, columns) for per_channel in factors]
-    h, w = values[0].shape[:2]
-    return [estimate_interval(a.reshape(h, w, -1), b.reshape(h, w, -1)).maps()
-            for a, b in zip(values, values[1:])]
+    steps = [LazyStep(per_channel, columns) for per_channel in factors]
+    return [estimate_interval(a, b).maps() for a, b in zip(steps, steps[1:])]
