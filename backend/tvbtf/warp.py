@@ -135,28 +135,34 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     d_new = ndimage.distance_transform_edt(~source) if source.any() else np.full((h, w), np.inf)
     d_old = ndimage.distance_transform_edt(~old) if old.any() else np.full((h, w), far)
     labels, count = ndimage.label(changed, structure=np.ones((3, 3)))
-    nucleus_radius = [float(d_old[labels == i + 1].max()) for i in range(count)]
-    fronts = [i for i in range(count) if float(d_new[labels == i + 1].min()) <= 1.5]
-    thin = [i for i in range(count) if i not in fronts and nucleus_radius[i] <= THIN_TEXELS]
-    nuclei = [i for i in range(count) if i not in fronts and i not in thin]
-    rho_max = max([nucleus_radius[i] for i in nuclei], default=1.0)
-    for i in fronts:
-        m = labels == i + 1
+    # per-region reductions in one pass each (a mask per region would cost regions x texels)
+    index = np.arange(1, count + 1)
+    radius = np.asarray(ndimage.maximum(d_old, labels, index))
+    is_front = np.asarray(ndimage.minimum(d_new, labels, index)) <= 1.5
+    is_thin = ~is_front & (radius <= THIN_TEXELS)
+    is_nucleus = ~is_front & ~is_thin
+    rho_max = float(radius[is_nucleus].max()) if is_nucleus.any() else 1.0
+    region = lambda per_region: np.concatenate([[0], per_region])[labels]  # noqa: E731  (a value per texel)
+    m = region(is_front).astype(bool)
+    if m.any():
         dn, do = d_new[m], d_old[m]
         total = dn + do
-        onset[m] = np.clip(np.where(np.isfinite(do) & (do < far), dn / total, dn / dn.max()), 0.0, 1.0)
+        dn_max = region(np.asarray(ndimage.maximum(d_new, labels, index)))[m]
+        onset[m] = np.clip(np.where(np.isfinite(do) & (do < far), dn / total, dn / dn_max), 0.0, 1.0)
         width[m] = np.clip(EDGE_TEXELS / total, MIN_WIDTH, 1.0)
-    for i in nuclei:
-        m = labels == i + 1
-        onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0)
-        width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
+    m = region(is_nucleus).astype(bool)
+    onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0)
+    width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
     # scratches one by one, most pronounced first, at onsets spread evenly over the interval
-    order = sorted(thin, key=lambda i: (-float(change[labels == i + 1].mean()), i))
-    for rank, i in enumerate(order):
-        m = labels == i + 1
-        onset[m] = (rank + 0.5) / len(order)
-        width[m] = min(MIN_WIDTH, 0.5 / len(order))
-    kinds.update(front=len(fronts), nucleus=len(nuclei), scratch=len(thin))
+    thin = np.flatnonzero(is_thin)
+    if len(thin):
+        mean_change = np.asarray(ndimage.mean(change, labels, index))[thin]
+        rank = np.zeros(count)
+        rank[thin[np.lexsort((thin, -mean_change))]] = np.arange(len(thin))
+        m = region(is_thin).astype(bool)
+        onset[m] = (region(rank)[m] + 0.5) / len(thin)
+        width[m] = min(MIN_WIDTH, 0.5 / len(thin))
+    kinds.update(front=int(is_front.sum()), nucleus=int(is_nucleus.sum()), scratch=len(thin))
     return IntervalWarp(onset, width, changed, kinds)
 
 
@@ -176,16 +182,19 @@ def sample_columns(views: int, lights: int, seed: int = 0) -> np.ndarray:
     return np.sort(rng.choice(total, size=min(SAMPLE_COLUMNS, total), replace=False))
 
 
+def _reconstruct(f, rows: slice, columns: np.ndarray) -> np.ndarray:
+    """(rows, W, columns) float64 values of one channel's factors at flat columns."""
+    spatial = f.spatial[rows]
+    r, w, c = spatial.shape
+    scaled = spatial.reshape(r * w, c).astype(np.float64) * f.singular_values
+    ang = f.angular.reshape(-1, c)[columns].astype(np.float64)
+    return (scaled @ ang.T + f.mean.reshape(-1)[columns]).reshape(r, w, -1)
+
+
 def step_values(channel_factors, columns: np.ndarray) -> np.ndarray:
     """(H, W, columns, channels) float64: one step's reconstructed values at flat columns,
     from its ChannelFactors (one per channel)."""
-    out = []
-    for f in channel_factors:
-        h, w, c = f.spatial.shape
-        scaled = f.spatial.reshape(h * w, c).astype(np.float64) * f.singular_values
-        ang = f.angular.reshape(-1, c)[columns].astype(np.float64)
-        out.append((scaled @ ang.T + f.mean.reshape(-1)[columns]).reshape(h, w, -1))
-    return np.stack(out, axis=-1)
+    return np.stack([_reconstruct(f, slice(None), columns) for f in channel_factors], axis=-1)
 
 
 class LazyStep:
@@ -199,14 +208,7 @@ class LazyStep:
         self.shape = (h, w, len(columns) * len(channel_factors))
 
     def __getitem__(self, rows: slice) -> np.ndarray:
-        out = []
-        for f in self.factors:
-            spatial = f.spatial[rows]
-            r, w, c = spatial.shape
-            scaled = spatial.reshape(r * w, c).astype(np.float64) * f.singular_values
-            ang = f.angular.reshape(-1, c)[self.columns].astype(np.float64)
-            out.append((scaled @ ang.T + f.mean.reshape(-1)[self.columns]).reshape(r, w, -1))
-        return np.concatenate(out, axis=-1)
+        return np.concatenate([_reconstruct(f, rows, self.columns) for f in self.factors], axis=-1)
 
 
 def estimate_warps(factors, seed: int = 0) -> list[np.ndarray]:
