@@ -17,7 +17,7 @@ import os
 import shutil
 import threading
 from pathlib import Path
-from queue import Queue
+from queue import Full, Queue
 
 import numpy as np
 
@@ -68,14 +68,56 @@ def _fsync_files(folder: Path, names) -> None:
             fsync_dir(path.parent)
 
 
-def _reader(paths, queue: Queue, root: Path):
-    """Read images in a background thread, so decoding overlaps writing."""
-    for path in paths:
-        try:
-            queue.put(("ok", path, read_rgba(path.read_bytes(), str(path.relative_to(root)))))
-        except (OSError, TvbtfError) as e:
-            queue.put(("error", path, e))
-    queue.put(("end", None, None))
+class _ImageReader:
+    """Read images in a background thread, so decoding overlaps writing.
+
+    The thread is always joined before the block ends, also when the block fails: a daemon
+    thread still inside OpenEXR's C++ at interpreter exit is torn down by the runtime and
+    aborts the process ("terminate called without an active exception"), which turned a clean
+    one-line refusal into a core dump."""
+
+    def __init__(self, paths, root: Path):
+        self.queue: Queue = Queue(maxsize=QUEUE_IMAGES)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=(paths, root), name="assemble-reader")
+
+    def _put(self, item) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.queue.put(item, timeout=0.1)
+                return True
+            except Full:
+                continue
+        return False
+
+    def _run(self, paths, root: Path):
+        for path in paths:
+            if self.stop.is_set():
+                return
+            try:
+                item = ("ok", path, read_rgba(path.read_bytes(), str(path.relative_to(root))))
+            except (OSError, TvbtfError) as e:
+                item = ("error", path, e)
+            if not self._put(item):
+                return
+        self._put(("end", None, None))
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __iter__(self):
+        while True:
+            kind, path, item = self.queue.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                raise item if isinstance(item, TvbtfError) else TvbtfError(path, f"cannot be read ({item})")
+            yield path, item
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
 
 
 def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_budget: int = 2 << 30,
@@ -150,24 +192,16 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
             buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
             saturated = np.zeros(j1 - j0, np.int64)
             paths = [root / image_name(s, j // n_l, j % n_l) for j in range(j0, j1)]
-            queue: Queue = Queue(maxsize=QUEUE_IMAGES)
-            thread = threading.Thread(target=_reader, args=(paths, queue, root), daemon=True)
-            thread.start()
             k = 0
-            while True:
-                kind, path, item = queue.get()
-                if kind == "end":
-                    break
-                if kind == "error":
-                    raise item if isinstance(item, TvbtfError) else TvbtfError(path, f"cannot be read ({item})")
-                if item.shape != (r, r, 4):
-                    raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
-                if not np.isfinite(item).all():
-                    raise TvbtfError(path, "holds NaN or Inf values")
-                buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
-                saturated[k] = int((item[:, :, 3] < 0.5).sum())
-                k += 1
-            thread.join()
+            with _ImageReader(paths, root) as images:
+                for path, item in images:
+                    if item.shape != (r, r, 4):
+                        raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
+                    if not np.isfinite(item).all():
+                        raise TvbtfError(path, "holds NaN or Inf values")
+                    buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
+                    saturated[k] = int((item[:, :, 3] < 0.5).sum())
+                    k += 1
             for c, ch in enumerate(CHANNELS):
                 arrays[ch][:, j0:j1] = buffer[c]
                 # the block is recorded as done only once its chunks are on disk
