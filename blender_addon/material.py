@@ -19,6 +19,25 @@ AGE_PROPERTY = "tvbtf_age"
 OSL_FILE = os.path.join(os.path.dirname(__file__), "shader_nodes", "tvbtf_btf.osl")
 OSL_TEXT = "tvbtf_btf.osl"
 OSL_LIGHTS = 8  # light slots in the OSL shader
+CONTROLS = ("Strength", "Detail", "World", "Warped", "Sharpness")  # group inputs the artist sets (Age: a driver)
+INTERPOLATIONS = ("linear", "warped")
+
+
+def set_interpolation(mat, mode: str, sharpness: float | None = None):
+    """Linear or warped interpolation between the measured ages (and the warped ramps'
+    sharpness) on a TV-BTF material: the group node's inputs, which drive the OSL shader's."""
+    if mode not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, not {mode!r}")
+    node = mat.node_tree.nodes["TV-BTF"]
+    node.inputs["Warped"].default_value = float(mode == "warped")
+    if sharpness is not None:
+        if not sharpness > 0:
+            raise ValueError(f"sharpness must be positive, not {sharpness}")
+        node.inputs["Sharpness"].default_value = float(sharpness)
+
+
+def get_interpolation(mat) -> str:
+    return "warped" if mat.node_tree.nodes["TV-BTF"].inputs["Warped"].default_value >= 0.5 else "linear"
 
 
 def _drive_from_age(mat, socket, path=f'["{AGE_PROPERTY}"]'):
@@ -82,7 +101,7 @@ def _wire_osl(mat, slots):
     for k in range(len(slots) + 1, OSL_LIGHTS + 1):
         script.inputs[f"Intensity{k}"].default_value = (0.0, 0.0, 0.0, 1.0)
     _drive_from_age(mat, script.inputs["Age"])
-    for name in ("Strength", "Detail", "World"):  # one set of controls: the node group's
+    for name in CONTROLS:  # one set of controls: the node group's
         _drive_from_age(mat, script.inputs[name], f'node_tree.nodes["TV-BTF"].inputs["{name}"].default_value')
 
 
@@ -99,9 +118,14 @@ def rebuild_group(mat, scene=None):
     if mat.get("tvbtf_cycles_path") == "OSL":
         max_lights = min(max_lights, OSL_LIGHTS)  # both engines handle the same lights
     slots = light_rig.rig_lights(scene, max_lights)
-    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots)
     node = mat.node_tree.nodes.get("TV-BTF")
+    # the artist's settings on the group node survive a rebuild (Update Lights)
+    kept = {name: node.inputs[name].default_value for name in CONTROLS
+            if node.node_tree is not None and name in node.inputs}
+    group = node_builder.build_group(mat["tvbtf_group"], image, layout, slots)
     node.node_tree = group
+    for name, value in kept.items():
+        node.inputs[name].default_value = value
     output = mat.node_tree.nodes.get("TV-BTF output")
     if output is not None:  # a new group's sockets are new: link them again
         mat.node_tree.links.new(node.outputs["Emission"], output.inputs["Surface"])
@@ -135,13 +159,16 @@ def _plain(value):
 
 
 def create_material(package_path: str, components: int = 4, max_lights: int = 4, name: str | None = None,
-                    save_dir: str | None = None, cycles_path: str = "NODES"):
+                    save_dir: str | None = None, cycles_path: str = "NODES", interpolation: str | None = None):
     """Load and validate a package and build its material; raises TvbtfError before touching the file.
 
     components: how many the atlas holds (the node path and the OSL shader use them all;
-    the node group's Detail input lowers the node path's count); cycles_path: "NODES" or "OSL"."""
+    the node group's Detail input lowers the node path's count); cycles_path: "NODES" or "OSL";
+    interpolation: "linear" or "warped" (default: warped where the package has time-warp maps)."""
     if cycles_path not in ("NODES", "OSL"):
         raise ValueError(f"cycles_path must be NODES or OSL, not {cycles_path!r}")
+    if interpolation is not None and interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, not {interpolation!r}")
     pkg = LoadedPackage(package_path)  # validates; raises the reader's message
     try:
         m = pkg.manifest
@@ -181,7 +208,8 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
     mat["tvbtf_info"] = {
         "material": m.material_name, "unit": m.time_unit, "ages": [s.age for s in m.steps],
         "labels": [s.label for s in m.steps], "components": layout["components"],
-        "package_components": m.max_components(), "size_mm": list(m.size_mm), "resolution": list(m.resolution)}
+        "package_components": m.max_components(), "size_mm": list(m.size_mm), "resolution": list(m.resolution),
+        "time_warp": bool(layout["time_warp"])}
     mat[AGE_PROPERTY] = float(m.steps[0].age)
     ui = mat.id_properties_ui(AGE_PROPERTY)
     ages = [s.age for s in m.steps]
@@ -189,6 +217,8 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
               description=f"Age of the material in {m.time_unit} (measured: "
                           + ", ".join(f"{a:g}" for a in ages) + ")")
     rebuild_group(mat)
+    if interpolation is not None:
+        set_interpolation(mat, interpolation)
     group_node.location = (-300, 0)
     out.location = (0, 0)
     return mat

@@ -217,6 +217,23 @@ def _cell_weights(g: Graph, image, layout, key, d):
     return list(g.separate(rows[3])), weights
 
 
+def _warp_weight(g: Graph, image, layout, u, v, band_y, t, warped, sharpness):
+    """The later step's weight: t, or under warped interpolation the interval's per-texel ramp
+    (format.interp.ramp_weight of the warp block read bilinearly at uv), mixed by Warped."""
+    W, H = layout["resolution"]
+    wx, wy = layout["warp"]
+    x = g.math("MULTIPLY_ADD", u, float(W), wx + 1.0)
+    y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), wy + 1.0), band_y)
+    col, _ = g.lookup(image, x, y, layout["size"], linear=True)
+    onset, width, changed = g.separate(col)
+    sharpness = g.math("MAXIMUM", sharpness, 1e-3)  # the decoder refuses <= 0; a linked input may send it
+    width = g.math("DIVIDE", width, g.math("MULTIPLY_ADD", changed, g.math("SUBTRACT", sharpness, 1.0), 1.0))
+    lo = g.math("MAXIMUM", g.math("MULTIPLY_ADD", width, -0.5, onset), 0.0)
+    hi = g.math("MINIMUM", g.math("MULTIPLY_ADD", width, 0.5, onset), 1.0)
+    ramp = g.math("DIVIDE", g.math("SUBTRACT", t, lo), g.math("MAXIMUM", g.math("SUBTRACT", hi, lo), 1e-9), clamp=True)
+    return g.math("MULTIPLY_ADD", warped, g.math("SUBTRACT", ramp, t), t)
+
+
 def _add_shader(g: Graph, a, b):
     n = g.node("ShaderNodeAddShader")
     g.link(a, n.inputs[0])
@@ -250,12 +267,21 @@ def build_group(name: str, image, layout: dict, light_slots: list):
     s_world.min_value, s_world.max_value = 0.0, 1.0
     s_world.description = ("Diffuse response to the world and indirect light (the package's average albedo); "
                            "the lights the material handles itself are excluded from it by light linking")
+    s_warped = iface.new_socket("Warped", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_warped.default_value = 1.0 if layout.get("time_warp") else 0.0
+    s_warped.min_value, s_warped.max_value = 0.0, 1.0
+    s_warped.description = ("Interpolation between measured ages: 0 linear (every texel at the same pace), "
+                            "1 warped (each texel changes at its own onset, from the package's time-warp maps)")
+    s_sharp = iface.new_socket("Sharpness", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_sharp.default_value = 1.0
+    s_sharp.min_value, s_sharp.max_value = 0.05, 20.0
+    s_sharp.description = "Warped interpolation: how abruptly changing texels change (1: as measured)"
     iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
     age, strength, detail = gin.outputs["Age"], gin.outputs["Strength"], gin.outputs["Detail"]
-    world = gin.outputs["World"]
+    world, warped, sharpness = gin.outputs["World"], gin.outputs["Warped"], gin.outputs["Sharpness"]
 
     # frame: shading normal, UV tangent made orthonormal, bitangent; the view direction
     geo = g.node("ShaderNodeNewGeometry")
@@ -283,6 +309,8 @@ def build_group(name: str, image, layout: dict, light_slots: list):
         t = g.value(0.0)
     band = float(layout["band_height"])
     band_y = (g.math("MULTIPLY", i0, band), g.math("MULTIPLY", g.math("MINIMUM", g.math("ADD", i0, 1.0), steps - 1), band))
+    if steps > 1:
+        t = _warp_weight(g, image, layout, u, v, band_y[0], t, warped, sharpness)
     step_weight = (g.math("SUBTRACT", 1.0, t), t)
 
     vi, vw = _cell_weights(g, image, layout, "views", view)

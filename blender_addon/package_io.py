@@ -20,7 +20,7 @@ from .tvbtf_format.container import open_source, read_manifest
 from .tvbtf_format.errors import PackageError
 from .tvbtf_format.exr_float import read_data_window, write_rgba_float
 from .tvbtf_format.render_tables import build_atlas
-from .tvbtf_format.schema import component_stack_shape, packed_image_size, unpack_components
+from .tvbtf_format.schema import component_stack_shape, packed_image_size, unpack_components, warp_map_problem
 
 
 def _image_pixels(path: str, where: str, shape) -> np.ndarray:
@@ -85,6 +85,20 @@ class LoadedPackage:
             out[role] = unpack_components(image, rows, comps)
         return out["mean"][:, :, 0], np.asarray(entry.singular_values), out["spatial"], out["angular"]
 
+    def time_warp(self, interval: int):
+        """(H, W, 3) onset, width, changed of the interval after step `interval`, or None for a
+        package without time-warp maps (format version 1)."""
+        m = self.manifest
+        if not m.time_warp:
+            return None
+        ref = m.time_warp[interval].file
+        where = f"{self.path}!{ref.path}"
+        maps = _image_pixels(os.path.join(self.folder, *ref.path.split("/")), where, (m.height, m.width))[:, :, :3]
+        problem = warp_map_problem(maps, (m.height, m.width))
+        if problem:
+            raise PackageError(where, problem)
+        return maps
+
     def close(self):
         if self._tmp:
             shutil.rmtree(self._tmp, ignore_errors=True)
@@ -98,7 +112,7 @@ def atlas_image(pkg: LoadedPackage, name: str, components: int, save_dir: str | 
     an unsaved file, into the extension's user folder. Not packed: the OSL shader reads the
     file itself."""
     components = max(1, min(components, pkg.manifest.max_components()))
-    pixels, layout = build_atlas(pkg.manifest, pkg.factors, components)
+    pixels, layout = build_atlas(pkg.manifest, pkg.factors, components, load_warp=pkg.time_warp)
     folder = save_dir or bpy.utils.extension_path_user(__package__, path="atlases", create=True)
     os.makedirs(folder, exist_ok=True)
     digest = hashlib.sha256(pixels.tobytes()).hexdigest()[:10]  # re-imports never overwrite an atlas in use

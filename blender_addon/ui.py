@@ -2,7 +2,26 @@
 
 import bpy
 
-from .material import AGE_PROPERTY
+from .material import AGE_PROPERTY, INTERPOLATIONS, get_interpolation, set_interpolation
+
+
+def _get_mode(mat):
+    return INTERPOLATIONS.index(get_interpolation(mat)) if "TV-BTF" in mat.node_tree.nodes else 0
+
+
+def _set_mode(mat, index):
+    if "TV-BTF" in mat.node_tree.nodes:
+        set_interpolation(mat, INTERPOLATIONS[index])
+
+
+# no state of its own: it reads and writes the group node's Warped input (saved with the file)
+interpolation_property = bpy.props.EnumProperty(
+    name="Interpolation",
+    items=(("LINEAR", "Linear", "Every texel fades between the measured ages at the same pace"),
+           ("WARPED", "Warped", "Each texel changes at its own onset and pace (the package's time-warp maps): "
+                                "rust spreads, scratches appear")),
+    get=_get_mode, set=_set_mode,
+    description="How appearance is interpolated between the measured ages")
 
 
 class TVBTF_PT_material(bpy.types.Panel):
@@ -25,6 +44,14 @@ class TVBTF_PT_material(bpy.types.Panel):
             col.prop(group.inputs["Strength"], "default_value", text="Strength")
             col.prop(group.inputs["Detail"], "default_value", text="Detail")
             col.prop(group.inputs["World"], "default_value", text="World Light")
+            if "Warped" in group.inputs:
+                row = col.row()
+                row.prop(mat, "tvbtf_interpolation", expand=True)
+                sub = col.row()
+                sub.active = get_interpolation(mat) == "warped"
+                sub.prop(group.inputs["Sharpness"], "default_value", text="Sharpness")
+                if not info.get("time_warp", False):
+                    col.label(text="This package has no time-warp maps: warped equals linear", icon="INFO")
         box = col.box()
         box.label(text=f"{info['material']}  ({info['size_mm'][0]:g} x {info['size_mm'][1]:g} mm, "
                        f"{info['resolution'][0]} x {info['resolution'][1]} texels)")
@@ -44,6 +71,7 @@ classes = (TVBTF_PT_material,)
 
 
 def register():
+    bpy.types.Material.tvbtf_interpolation = interpolation_property
     for cls in classes:
         bpy.utils.register_class(cls)
 
@@ -51,3 +79,4 @@ def register():
 def unregister():
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)
+    del bpy.types.Material.tvbtf_interpolation

@@ -30,6 +30,13 @@ def random_zip(tmp_path_factory) -> Path:
     return write_package(path, random_content())
 
 
+@pytest.fixture(scope="session")
+def warped_package(tmp_path_factory) -> Path:
+    """Random factors and random time-warp maps (format version 2)."""
+    path = tmp_path_factory.mktemp("pkg") / "warped.tvbtf"
+    return write_package(path, random_content(time_warp=True, seed=4))
+
+
 RUST_AGES = (0.0, 35.0, 70.0)
 
 

@@ -43,6 +43,9 @@ def test_fidelity_lambert_and_decoder(engine):
     # the shaders do the decoder's arithmetic on float32 tables: far inside 1 % (3 % EEVEE)
     assert report["decoder_rel_rmse"] < tol, report["decoder"]
     assert all(c["pixels"] > 2000 for c in report["decoder"]["cases"])
+    # warped interpolation is held as tightly, on cases where it differs visibly from linear
+    warped = [c for c in report["decoder"]["cases"] if c["interpolation"] == "warped"]
+    assert warped and max(c["warped_vs_linear_rel"] for c in warped) > 0.03, warped
     assert (out / f"lambert_btf_{engine}.png").exists() and (out / f"decoder_{engine}_case0_render.png").exists()
 
 
@@ -53,22 +56,27 @@ def test_render_command_frames_between_measured_ages(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = OUTPUT / "render_sphere"
     proc = tvbtf("render", pkg, out, "--scene", "sphere", "--ages", "0,15,70", "--samples", "2",
-                 "--resolution", "64x64", "--components", "4", "--json")
+                 "--resolution", "64x64", "--components", "4", "--interpolation", "both", "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
-    assert report["ages"] == [0.0, 15.0, 70.0]
+    assert report["ages"] == [0.0, 15.0, 70.0] and report["interpolations"] == ["linear", "warped"]
+    assert len(report["render_s"]) == 4  # a measured age looks the same in both modes: rendered once
     import cv2
     import numpy as np
 
-    frames = [cv2.imread(str(out / f"frame_{a:g}.png")).astype(float) for a in (0, 15, 70)]
-    assert all(f.shape == (64, 64, 3) for f in frames)
+    frames = {(a, m): cv2.imread(str(out / f"frame_{a:g}_{m}.png")).astype(float)
+              for a in (0, 15, 70) for m in ("linear", "warped")}
+    assert all(f.shape == (64, 64, 3) for f in frames.values())
     # the sphere is lit (not black) and the aged frame differs from the fresh one
-    assert all(f[20:44, 20:44].mean() > 10 for f in frames)
-    assert np.abs(frames[2] - frames[0]).mean() > 3
+    assert all(f[20:44, 20:44].mean() > 10 for f in frames.values())
+    assert np.abs(frames[70, "linear"] - frames[0, "linear"]).mean() > 3
+    assert np.array_equal(frames[0, "linear"], frames[0, "warped"])
+    # in between, the warped frame differs from the cross-fade
+    assert np.abs(frames[15, "warped"] - frames[15, "linear"]).mean() > 0.5
     sheet = cv2.imread(str(out / "contact_sheet.png"))
-    assert sheet.shape[1] == 3 * 64
-    for a in (0, 15, 70):
-        assert (out / f"frame_{a:g}.exr").stat().st_size > 0
+    assert sheet.shape[1] == 3 * 64 and sheet.shape[0] > 2 * 64
+    for key in frames:
+        assert (out / f"frame_{key[0]:g}_{key[1]}.exr").stat().st_size > 0
 
 
 @needs_bpy
@@ -98,5 +106,8 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     assert r["group_age_range"] == [0.0, 40.0]
     assert abs(r["age_at_frame_6"] - 20.0) < 1e-3  # keys 0 -> 40 at frames 1, 11: midway (symmetric Bezier)
     assert r["update"] == ["FINISHED"] and r["lights_after"] == r["lights_before"] + 1
+    assert r["interpolation_imported"] == "WARPED" and r["warped_input_linear"] == 0.0
+    assert r["kept_after_update"] == ["LINEAR", 3.0, 0.75]
+    assert r["interpolation_after_reload"] == "WARPED"
     assert r["reload_mean"] > 0 and r["reload_max_abs_diff"] < 1e-5
     assert r["update_missing_atlas"] == ["FINISHED"]

@@ -32,14 +32,58 @@ def test_cell_lookup_reproduces_the_decoders_weights(dome):
     np.testing.assert_allclose(dense(got_idx, got_w)[-len(d):], np.eye(len(d)), atol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def atlas(random_package):
-    pkg = open_package(random_package)
+def _atlas_of(path):
+    pkg = open_package(path)
     def load(s, ch):
         f = pkg.factors(s, ch)
         return f.mean, f.singular_values, f.spatial, f.angular
-    image, layout = build_atlas(pkg.manifest, load, components=5)
+    warp = pkg.time_warp if pkg.has_time_warp else None
+    image, layout = build_atlas(pkg.manifest, load, components=5, load_warp=warp)
     return pkg, image, layout
+
+
+@pytest.fixture(scope="module")
+def atlas(random_package):
+    return _atlas_of(random_package)
+
+
+@pytest.fixture(scope="module")
+def warped_atlas(warped_package):
+    return _atlas_of(warped_package)
+
+
+def _queries(m, n, seed):
+    rng = np.random.default_rng(seed)
+    uv = rng.random((n, 2)) * 3 - 1
+    views = np.vstack([m.views.vectors[rng.integers(len(m.views), size=n // 2)],
+                       spherical_to_vectors(rng.uniform(0, 80, n - n // 2), rng.uniform(0, 360, n - n // 2))])
+    lights = np.vstack([m.lights.vectors[rng.integers(len(m.lights), size=n // 2)],
+                        spherical_to_vectors(rng.uniform(0, 80, n - n // 2), rng.uniform(0, 360, n - n // 2))])
+    return uv, views, lights, rng.uniform(-5, 50, n)
+
+
+@pytest.mark.parametrize("sharpness", [1.0, 0.5, 4.0])
+def test_warped_atlas_decode_agrees_with_the_decoder(warped_atlas, sharpness):
+    """Warped interpolation: the maps sampled bilinearly from the atlas's warp blocks, then the
+    ramp, as the decoder does from the package's maps; held as tightly as linear."""
+    pkg, image, layout = warped_atlas
+    assert layout["time_warp"]
+    uv, views, lights, ages = _queries(pkg.manifest, 3000, 5)
+    want = Decoder(pkg, mode="warped", sharpness=sharpness).decode(uv, views, lights, ages)
+    got = atlas_decode(image, layout, uv, views, lights, ages, mode="warped", sharpness=sharpness)
+    assert np.linalg.norm(got - want) / np.linalg.norm(want) < 2e-3
+    np.testing.assert_allclose(got[:1500], want[:1500], rtol=1e-4, atol=1e-5)
+    linear = Decoder(pkg).decode(uv, views, lights, ages)
+    assert np.linalg.norm(linear - want) / np.linalg.norm(want) > 0.05  # the maps do matter here
+
+
+def test_an_atlas_without_maps_warps_like_linear(atlas):
+    """A version 1 package's atlas holds identity ramps: warped is then exactly linear."""
+    pkg, image, layout = atlas
+    assert not layout["time_warp"]
+    uv, views, lights, ages = _queries(pkg.manifest, 500, 6)
+    np.testing.assert_array_equal(atlas_decode(image, layout, uv, views, lights, ages, mode="warped", sharpness=3.0),
+                                  atlas_decode(image, layout, uv, views, lights, ages))
 
 
 def test_atlas_decode_agrees_with_the_decoder(atlas):
@@ -68,12 +112,13 @@ def test_atlas_layout_bands_are_identical_per_step(atlas):
     assert np.isfinite(image).all()
 
 
-def test_atlas_directory_row_holds_the_layout(atlas):
+@pytest.mark.parametrize("which", ["atlas", "warped_atlas"])
+def test_atlas_directory_row_holds_the_layout(which, request):
     """The OSL shader reads the layout from the atlas's top row, nothing else: it must say
     exactly what build_atlas laid out, and atlas_decode driven by it gives the same values."""
     from tvbtf.format.render_tables import read_directory
 
-    _, image, layout = atlas
+    _, image, layout = request.getfixturevalue(which)
     directory = read_directory(image)
     for key, value in directory.items():
         want = layout[key]
@@ -85,8 +130,9 @@ def test_atlas_directory_row_holds_the_layout(atlas):
     d = spherical_to_vectors(rng.uniform(0, 80, 200), rng.uniform(0, 360, 200))
     ages = rng.uniform(0, 40, 200)
     merged = {**layout, **directory}
-    np.testing.assert_array_equal(atlas_decode(image, merged, uv, d, d[::-1], ages),
-                                  atlas_decode(image, layout, uv, d, d[::-1], ages))
+    for mode in ("linear", "warped"):
+        np.testing.assert_array_equal(atlas_decode(image, merged, uv, d, d[::-1], ages, mode),
+                                      atlas_decode(image, layout, uv, d, d[::-1], ages, mode))
 
 
 def test_world_albedo_of_a_lambertian_is_its_albedo():

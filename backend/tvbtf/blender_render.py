@@ -258,12 +258,20 @@ def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
 
 def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
                    samples: int = 16, resolution=(256, 256), camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0),
-                   components: int = 8, lights: int = 4, label: str | None = None, world: float = 0.0) -> dict:
-    """Render `package` at each age; writes frame EXRs and PNGs (one exposure for all ages),
-    contact_sheet.png and render.json into outdir. Returns the report."""
+                   components: int = 8, lights: int = 4, label: str | None = None, world: float = 0.0,
+                   interpolations=("linear",), sharpness: float = 1.0) -> dict:
+    """Render `package` at each age, with each interpolation between measured ages ("linear",
+    "warped"); writes frame EXRs and PNGs (one exposure for all), contact_sheet.png (a row per
+    interpolation) and render.json into outdir. Returns the report."""
     from .package import open_package
 
-    manifest = open_package(package).manifest
+    if not interpolations or any(m not in ("linear", "warped") for m in interpolations):
+        raise TvbtfError("--interpolation", f"{interpolations!r}: each must be linear or warped")
+    pkg = open_package(package)
+    manifest = pkg.manifest
+    if "warped" in interpolations and not pkg.has_time_warp:
+        raise TvbtfError(package, "has no time-warp maps: warped interpolation needs a package written with them "
+                                  "(format version 2, tvbtf compress/process/synth)")
     measured = [float(s.age) for s in manifest.steps]
     ages = measured if not ages else [float(a) for a in ages]
     outdir.mkdir(parents=True, exist_ok=True)
@@ -276,29 +284,53 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     import_s = time.perf_counter() - t0
     for obj in objects:
         _assign(obj, mat)
-    frames, times = [], []
-    for age in ages:
-        mat["tvbtf_age"] = age
-        pixels, seconds = _render(scene, str(outdir / f"frame_{age:g}.exr"))
-        frames.append(pixels)
-        times.append(seconds)
-    exposure = 1.0 / max(float(np.percentile(np.stack(frames), 99.5)), 1e-9)
-    for age, pixels in zip(ages, frames):
-        _png(outdir / f"frame_{age:g}.png", pixels, exposure)
+    from bl_ext.tvbtf_local.tvbtf.material import set_interpolation
+
+    def name(age, mode):
+        return f"frame_{age:g}" if len(interpolations) == 1 else f"frame_{age:g}_{mode}"
+
+    frames, times = {}, []
+    for mode in interpolations:
+        set_interpolation(mat, mode, sharpness)
+        for age in ages:
+            # at a measured age both interpolations give that step exactly: render it once
+            done = next((frames[(age, m)] for m in interpolations if (age, m) in frames), None) if age in measured else None
+            if done is not None:
+                frames[(age, mode)] = done
+                _copy_exr(outdir / f"{name(age, interpolations[0])}.exr", outdir / f"{name(age, mode)}.exr")
+                continue
+            pixels, seconds = _render(scene, str(outdir / f"{name(age, mode)}.exr"))
+            frames[(age, mode)] = pixels
+            times.append(seconds)
+    exposure = 1.0 / max(float(np.percentile(np.stack(list(frames.values())), 99.5)), 1e-9)
+    for (age, mode), pixels in frames.items():
+        _png(outdir / f"{name(age, mode)}.png", pixels, exposure)
     unit = manifest.time_unit
     title = label or manifest.material_name
-    sheet = contact_sheet([outdir / f"frame_{a:g}.png" for a in ages],
-                          [f"{a:g} {unit}" + ("" if a in measured else " (interp.)") for a in ages],
-                          title=f"{title} ({engine}; measured ages {', '.join(f'{a:g}' for a in measured)} {unit})")
+    rows = []
+    for mode in interpolations:
+        tag = "" if len(interpolations) == 1 else f"{mode}: "
+        rows.append(contact_sheet([outdir / f"{name(a, mode)}.png" for a in ages],
+                                  [tag + f"{a:g} {unit}" + ("" if a in measured else " (interp.)") for a in ages]))
     import cv2
 
+    sheet = _with_title(np.concatenate(rows, axis=0),
+                        f"{title} ({engine}; measured ages {', '.join(f'{a:g}' for a in measured)} {unit}"
+                        + (f"; rows: {', '.join(interpolations)}" if len(interpolations) > 1 else "") + ")",
+                        max(18, rows[0].shape[0] // 11))
     cv2.imwrite(str(outdir / "contact_sheet.png"), sheet)
     report = {"package": str(package), "engine": engine, "scene": scene_kind, "ages": ages, "measured_ages": measured,
               "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
+              "interpolations": list(interpolations), "sharpness": sharpness,
               "import_s": import_s, "render_s": times, "exposure": exposure, "world": world,
               "lookups_per_point": int(_bpy().data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def _copy_exr(src: Path, dst: Path):
+    if src != dst:
+        shutil.copyfile(src, dst)
 
 
 def _label(cell: np.ndarray, text: str, y0: int, band: int):
@@ -330,11 +362,14 @@ def contact_sheet(pngs, labels, tile: int | None = None, title: str | None = Non
         _label(cell, text, h, band)
         cells.append(cell)
     sheet = np.concatenate(cells, axis=1)
-    if title:
-        head = np.zeros((band, sheet.shape[1], 3), np.uint8)
-        _label(head, title, 0, band)
-        sheet = np.concatenate([head, sheet], axis=0)
-    return sheet
+    return _with_title(sheet, title, band) if title else sheet
+
+
+def _with_title(sheet: np.ndarray, title: str, band: int | None = None) -> np.ndarray:
+    band = band or max(18, sheet.shape[0] // 12)
+    head = np.zeros((band, sheet.shape[1], 3), np.uint8)
+    _label(head, title, 0, band)
+    return np.concatenate([head, sheet], axis=0)
 
 
 # ----------------------------------------------------------------------------- tvbtf fidelity
@@ -388,13 +423,16 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
             "pixels": int(inside.sum())}
 
 
-DECODER_CASES = (  # (view theta, phi), (light theta, phi), age: measured and in-between
-    ((0.0, 0.0), (30.0, 0.0), 0.0),
-    ((37.5, 30.0), (52.5, -120.0), 10.0),
-    ((20.0, 71.0), (41.0, 200.0), 25.0),
-    ((55.0, 160.0), (33.0, 12.0), 40.0),
-    ((10.0, -35.0), (62.0, 95.0), 33.3),
+DECODER_CASES = (  # (view theta, phi), (light theta, phi), age, interpolation: measured and in-between
+    ((0.0, 0.0), (30.0, 0.0), 0.0, "linear"),
+    ((37.5, 30.0), (52.5, -120.0), 10.0, "linear"),
+    ((20.0, 71.0), (41.0, 200.0), 25.0, "linear"),
+    ((55.0, 160.0), (33.0, 12.0), 40.0, "linear"),
+    ((10.0, -35.0), (62.0, 95.0), 33.3, "linear"),
+    ((37.5, 30.0), (52.5, -120.0), 10.0, "warped"),
+    ((10.0, -35.0), (62.0, 95.0), 33.3, "warped"),
 )
+WARPED_SHARPNESS = 2.0  # the warped cases also exercise the sharpness control
 
 
 def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
@@ -428,9 +466,15 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     scene.camera = cam
     mat = import_package(pkg_path, components, 1, engine)
     _assign(plane, mat)
-    dec = Decoder(open_package(pkg_path), components)
+    from bl_ext.tvbtf_local.tvbtf.material import set_interpolation
+
+    package = open_package(pkg_path)
+    decoders = {mode: Decoder(package, components, mode=mode, sharpness=WARPED_SHARPNESS)
+                for mode in ("linear", "warped")}
     cases = []
-    for k, (view, light, age) in enumerate(DECODER_CASES):
+    for k, (view, light, age, mode) in enumerate(DECODER_CASES):
+        set_interpolation(mat, mode, WARPED_SHARPNESS)
+        dec = decoders[mode]
         v = spherical_to_vectors(*view)[0]
         l_dir = spherical_to_vectors(*light)[0]
         _aim(cam, v, 5.0)
@@ -452,7 +496,12 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
         exposure = _png(workdir / f"decoder_{engine}_case{k}_decoder.png", want)
         _png(workdir / f"decoder_{engine}_case{k}_render.png", got, exposure)
         rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
-        cases.append({"view": view, "light": light, "age": age, "rel_rmse": rel, "pixels": int(inside.sum())})
+        case = {"view": view, "light": light, "age": age, "interpolation": mode, "rel_rmse": rel,
+                "pixels": int(inside.sum())}
+        if mode == "warped":  # how far the warped reference is from linear: the check must see a difference
+            other = decoders["linear"].decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+            case["warped_vs_linear_rel"] = float(np.linalg.norm(want[inside] - other) / max(np.linalg.norm(other), 1e-20))
+        cases.append(case)
     return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
 
 

@@ -600,6 +600,9 @@ def render(
     light_dir: str = typer.Option("45,-40", help="Key light direction THETA,PHI in degrees."),
     components: int = typer.Option(8, min=1, max=64, help="Components baked for the renderer."),
     world: float = typer.Option(0.0, min=0.0, max=100.0, help="Strength of a uniform white world (0: black)."),
+    interpolation: str = typer.Option("linear", help="Between measured ages: linear, warped (the package's "
+                                                     "time-warp maps) or both (a contact-sheet row each)."),
+    sharpness: float = typer.Option(1.0, help="Warped interpolation: how abruptly changing texels change."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
     """Render a package headless (bpy module, the extension's own code) at several ages."""
@@ -625,10 +628,15 @@ def render(
         age_list = [float(a) for lo, hi in zip(measured, measured[1:])
                     for a in np.linspace(lo, hi, between + 2)[:-1]] + [measured[-1]]
         age_list = [round(a, 6) for a in age_list]
+    modes = {"linear": ("linear",), "warped": ("warped",), "both": ("linear", "warped")}
+    if interpolation not in modes:
+        raise TvbtfError("--interpolation", f"{interpolation!r} is not one of linear, warped, both")
+    if not (np.isfinite(sharpness) and sharpness > 0):
+        raise TvbtfError("--sharpness", f"{sharpness} is not a positive number")
     with blender_output_to_stderr():
         report = render_package(package, outdir, scene, age_list, engine, samples, size,
                                 _theta_phi(camera_dir, "--camera-dir"), _theta_phi(light_dir, "--light-dir"),
-                                components, world=world)
+                                components, world=world, interpolations=modes[interpolation], sharpness=sharpness)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

@@ -4,7 +4,7 @@ decode(package, uv, view_dir, light_dir, age) -> linear RGB reflectance factor, 
 bilinear (wrapping) spatial, barycentric angular (3 view x 3 light taps) and temporal
 interpolation, all weights from tvbtf.format.interp: `linear` (every texel at the same pace)
 or `warped` (per-texel onsets and widths stored in the package, format version 2; the maps
-are sampled bilinearly at uv like the spatial factors, then tvbtf.warp.ramp_weight). The
+are sampled bilinearly at uv like the spatial factors, then tvbtf.format.interp.ramp_weight). The
 Blender shaders must agree with this function; tests hold them to it.
 """
 
@@ -94,7 +94,7 @@ class Decoder:
 
     def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
         """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""
-        from .warp import ramp_weight
+        from .format.interp import ramp_weight
 
         out = np.array(t, dtype=np.float64)
         for interval in np.unique(i0[i1 > i0]):
@@ -112,7 +112,7 @@ class Decoder:
         image = np.zeros((m.height, m.width, len(m.channels)), dtype=np.float64)
         later = np.full((m.height, m.width), t[0])
         if self.mode == "warped" and i1[0] > i0[0]:
-            from .warp import ramp_weight
+            from .format.interp import ramp_weight
 
             maps = self.package.time_warp(int(i0[0]))
             later = ramp_weight(t[0], maps[..., 0], maps[..., 1], maps[..., 2], self.sharpness)

@@ -25,7 +25,7 @@ from .format.errors import PackageError, TvbtfError
 from .format.schema import (
     MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
     component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
-    unpack_components,
+    unpack_components, warp_map_problem,
 )
 
 # Zip members keep a fixed timestamp so that the same content gives the same bytes.
@@ -135,7 +135,7 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             raise ValueError(f"{len(content.time_warp)} time-warp maps for {len(content.steps) - 1} intervals")
         for i, maps in enumerate(content.time_warp):
             maps = np.asarray(maps, dtype=np.float32)
-            problem = _warp_problem(maps, (height, width))
+            problem = warp_map_problem(maps, (height, width))
             if problem:
                 raise ValueError(f"time-warp map {i} {problem}")
             rel = f"warp/interval{i:03d}.exr"
@@ -153,23 +153,6 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read
     (folder / MANIFEST_NAME).write_text(text, encoding="utf-8")
-
-
-def _warp_problem(maps: np.ndarray, hw) -> str | None:
-    """What is wrong with a time-warp map, if anything: it must be (H, W, 3) of onset in
-    [0, 1], width in (0, 1] and changed 0 or 1."""
-    problem = None
-    if maps.shape != (*hw, 3):
-        problem = f"has shape {maps.shape}, expected {(*hw, 3)}"
-    elif not np.isfinite(maps).all():
-        problem = "holds NaN or Inf"
-    elif maps[..., 0].min() < 0 or maps[..., 0].max() > 1:
-        problem = "has an onset outside [0, 1]"
-    elif maps[..., 1].min() <= 0 or maps[..., 1].max() > 1:
-        problem = "has a width outside (0, 1]"
-    elif not np.isin(maps[..., 2], (0.0, 1.0)).all():
-        problem = "has a changed flag other than 0 or 1"
-    return problem
 
 
 def _check_factor_shapes(f: ChannelFactors, hw, views: int, lights: int, step: int, channel: str) -> None:
@@ -283,7 +266,7 @@ class Package:
         except TvbtfError as e:
             raise PackageError(e.source, e.problem) from None
         maps = image[:, :, :3].astype(np.float64)
-        problem = _warp_problem(maps, (m.height, m.width))
+        problem = warp_map_problem(maps, (m.height, m.width))
         if problem:
             raise PackageError(where, problem)
         return maps

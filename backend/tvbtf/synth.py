@@ -46,8 +46,10 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
     )
 
 
-def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), components=5, seed=1):
-    """Package content with random orthonormal factors: every entry matters, nothing is smooth."""
+def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), components=5, seed=1,
+                   time_warp=False):
+    """Package content with random orthonormal factors: every entry matters, nothing is smooth.
+    time_warp: random time-warp maps as well (onsets, widths from abrupt to linear, changed flags)."""
     from .directions import dome_subset
 
     rng = np.random.default_rng(seed)
@@ -67,7 +69,11 @@ def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), co
                 angular=angular.reshape(n, n, components).astype(np.float32),
             ))
         factors.append(row)
+    warps = None
+    if time_warp:
+        warps = [np.stack([rng.uniform(0, 1, (height, width)), rng.uniform(0.05, 1, (height, width)),
+                           rng.integers(0, 2, (height, width))], -1).astype(np.float32) for _ in steps[1:]]
     return PackageContent(
         material_name="random-test", size_mm=(30.0, 25.0), views=d, lights=d, time_unit="min",
-        steps=[TimeStep(a, f"{a:g} min") for a in steps], factors=factors,
+        steps=[TimeStep(a, f"{a:g} min") for a in steps], factors=factors, time_warp=warps,
     )

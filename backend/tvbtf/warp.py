@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .format.interp import ramp_weight
+
 EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
 MIN_WIDTH = 0.04
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
@@ -56,15 +58,6 @@ class IntervalWarp:
     def maps(self) -> np.ndarray:
         """(H, W, 3) float32 onset, width, changed: what a package stores per interval."""
         return np.stack([self.onset, self.width, self.changed], -1).astype(np.float32)
-
-
-def ramp_weight(tau, onset, width, changed, sharpness: float = 1.0):
-    """Weight of the later step at interval fraction tau for (possibly interpolated) maps;
-    sharpness narrows the ramps of changing texels. The definition packages store (docs/format.md)."""
-    width = width / (1.0 + changed * (sharpness - 1.0))
-    lo = np.maximum(0.0, onset - width / 2)
-    hi = np.minimum(1.0, onset + width / 2)
-    return np.clip((tau - lo) / np.maximum(hi - lo, 1e-9), 0.0, 1.0)
 
 
 def change_magnitude(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -29,6 +29,12 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
                ("OSL", "OSL", "Cycles uses the OSL shader: all lights up to 8, shadow rays; needs Render > "
                               "Open Shading Language (CPU)")),
         description="How Cycles reconstructs the material")
+    interpolation: EnumProperty(
+        name="Interpolation", default="WARPED",
+        items=(("LINEAR", "Linear", "Every texel fades between the measured ages at the same pace"),
+               ("WARPED", "Warped", "Each texel changes at its own onset (the package's time-warp maps; "
+                                    "the same as linear for a package without them)")),
+        description="How appearance is interpolated between the measured ages")
     assign: BoolProperty(name="Assign to Selected", default=True,
                          description="Put the material on the selected mesh objects")
 
@@ -38,7 +44,7 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
             path = path[: -len("manifest.json")].rstrip("/\\")
         try:
             mat = create_material(bpy.path.abspath(path), self.components, self.max_lights,
-                                  cycles_path=self.cycles_path)
+                                  cycles_path=self.cycles_path, interpolation=self.interpolation.lower())
         except TvbtfError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -47,12 +47,27 @@ mat.keyframe_insert('["tvbtf_age"]', frame=11)
 scene.frame_set(6)
 out["age_at_frame_6"] = group.inputs["Age"].default_value
 
+# the interpolation control reads and writes the group's Warped input; settings survive a rebuild
+out["interpolation_imported"] = mat.tvbtf_interpolation
+mat.tvbtf_interpolation = "LINEAR"
+out["warped_input_linear"] = group.inputs["Warped"].default_value
+group.inputs["Sharpness"].default_value = 3.0
+group.inputs["Strength"].default_value = 0.75
+osl_like = [d.driver.variables[0].targets[0].data_path for d in (mat.node_tree.animation_data.drivers
+                                                                  if mat.node_tree.animation_data else [])]
+out["osl_driven"] = osl_like
+
 # a light added later is picked up by Update Lights
 fill = bpy.data.objects.new("Fill", bpy.data.lights.new("Fill", "SPOT"))
 fill.location = (-3, -3, 4)
 scene.collection.objects.link(fill)
 out["update"] = sorted(bpy.ops.tvbtf.update_lights())
 out["lights_after"] = int(mat.node_tree.nodes["TV-BTF"].node_tree["tvbtf_lights"])
+group = mat.node_tree.nodes["TV-BTF"]
+out["kept_after_update"] = [mat.tvbtf_interpolation, group.inputs["Sharpness"].default_value,
+                            group.inputs["Strength"].default_value]
+mat.tvbtf_interpolation = "WARPED"
+group.inputs["Strength"].default_value = 1.0
 
 # save, reload, render the same pixels
 first, _ = _render(scene, str(work / "before_save.exr"))
@@ -65,6 +80,7 @@ scene = bpy.context.scene
 second, _ = _render(scene, str(work / "after_reload.exr"))
 out["reload_max_abs_diff"] = float(abs(first - second).max())
 out["reload_mean"] = float(first.mean())
+out["interpolation_after_reload"] = bpy.data.materials[out["material"]].tvbtf_interpolation
 
 # a missing atlas file: Update Lights warns and carries on, nothing crashes
 mat = bpy.data.materials[out["material"]]

@@ -63,6 +63,16 @@ def temporal_weights(ages: np.ndarray, age) -> tuple[np.ndarray, np.ndarray, np.
     return i0, i1, np.clip(t, 0.0, 1.0)
 
 
+def ramp_weight(tau, onset, width, changed, sharpness: float = 1.0):
+    """Weight of the later step at interval fraction tau for (possibly interpolated) time-warp
+    maps (onset, width, changed); sharpness narrows the ramps of changing texels. The definition
+    packages store (docs/format.md); the decoder, atlas_decode and both shaders compute it."""
+    width = width / (1.0 + changed * (sharpness - 1.0))
+    lo = np.maximum(0.0, onset - width / 2)
+    hi = np.minimum(1.0, onset + width / 2)
+    return np.clip((tau - lo) / np.maximum(hi - lo, 1e-9), 0.0, 1.0)
+
+
 def normalize(v: np.ndarray) -> np.ndarray:
     """Unit vectors (N, 3); a zero vector becomes the normal (0, 0, 1)."""
     v = np.asarray(v, dtype=np.float64).reshape(-1, 3)

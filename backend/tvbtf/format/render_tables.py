@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .interp import SphericalInterpolator, normalize
+from .interp import SphericalInterpolator, normalize, ramp_weight
 
 ID_MAP_SIZE = 512
 
@@ -148,12 +148,15 @@ def flip_rows(stack_image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(stack_image[::-1])
 
 
-def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_map_size: int = ID_MAP_SIZE):
+def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_map_size: int = ID_MAP_SIZE,
+                load_warp=None):
     """Pack what the shader needs into one atlas image.
 
     load_factors(step, channel) -> (mean (V, L), singular values (c,), spatial (H, W, c),
     angular (V, L, c)) as stored in the package; `components` is how many the real-time path
-    uses (at most the package's). Returns (image (H, W, 4) row 0 at the bottom, layout).
+    uses (at most the package's); load_warp(interval) -> (H, W, 3) onset, width, changed of the
+    interval between steps `interval` and `interval + 1` (format version 2), or None for a
+    package without time-warp maps. Returns (image (H, W, 4) row 0 at the bottom, layout).
 
     Every aging step gets a band of the same shape, stacked bottom-up (band s at
     y = s * band_height), so a shader picks a step by an offset it computes from the age.
@@ -167,6 +170,10 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     So value = sum over terms of spatial term x angular term, four at a time.
     - "albedo": an (H + 2) x (W + 2) block like a spatial one, RGB = the texel's diffuse albedo
       for world light (the value averaged over views and lights / the lights' mean cosine).
+    - "warp": an (H + 2) x (W + 2) block like a spatial one, RGB = onset, width, changed of the
+      interval from this step to the next (the package's time-warp maps); where there are none
+      (the last step, a version 1 package) the identity ramp (0.5, 1, 0), under which warped
+      interpolation is linear interpolation. layout["time_warp"] says whether the maps are real.
     Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
     (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
@@ -180,7 +187,7 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     blocks = (terms + 3) // 4
     layout = {"components": components, "terms": terms, "blocks": blocks, "resolution": [W, H],
               "views": V, "lights": L, "id_map_size": id_map_size, "steps": len(m.steps),
-              "ages": [float(st.age) for st in m.steps], "channels": 3}
+              "ages": [float(st.age) for st in m.steps], "channels": 3, "time_warp": False}
     # diffuse albedo for the world light: the value averaged over all views and lights,
     # divided by the average cosine of the lights (a Lambertian of albedo a gives a exactly)
     mean_cos = float(np.mean(np.clip(m.lights.vectors[:, 2], 0.0, None)))
@@ -208,6 +215,13 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
             entries["spatial"].append(sp_b)
             entries["angular"].append(an_b)
         entries["albedo"] = band.place(f"albedo {s}", np.pad(flip_rows(albedo), ((1, 1), (1, 1), (0, 0)), mode="wrap"))
+        maps = load_warp(s) if load_warp is not None and s < len(m.steps) - 1 else None
+        warp = np.empty((H, W, 4), np.float32)
+        warp[...] = IDENTITY_WARP
+        if maps is not None:
+            warp[:, :, :3] = maps
+            layout["time_warp"] = True
+        entries["warp"] = band.place(f"warp {s}", np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap"))
         if band_layout is None:
             band_layout = entries
         elif entries != band_layout:
@@ -242,6 +256,9 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
 
 
 DIRECTORY_MAGIC = 7301.0  # first value of the directory row: "this is a TV-BTF atlas"
+DIRECTORY_VERSION = 2  # 2 adds the time-warp blocks
+IDENTITY_WARP = (0.5, 1.0, 0.0, 1.0)  # onset, width, changed (, alpha): ramp_weight(t) = t
+MODES = ("linear", "warped")
 
 
 def layout_directory(layout: dict) -> np.ndarray:
@@ -251,9 +268,10 @@ def layout_directory(layout: dict) -> np.ndarray:
     4: (ids_views x, y, ids_lights x, y)
     5 + ch * blocks + b: (spatial x, y, angular x, y) of channel ch, block b
     5 + 3 * blocks + s: (age of step s, 0, 0, 0)
-    5 + 3 * blocks + steps: (albedo x, y, 0, 0)."""
+    5 + 3 * blocks + steps: (albedo x, y, 0, 0)
+    6 + 3 * blocks + steps: (warp x, y, 1 if the package's time-warp maps are in it else 0, 0)."""
     blocks = layout["blocks"]
-    rows = [(DIRECTORY_MAGIC, 1, layout["steps"], layout["terms"]),
+    rows = [(DIRECTORY_MAGIC, DIRECTORY_VERSION, layout["steps"], layout["terms"]),
             (blocks, layout["id_map_size"], *layout["resolution"]),
             (layout["views"], layout["lights"], layout["band_height"], 0),
             (*layout["cells_views"], *layout["cells_lights"]),
@@ -263,6 +281,7 @@ def layout_directory(layout: dict) -> np.ndarray:
             rows.append((*layout["spatial"][ch][b], *layout["angular"][ch][b]))
     rows += [(age, 0, 0, 0) for age in layout["ages"]]
     rows.append((*layout["albedo"], 0, 0))
+    rows.append((*layout["warp"], float(layout["time_warp"]), 0))
     return np.asarray(rows, np.float32)
 
 
@@ -271,6 +290,8 @@ def read_directory(image: np.ndarray) -> dict:
     row = image[-1]
     if row[0, 0] != DIRECTORY_MAGIC:
         raise ValueError("not a TV-BTF atlas: no directory in the top row")
+    if row[0, 1] != DIRECTORY_VERSION:
+        raise ValueError(f"atlas directory version {row[0, 1]:g}, this reader knows {DIRECTORY_VERSION}")
     steps, terms = int(row[0, 2]), int(row[0, 3])
     blocks, size, W, H = (int(x) for x in row[1])
     out = {"steps": steps, "terms": terms, "blocks": blocks, "id_map_size": size, "resolution": [W, H],
@@ -283,6 +304,8 @@ def read_directory(image: np.ndarray) -> dict:
                       for ch in range(3)]
     out["ages"] = [float(row[5 + 3 * blocks + s, 0]) for s in range(steps)]
     out["albedo"] = [int(row[5 + 3 * blocks + steps, 0]), int(row[5 + 3 * blocks + steps, 1])]
+    out["warp"] = [int(row[6 + 3 * blocks + steps, 0]), int(row[6 + 3 * blocks + steps, 1])]
+    out["time_warp"] = bool(row[6 + 3 * blocks + steps, 2])
     return out
 
 
@@ -316,30 +339,51 @@ def _cell_weights(image, layout, key, d):
     return np.rint(rows[3]).astype(int), w
 
 
-def atlas_albedo(image: np.ndarray, layout: dict, uv: np.ndarray, age: np.ndarray) -> np.ndarray:
-    """(N, 3) world-light albedo the shaders read (bilinear, blended between steps like values)."""
-    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+def _block_bilinear(image, layout, key, uv, band_y):
+    """A spatial-like block ((H + 2) x (W + 2), wrapped border) sampled bilinearly at uv."""
+    W, H = layout["resolution"]
+    x0, y0 = layout[key]
+    return _bilinear(image, x0 + 1 + np.mod(uv[:, 0], 1) * W, band_y + y0 + 1 + np.mod(uv[:, 1], 1) * H)
+
+
+def atlas_step_weights(image: np.ndarray, layout: dict, uv: np.ndarray, age: np.ndarray, mode: str = "linear",
+                       sharpness: float = 1.0):
+    """(i0 (N,), t (N,)): the earlier step and the weight of the next one, as the shaders compute
+    them: linear in age, or warped by the interval's maps (bilinear at uv) through ramp_weight."""
+    if mode not in MODES:
+        raise ValueError(f"interpolation {mode!r} is not one of {', '.join(MODES)}")
     n = len(uv)
     ages = np.asarray(layout["ages"])
     a = np.clip(np.broadcast_to(np.asarray(age, np.float64).reshape(-1), (n,)), ages[0], ages[-1])
-    i0 = np.clip(np.searchsorted(ages, a, side="right") - 1, 0, max(len(ages) - 2, 0))
-    t = np.clip((a - ages[i0]) / np.maximum(ages[np.minimum(i0 + 1, len(ages) - 1)] - ages[i0], 1e-12), 0, 1)
-    W, H = layout["resolution"]
-    x0, y0 = layout["albedo"]
-    out = np.zeros((n, 3))
+    if len(ages) == 1:
+        return np.zeros(n, int), np.zeros(n)
+    i0 = np.clip(np.searchsorted(ages, a, side="right") - 1, 0, len(ages) - 2)
+    t = np.clip((a - ages[i0]) / np.maximum(ages[i0 + 1] - ages[i0], 1e-12), 0, 1)
+    if mode == "warped":
+        maps = _block_bilinear(image, layout, "warp", uv, i0 * layout["band_height"])
+        t = ramp_weight(t, maps[:, 0], maps[:, 1], maps[:, 2], sharpness)
+    return i0, t
+
+
+def atlas_albedo(image: np.ndarray, layout: dict, uv: np.ndarray, age: np.ndarray, mode: str = "linear",
+                 sharpness: float = 1.0) -> np.ndarray:
+    """(N, 3) world-light albedo the shaders read (bilinear, blended between steps like values)."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    i0, t = atlas_step_weights(image, layout, uv, age, mode, sharpness)
+    out = np.zeros((len(uv), 3))
     for off, weight in ((0, 1 - t), (1, t)):
-        s = np.minimum(i0 + off, len(ages) - 1)
-        px = _bilinear(image, x0 + 1 + np.mod(uv[:, 0], 1) * W, s * layout["band_height"] + y0 + 1 + np.mod(uv[:, 1], 1) * H)
-        out += weight[:, None] * px[:, :3]
+        s = np.minimum(i0 + off, layout["steps"] - 1)
+        out += weight[:, None] * _block_bilinear(image, layout, "albedo", uv, s * layout["band_height"])[:, :3]
     return out
 
 
 def atlas_decode(image: np.ndarray, layout: dict, uv: np.ndarray, view: np.ndarray, light: np.ndarray,
-                 age: np.ndarray) -> np.ndarray:
+                 age: np.ndarray, mode: str = "linear", sharpness: float = 1.0) -> np.ndarray:
     """The shaders' arithmetic replayed in numpy on the atlas: (N, 3) RGB for N queries.
 
-    uv (N, 2) (wrapping), unit view / light (N, 3) in the tangent frame, age (N,). The node
-    group and the OSL shader compute exactly this; tests hold it to tvbtf.decode."""
+    uv (N, 2) (wrapping), unit view / light (N, 3) in the tangent frame, age (N,), the
+    interpolation between steps `linear` or `warped` (with its sharpness). The node group and
+    the OSL shader compute exactly this; tests hold it to tvbtf.decode."""
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     n = len(uv)
     def unit(d):
@@ -347,15 +391,8 @@ def atlas_decode(image: np.ndarray, layout: dict, uv: np.ndarray, view: np.ndarr
         d[:, 2] = np.maximum(d[:, 2], 0.0)
         return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-20)
     view, light = unit(view), unit(light)
-    age = np.broadcast_to(np.asarray(age, np.float64).reshape(-1), (n,))
     ages = np.asarray(layout["ages"])
-    a = np.clip(age, ages[0], ages[-1])
-    if len(ages) == 1:
-        i0 = np.zeros(n, int)
-        t = np.zeros(n)
-    else:
-        i0 = np.clip(np.searchsorted(ages, a, side="right") - 1, 0, len(ages) - 2)
-        t = np.clip((a - ages[i0]) / (ages[i0 + 1] - ages[i0]), 0, 1)
+    i0, t = atlas_step_weights(image, layout, uv, age, mode, sharpness)
     vi, vw = _cell_weights(image, layout, "views", view)
     li, lw = _cell_weights(image, layout, "lights", light)
     W, H = layout["resolution"]

@@ -192,6 +192,23 @@ def packed_image_size(rows: int, cols: int, components: int) -> tuple[int, int]:
     return (rows * ((components + 3) // 4), cols)
 
 
+def warp_map_problem(maps: np.ndarray, hw) -> str | None:
+    """What is wrong with a time-warp map, if anything: it must be (H, W, 3) of onset in
+    [0, 1], width in (0, 1] and changed 0 or 1."""
+    problem = None
+    if maps.shape != (*hw, 3):
+        problem = f"has shape {maps.shape}, expected {(*hw, 3)}"
+    elif not np.isfinite(maps).all():
+        problem = "holds NaN or Inf"
+    elif maps[..., 0].min() < 0 or maps[..., 0].max() > 1:
+        problem = "has an onset outside [0, 1]"
+    elif maps[..., 1].min() <= 0 or maps[..., 1].max() > 1:
+        problem = "has a width outside (0, 1]"
+    elif not np.isin(maps[..., 2], (0.0, 1.0)).all():
+        problem = "has a changed flag other than 0 or 1"
+    return problem
+
+
 def pack_components(stack: np.ndarray) -> np.ndarray:
     """(rows, cols, c) -> (rows * ceil(c/4), cols, 4) RGBA image, unused channels zero."""
     rows, cols, c = stack.shape
