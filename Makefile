@@ -15,14 +15,15 @@ $(STAMP): pyproject.toml requirements.lock
 
 # The main job: simulate small rust and car-paint footage, process each into a package (all
 # stages), measure it against the simulator's ground truth, and render it on a sphere at every
-# measured age and between them (Cycles), with contact sheets; everything lands in $(DEMO)/.
+# measured age and between them (Cycles), linear and warped interpolation side by side, with
+# contact sheets; everything lands in $(DEMO)/.
 demo: $(STAMP)
 	mkdir -p $(DEMO)
 	for m in rust carpaint; do \
 	  $(BIN)/tvbtf simulate $(DEMO)/$$m-footage --material $$m --dome tiny --resolution 32 --exposures 2 --overwrite || exit 1; \
 	  $(BIN)/tvbtf process $(DEMO)/$$m-footage $(DEMO)/$$m.tvbtf --resolution 32 --components 16 --overwrite || exit 1; \
 	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --reference $(DEMO)/$$m-footage --plots $(DEMO)/$$m-plots --json > $(DEMO)/$$m-eval.json || exit 1; \
-	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 1 --samples 16 \
+	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 2 --interpolation both --samples 16 \
 	    --resolution 192x192 --components 12 --world 0.15 --json > $(DEMO)/$$m-render.json || exit 1; \
 	done
 	$(BIN)/tvbtf montage $(DEMO)/rust-footage $(DEMO)/rust-footage-across-ages.png --camera 3 --light 8

@@ -19,7 +19,7 @@ AGE_PROPERTY = "tvbtf_age"
 OSL_FILE = os.path.join(os.path.dirname(__file__), "shader_nodes", "tvbtf_btf.osl")
 OSL_TEXT = "tvbtf_btf.osl"
 OSL_LIGHTS = 8  # light slots in the OSL shader
-CONTROLS = ("Strength", "Detail", "World", "Warped", "Sharpness")  # group inputs the artist sets (Age: a driver)
+CONTROLS = ("Rate", "Strength", "Detail", "World", "Warped", "Sharpness")  # group inputs the artist sets (Age: a driver)
 INTERPOLATIONS = ("linear", "warped")
 
 

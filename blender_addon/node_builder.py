@@ -255,6 +255,11 @@ def build_group(name: str, image, layout: dict, light_slots: list):
     s_age = iface.new_socket("Age", in_out="INPUT", socket_type="NodeSocketFloat")
     s_age.default_value = ages[0]
     s_age.min_value, s_age.max_value = min(ages), max(ages)
+    s_rate = iface.new_socket("Rate", in_out="INPUT", socket_type="NodeSocketFloat")
+    s_rate.default_value = 1.0
+    s_rate.min_value, s_rate.max_value = 0.0, 10.0
+    s_rate.description = ("Pace of aging: the material shows the age first + (Age - first) x Rate. Link a "
+                          "painted mask here to age parts of an object faster or slower")
     s_strength = iface.new_socket("Strength", in_out="INPUT", socket_type="NodeSocketFloat")
     s_strength.default_value = 1.0
     s_strength.min_value = 0.0
@@ -297,6 +302,7 @@ def build_group(name: str, image, layout: dict, light_slots: list):
 
     # the two aging steps around Age and the weight of the later one
     steps = len(ages)
+    age = g.math("MULTIPLY_ADD", g.math("SUBTRACT", age, ages[0]), gin.outputs["Rate"], ages[0])
     a = g.math("MINIMUM", g.math("MAXIMUM", age, ages[0]), ages[-1])
     i0 = g.value(0.0)
     for k in range(1, steps - 1):

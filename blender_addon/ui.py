@@ -41,6 +41,8 @@ class TVBTF_PT_material(bpy.types.Panel):
         col.prop(mat, f'["{AGE_PROPERTY}"]', text=f"Age ({info['unit']})")
         group = mat.node_tree.nodes.get("TV-BTF")
         if group is not None:
+            if "Rate" in group.inputs:
+                col.prop(group.inputs["Rate"], "default_value", text="Aging Rate")
             col.prop(group.inputs["Strength"], "default_value", text="Strength")
             col.prop(group.inputs["Detail"], "default_value", text="Detail")
             col.prop(group.inputs["World"], "default_value", text="World Light")

@@ -431,6 +431,7 @@ DECODER_CASES = (  # (view theta, phi), (light theta, phi), age, interpolation: 
     ((10.0, -35.0), (62.0, 95.0), 33.3, "linear"),
     ((37.5, 30.0), (52.5, -120.0), 10.0, "warped"),
     ((10.0, -35.0), (62.0, 95.0), 33.3, "warped"),
+    ((20.0, 71.0), (41.0, 200.0), 30.0, "warped", 0.5),  # Rate 0.5: shows age 15
 )
 WARPED_SHARPNESS = 2.0  # the warped cases also exercise the sharpness control
 
@@ -472,8 +473,12 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     decoders = {mode: Decoder(package, components, mode=mode, sharpness=WARPED_SHARPNESS)
                 for mode in ("linear", "warped")}
     cases = []
-    for k, (view, light, age, mode) in enumerate(DECODER_CASES):
+    group = mat.node_tree.nodes["TV-BTF"]
+    for k, (view, light, age, mode, *rest) in enumerate(DECODER_CASES):
         set_interpolation(mat, mode, WARPED_SHARPNESS)
+        rate = rest[0] if rest else 1.0
+        group.inputs["Rate"].default_value = rate
+        shown = package.manifest.steps[0].age + (age - package.manifest.steps[0].age) * rate
         dec = decoders[mode]
         v = spherical_to_vectors(*view)[0]
         l_dir = spherical_to_vectors(*light)[0]
@@ -492,14 +497,14 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
         uv = (hit[..., :2] + 1.0) / 2.0
         inside = _erode((uv > 0.01).all(-1) & (uv < 0.99).all(-1), 2)
         want = np.zeros_like(got)
-        want[inside] = dec.decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+        want[inside] = dec.decode(uv[inside], v, l_dir, shown) * sun.data.energy / np.pi
         exposure = _png(workdir / f"decoder_{engine}_case{k}_decoder.png", want)
         _png(workdir / f"decoder_{engine}_case{k}_render.png", got, exposure)
         rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
-        case = {"view": view, "light": light, "age": age, "interpolation": mode, "rel_rmse": rel,
+        case = {"view": view, "light": light, "age": age, "rate": rate, "interpolation": mode, "rel_rmse": rel,
                 "pixels": int(inside.sum())}
         if mode == "warped":  # how far the warped reference is from linear: the check must see a difference
-            other = decoders["linear"].decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+            other = decoders["linear"].decode(uv[inside], v, l_dir, shown) * sun.data.energy / np.pi
             case["warped_vs_linear_rel"] = float(np.linalg.norm(want[inside] - other) / max(np.linalg.norm(other), 1e-20))
         cases.append(case)
     return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
