@@ -106,7 +106,7 @@ def test_missing_shot_is_named(footage_copy, tmp_path):
     with pytest.raises(TvbtfError) as info:
         rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
     assert "S01/L004/C003_E2.dng" in str(info.value) and "missing" in str(info.value)
-    assert not (tmp_path / "r" / "rectified.json").exists()
+    assert not (tmp_path / "r").exists()  # found before any work: nothing written
 
 
 def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
@@ -144,12 +144,12 @@ def test_completely_clipped_shot(footage_copy, tmp_path):
 
     f = load_footage(footage_copy)
     for e in range(len(f.exposures)):
-        path = f.shot_path(2, 6, 1, e)
+        path = f.shot_path(0, 6, 1, e)  # early in rectify's order: the refusal comes within seconds
         os.unlink(path)
         write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.white_level, np.uint16), f.sensor, "dng")
     with pytest.raises(TvbtfError) as info:
         rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
-    assert "S02/L006/C001" in str(info.value) and "clipped" in str(info.value)
+    assert "S00/L006/C001" in str(info.value) and "clipped" in str(info.value)
 
 
 def test_rectify_needs_a_calibration(footage_copy, tmp_path):

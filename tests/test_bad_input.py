@@ -169,7 +169,8 @@ def footage(processed_footage, tmp_path) -> Path:
 
 
 def _a_shot(footage: Path) -> Path:
-    return sorted((footage / "steps" / "S01").rglob("*_E2.dng"))[3]
+    # early in rectify's order (step 0, camera 3): a refusal need not wait for the shots before it
+    return sorted((footage / "steps" / "S00").rglob("*_E2.dng"))[3]
 
 
 def test_footage_missing_shot(footage, tmp_path):

@@ -168,11 +168,12 @@ def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):
     assert local["steps"][0]["channels"]["R"]["passes"] == 3
 
 
-@pytest.mark.parametrize("which", ["rust", "carpaint"])
-def test_process_end_to_end(which, processed_footage, moving_sample_footage, tmp_path, tvbtf_cli):
-    """tvbtf process on a tiny dome: the package decodes to >= 40 dB of the rectified input at c = 32."""
-    footage = processed_footage[0] if which == "rust" else moving_sample_footage
-    out = tmp_path / f"{which}.tvbtf"
+def test_process_end_to_end(moving_sample_footage, tmp_path, tvbtf_cli):
+    """tvbtf process on a tiny dome: the package decodes to >= 40 dB of the rectified input at c = 32.
+    Car paint whose sample moved in its holder (registration needed); rust goes through
+    `process` in the kill test and through each stage in test_acquisition."""
+    footage = moving_sample_footage
+    out = tmp_path / "carpaint.tvbtf"
     proc = tvbtf_cli("process", footage, out, "--resolution", "16", "--components", "32", "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)

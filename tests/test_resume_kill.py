@@ -30,11 +30,12 @@ OPTIONS = ["--resolution", "8", "--components", "4", "--workers", "2"]
 
 @pytest.fixture(scope="module")
 def small_footage(tmp_path_factory) -> Path:
-    """Two aging steps, two exposure levels, 8 x 8 texels: a whole `process` in about a minute."""
+    """The 13-direction dome, two aging steps, two exposure levels, 8 x 8 texels: a whole
+    `process` in about a minute (12 process runs in all)."""
     from tvbtf.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("killsim") / "footage"
-    simulate(out, SimConfig(material="rust", dome="tiny", steps=2, exposures=2, resolution=8, seed=0))
+    simulate(out, SimConfig(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=0))
     return out
 
 

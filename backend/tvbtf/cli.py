@@ -235,7 +235,7 @@ def simulate(
     out: Path = typer.Argument(..., help="Output footage folder (created; an unfinished one is resumed)."),
     material: str = typer.Option("rust", help="Material: rust (4 steps: 0/10/40/70 min) or carpaint (5 steps), "
                                               "or lambert / ggx (no aging)."),
-    dome: str = typer.Option("tiny", help="Dome: full (151 cameras and flashes), small (52) or tiny (25)."),
+    dome: str = typer.Option("tiny", help="Dome: full (151 cameras and flashes), small (52), tiny (25) or micro (13, for quick checks)."),
     steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps [default: the material's own]."),
     resolution: int = typer.Option(32, min=4, max=1024, help="Texels per side of the sample's ground truth."),
     exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot (ISO and flash power double each)."),

@@ -98,6 +98,8 @@ DOME_SUBSETS: dict[str, tuple[tuple[float, int, float], ...]] = {
               (60.0, 12, 15.0), (75.0, 12, 0.0)),
     # 25 directions
     "tiny": ((0.0, 1, 0.0), (23.5, 6, 30.0), (45.0, 6, 0.0), (60.0, 6, 30.0), (75.0, 6, 0.0)),
+    # 13 directions: the least that still spans the dome's polar range, for quick end-to-end checks
+    "micro": ((0.0, 1, 0.0), (37.5, 6, 30.0), (75.0, 6, 0.0)),
 }
 
 

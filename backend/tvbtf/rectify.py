@@ -388,6 +388,8 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
         raise TvbtfError(out, "already holds a finished rectification; remove it or choose another folder")
     if out.exists() and any(out.iterdir()) and not (out / PROGRESS_DIR).is_dir():
         raise TvbtfError(out, "exists and is not an unfinished rectification; choose an empty or new folder")
+    if not skip_bad:
+        _check_shots_present(footage)
     (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
     settings = {"resolution": resolution, "register": register, "footage": str(Path(footage_dir).resolve())}
     marker = out / PROGRESS_DIR / "settings.json"
@@ -416,6 +418,23 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     with atomic_file(out / RECTIFIED_NAME, overwrite=True) as tmp:
         tmp.write_text(json.dumps(index, indent=1) + "\n")
     return index
+
+
+def _check_shots_present(footage: Footage) -> None:
+    """Refuse footage with a missing or empty shot before any work (a stat per shot, about a
+    second for a whole 151-camera step), not hours into a run when that shot's turn comes."""
+    for s in range(len(footage.steps)):
+        for light in range(len(footage.flashes)):
+            for cam in range(len(footage.cameras)):
+                for e in range(len(footage.exposures)):
+                    path = footage.shot_path(s, light, cam, e)
+                    try:
+                        size = path.stat().st_size
+                    except FileNotFoundError:
+                        raise TvbtfError(path, "is missing (pass --skip-bad to rectify the other shots and "
+                                               "record it in the report)") from None
+                    if size == 0:
+                        raise TvbtfError(path, "is empty (0 bytes)")
 
 
 def _index(footage: Footage, resolution: int, registration, records: list[dict]) -> dict:
