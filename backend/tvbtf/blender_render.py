@@ -299,6 +299,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
                 frames[(age, mode)] = done
                 _copy_exr(outdir / f"{name(age, interpolations[0])}.exr", outdir / f"{name(age, mode)}.exr")
                 continue
+            mat["tvbtf_age"] = age
             pixels, seconds = _render(scene, str(outdir / f"{name(age, mode)}.exr"))
             frames[(age, mode)] = pixels
             times.append(seconds)
