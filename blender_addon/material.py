@@ -21,6 +21,11 @@ OSL_TEXT = "tvbtf_btf.osl"
 OSL_LIGHTS = 8  # light slots in the OSL shader
 CONTROLS = ("Rate", "Strength", "Detail", "World", "Warped", "Sharpness")  # group inputs the artist sets (Age: a driver)
 INTERPOLATIONS = ("linear", "warped")
+# the same choice as a Blender enum (the import option and the panel's control)
+INTERPOLATION_ITEMS = (
+    ("LINEAR", "Linear", "Every texel fades between the measured ages at the same pace"),
+    ("WARPED", "Warped", "Each texel changes at its own onset (the package's time-warp maps: rust spreads, "
+                         "scratches appear); the same as linear for a package without them"))
 
 
 def set_interpolation(mat, mode: str, sharpness: float | None = None):

@@ -2,7 +2,7 @@
 
 import bpy
 
-from .material import AGE_PROPERTY, INTERPOLATIONS, get_interpolation, set_interpolation
+from .material import AGE_PROPERTY, INTERPOLATION_ITEMS, INTERPOLATIONS, get_interpolation, set_interpolation
 
 
 def _get_mode(mat):
@@ -17,9 +17,7 @@ def _set_mode(mat, index):
 # no state of its own: it reads and writes the group node's Warped input (saved with the file)
 interpolation_property = bpy.props.EnumProperty(
     name="Interpolation",
-    items=(("LINEAR", "Linear", "Every texel fades between the measured ages at the same pace"),
-           ("WARPED", "Warped", "Each texel changes at its own onset and pace (the package's time-warp maps): "
-                                "rust spreads, scratches appear")),
+    items=INTERPOLATION_ITEMS,
     get=_get_mode, set=_set_mode,
     description="How appearance is interpolated between the measured ages")
 

@@ -294,10 +294,9 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
         set_interpolation(mat, mode, sharpness)
         for age in ages:
             # at a measured age both interpolations give that step exactly: render it once
-            done = next((frames[(age, m)] for m in interpolations if (age, m) in frames), None) if age in measured else None
-            if done is not None:
-                frames[(age, mode)] = done
-                _copy_exr(outdir / f"{name(age, interpolations[0])}.exr", outdir / f"{name(age, mode)}.exr")
+            if age in measured and mode != interpolations[0]:
+                frames[(age, mode)] = frames[(age, interpolations[0])]
+                shutil.copyfile(outdir / f"{name(age, interpolations[0])}.exr", outdir / f"{name(age, mode)}.exr")
                 continue
             mat["tvbtf_age"] = age
             pixels, seconds = _render(scene, str(outdir / f"{name(age, mode)}.exr"))
@@ -327,11 +326,6 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
               "lookups_per_point": int(_bpy().data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
     return report
-
-
-def _copy_exr(src: Path, dst: Path):
-    if src != dst:
-        shutil.copyfile(src, dst)
 
 
 def _label(cell: np.ndarray, text: str, y0: int, band: int):
@@ -366,8 +360,7 @@ def contact_sheet(pngs, labels, tile: int | None = None, title: str | None = Non
     return _with_title(sheet, title, band) if title else sheet
 
 
-def _with_title(sheet: np.ndarray, title: str, band: int | None = None) -> np.ndarray:
-    band = band or max(18, sheet.shape[0] // 12)
+def _with_title(sheet: np.ndarray, title: str, band: int) -> np.ndarray:
     head = np.zeros((band, sheet.shape[1], 3), np.uint8)
     _label(head, title, 0, band)
     return np.concatenate([head, sheet], axis=0)

@@ -4,7 +4,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..material import create_material
+from ..material import INTERPOLATION_ITEMS, create_material
 from ..tvbtf_format.errors import TvbtfError
 
 
@@ -30,10 +30,7 @@ class TVBTF_OT_import_package(bpy.types.Operator, ImportHelper):
                               "Open Shading Language (CPU)")),
         description="How Cycles reconstructs the material")
     interpolation: EnumProperty(
-        name="Interpolation", default="WARPED",
-        items=(("LINEAR", "Linear", "Every texel fades between the measured ages at the same pace"),
-               ("WARPED", "Warped", "Each texel changes at its own onset (the package's time-warp maps; "
-                                    "the same as linear for a package without them)")),
+        name="Interpolation", default="WARPED", items=INTERPOLATION_ITEMS,
         description="How appearance is interpolated between the measured ages")
     assign: BoolProperty(name="Assign to Selected", default=True,
                          description="Put the material on the selected mesh objects")
