@@ -132,7 +132,16 @@ def _ggx(lobe: Lobe, normal: np.ndarray, v: np.ndarray, l: np.ndarray):
     g = 1.0 / (1 + lam_v + lam_l)
     vh = np.clip(np.sum(v * hv, -1), 0, 1)
     fres = lobe.f0[None] + (1 - lobe.f0[None]) * ((1 - vh) ** 5)[..., None]
-    return (lobe.weight[None] * d * g / (4 * nv * nl))[..., None] * fres
+    if lobe.normal is None:
+        return (lobe.weight[None] * d * g / (4 * nv * nl))[..., None] * fres
+    # A facet with its own normal (a tilted flake): its BRDF is in its own frame, and per unit of
+    # the surface it receives (n_f.l) / (n.l) and shows (n_f.v) / (n.v) of its area, so its own
+    # cosines cancel; nothing toward a view or from a light below its plane. (Dividing by its own
+    # cosines instead made glints of thousands of times a white target near a flake's horizon.)
+    faces = (nv > 1e-6) & (nl > 1e-6)
+    sv = np.maximum(np.sum(normal * v, -1), 1e-6)[None]
+    sl = np.maximum(np.einsum("hwk,lk->lhw", normal, l), 1e-6)
+    return (lobe.weight[None] * np.where(faces, d * g / (4 * sv * sl), 0.0))[..., None] * fres
 
 
 def _schlick(f0: float, cosine: np.ndarray) -> np.ndarray:

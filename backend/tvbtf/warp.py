@@ -22,6 +22,8 @@ Estimated from the two steps alone, from how aging spreads:
   fronts moving at one pace);
 - a thin region (at most two texels across: a scratch) appears at once, regions one by one
   at evenly spread onsets, most pronounced first; which one comes first is not in the data.
+  A thin region is a front only where much of it borders the end state (a narrow ring round
+  old rust); a new scratch that merely crosses an old one stays a scratch.
 Widths: the time a front takes to cross the edge blur of a texel (about 1.5 texels), at
 least MIN_WIDTH; `sharpness` divides them.
 """
@@ -40,6 +42,7 @@ STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
 THIN_TEXELS = 2.0  # regions at most this far from their border everywhere are scratches
+FRONT_BORDER = 0.3  # share of a thin region's texels next to the end state that makes it a front
 MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
 # unimodal spread splits at about 2/pi = 0.64: a normal distribution at its median)
 
@@ -131,8 +134,12 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     # per-region reductions in one pass each (a mask per region would cost regions x texels)
     index = np.arange(1, count + 1)
     radius = np.asarray(ndimage.maximum(d_old, labels, index))
-    is_front = np.asarray(ndimage.minimum(d_new, labels, index)) <= 1.5
-    is_thin = ~is_front & (radius <= THIN_TEXELS)
+    thin_shape = radius <= THIN_TEXELS
+    # a thin region grows out of the end state along its length (a narrow front ring), while a
+    # new scratch only crosses an older one here and there: it stays a scratch
+    bordering = np.asarray(ndimage.mean(d_new <= 1.5, labels, index))
+    is_front = (np.asarray(ndimage.minimum(d_new, labels, index)) <= 1.5) & (~thin_shape | (bordering >= FRONT_BORDER))
+    is_thin = ~is_front & thin_shape
     is_nucleus = ~is_front & ~is_thin
     rho_max = float(radius[is_nucleus].max()) if is_nucleus.any() else 1.0
     region = lambda per_region: np.concatenate([[0], per_region])[labels]  # noqa: E731  (a value per texel)

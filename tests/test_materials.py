@@ -1,0 +1,49 @@
+"""The simulator's reflectance models against physical bounds (tvbtf.materials)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tvbtf.directions import dome_subset
+from tvbtf.materials import Lobe, SurfaceState, make_material, reflectance
+
+
+def _flake_plate(tilt_deg: float, turn_deg: float, size: int = 4) -> SurfaceState:
+    """A flat plate of identical flakes tilted by tilt_deg toward azimuth turn_deg (no diffuse)."""
+    t, p = np.radians(tilt_deg), np.radians(turn_deg)
+    normal = np.broadcast_to([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], (size, size, 3)).copy()
+    full = lambda v: np.full((size, size), float(v))  # noqa: E731
+    lobe = Lobe(full(1.0), np.full((size, size, 3), 0.5), full(0.22), full(0.22), full(0.0), normal=normal)
+    return SurfaceState(full(0.0), np.zeros((size, size, 3)), [lobe], texel_mm=1.0)
+
+
+@pytest.mark.parametrize("name", ["carpaint", "rust"])
+def test_reflectance_is_bounded_over_the_dome(name):
+    """No (view, light) pair of the small dome (all ten rings, up to 75 degrees) reads more than the sharpest lobe allows at its
+    mirror direction: the clear coat (alpha 0.06) at 75 degrees reaches about 70 times a white
+    target. A flake seen near its own horizon once read over 4000 (a division by its own
+    clamped cosines)."""
+    d = np.asarray(dome_subset("small").vectors)
+    material = make_material(name, 16, seed=0)
+    state = material.state(material.default_ages[-1])
+    worst = max(float(reflectance(state, v, d).max()) for v in d)
+    assert 1.0 < worst < 100.0
+
+
+def test_a_tilted_flake_is_reciprocal_and_dark_beyond_its_horizon():
+    plate = _flake_plate(30, 0)
+    d = np.asarray(dome_subset("small").vectors)
+    values = np.stack([reflectance(plate, v, d, shadows=np.ones((len(d), 4, 4)))[:, 0, 0, 0] for v in d])
+    # reflectance factor = pi f cos(theta_l): f is symmetric in (view, light)
+    cos_l = d[:, 2]
+    brdf = values / cos_l[None, :]
+    np.testing.assert_allclose(brdf, brdf.T, rtol=1e-4, atol=1e-7)
+    # views and lights behind the flake's plane (tilted 30 degrees toward +x) see nothing of it
+    flake_n = np.array([np.sin(np.radians(30)), 0.0, np.cos(np.radians(30))])
+    behind = d @ flake_n <= 0
+    assert behind.any() and np.all(values[behind] == 0) and np.all(values[:, behind] == 0)
+    # and its highlight is where its normal is the half vector
+    v, l = np.unravel_index(np.argmax(values), values.shape)
+    h = (d[v] + d[l]) / np.linalg.norm(d[v] + d[l])
+    assert np.degrees(np.arccos(h @ flake_n)) < 12
