@@ -47,3 +47,31 @@ def test_a_tilted_flake_is_reciprocal_and_dark_beyond_its_horizon():
     v, l = np.unravel_index(np.argmax(values), values.shape)
     h = (d[v] + d[l]) / np.linalg.norm(d[v] + d[l])
     assert np.degrees(np.arccos(h @ flake_n)) < 12
+
+
+def test_car_paint_scratches_appear_one_by_one_and_then_weather():
+    paint = make_material("carpaint", 32, seed=0)
+    ages = paint.ages
+    per_step = paint.SCRATCHES_PER_STEP
+    for k in range(1, len(ages)):
+        batch = [sc["age"] for sc in paint.scratches[(k - 1) * per_step:k * per_step]]
+        assert all(ages[k - 1] < a <= ages[k] for a in batch) and len(set(batch)) == per_step
+    alone = make_material("carpaint", 32, seed=0)
+
+    def cover_of(sc):
+        alone.scratches = [sc]
+        return float(alone.scratch_maps(sc["age"])[0].sum())
+
+    first = max(paint.scratches[:per_step], key=cover_of)  # the most visible of the first batch
+    alone.scratches = [first]
+    cover_before = alone.scratch_maps(first["age"] - 1e-6)[0]
+    cover, _, marring_new = alone.scratch_maps(first["age"])
+    _, _, marring_old = alone.scratch_maps(first["age"] + 50)
+    groove = cover > 0.5
+    assert groove.sum() >= 3 and not cover_before.any()  # all at once, at its own wash
+    assert np.all(marring_new[groove] == 0)
+    np.testing.assert_allclose(marring_old[groove], 1 - np.exp(-50 / paint.WEATHER_WASHES))
+    # a marred groove scatters more light everywhere: brighter under a frontal view and light
+    fresh = reflectance(alone.state(first["age"]), np.array([0, 0, 1.0]), np.array([[0.5, 0, 0.866]]))
+    old = reflectance(alone.state(first["age"] + 50), np.array([0, 0, 1.0]), np.array([[0.5, 0, 0.866]]))
+    assert np.all(old[0][groove].mean(-1) > fresh[0][groove].mean(-1))

@@ -75,6 +75,32 @@ def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
     assert war["state_accuracy"] > lin["state_accuracy"] + 0.3
 
 
+@pytest.fixture(scope="module")
+def carpaint_synth(tmp_path_factory):
+    from tvbtf.directions import dome_subset
+    from tvbtf.materials import make_material, material_ages
+    from tvbtf.package import write_package
+    from tvbtf.synth import synth_content
+
+    d = dome_subset("tiny")
+    material = make_material("carpaint", 48, seed=0)
+    content = synth_content(material, material_ages("carpaint"), d, d, components=24)
+    return write_package(tmp_path_factory.mktemp("warp") / "carpaint.tvbtf", content)
+
+
+def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
+    """Car paint at 50 washes predicted from 25 and 75: the scratches made in between appear
+    abruptly, the most weathered first (measured 35.1 vs 33.3 dB, SSIM 0.990 vs 0.983, state
+    85 vs 72 %; seeds 1 and 2 win by 1.5 and 2.8 dB). A guessed order would lose about 3 dB to
+    linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4)."""
+    report = json.loads(tvbtf_cli("eval", carpaint_synth, "--holdout", "2", "--json", check=True).stdout)
+    lin, war = report["linear"], report["warped"]
+    assert report["regions"]["scratch"] >= 3
+    assert war["psnr_db"] > lin["psnr_db"] + 0.8
+    assert war["ssim"] > lin["ssim"]
+    assert war["state_accuracy"] > lin["state_accuracy"] + 0.05
+
+
 def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):
     proc = tvbtf_cli("eval", rust_synth, "--holdout", "3")
     assert proc.returncode == 2 and "--holdout: 3 is not a middle step" in proc.stderr

@@ -318,12 +318,19 @@ class Rust(Material):
 
 
 class CarPaint(Material):
-    """Green metallic paint (flakes under a clear coat) that collects circular-arc scratches."""
+    """Green metallic paint (flakes under a clear coat) that collects circular-arc scratches.
+
+    Each scratch appears at once, at its own wash between two measured steps (washes are
+    discrete events), cutting through the clear coat to the primer. A fresh groove has clean
+    walls: a narrow glint along it. The washes after it mar the groove with micro-scratches
+    that scatter light, so over the next WEATHER_WASHES or so it turns whiter and hazier: an
+    old swirl mark is more visible than a new one, as on a real car."""
 
     name = "carpaint"
     unit = "washes"
     default_ages = (0.0, 25.0, 50.0, 75.0, 100.0)
     SCRATCHES_PER_STEP = 7
+    WEATHER_WASHES = 25.0  # time constant of a groove's marring (1 - exp(-washes since / it))
 
     def __init__(self, resolution=64, size_mm=50.0, seed=0, ages=None, **_):
         super().__init__(resolution, size_mm, seed)
@@ -339,20 +346,26 @@ class CarPaint(Material):
         y, x = np.mgrid[0:r, 0:r]
         self._px = (x + 0.5) * self.texel_mm
         self._py = size_mm - (y + 0.5) * self.texel_mm
-        # Each step after the first adds a batch of scratches, appearing abruptly at that step's age.
-        # Widths of 0.6-1.6 mm (key scratches, deep swirl marks): finer ones vanish in texels of
-        # about 1 mm, the sampling of a 50 mm sample at 32-64 texels.
+        # Each interval between steps adds a batch of scratches, each appearing abruptly at its own
+        # wash inside the interval. Widths of 0.6-1.6 mm (key scratches, deep swirl marks): finer
+        # ones vanish in texels of about 1 mm, the sampling of a 50 mm sample at 32-64 texels.
         self.scratches = []
         for k in range(1, len(self.ages)):
             for _ in range(self.SCRATCHES_PER_STEP):
                 self.scratches.append(dict(
-                    age=self.ages[k], centre=rng.uniform(-size_mm, 2 * size_mm, 2), radius=rng.uniform(15, 70),
+                    centre=rng.uniform(-size_mm, 2 * size_mm, 2), radius=rng.uniform(15, 70),
                     start=rng.uniform(0, 2 * np.pi), span=rng.uniform(0.25, 0.9), width=rng.uniform(0.6, 1.6)))
+            # in (ages[k - 1], ages[k]]: a scratch made at the later step's own wash is in it
+            before = rng.uniform(0, self.ages[k] - self.ages[k - 1], self.SCRATCHES_PER_STEP)
+            for sc, b in zip(self.scratches[-self.SCRATCHES_PER_STEP:], before):
+                sc["age"] = float(self.ages[k] - b)
 
-    def scratch_maps(self, age: float) -> tuple[np.ndarray, np.ndarray]:
-        """Scratch cover (H, W) in [0, 1] and the groove direction angle (H, W) in radians."""
+    def scratch_maps(self, age: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scratch cover (H, W) in [0, 1], the groove direction angle (H, W) in radians and the
+        groove's marring (H, W) in [0, 1) (of the scratch that covers the texel most)."""
         cover = np.zeros(self._px.shape)
         angle = np.zeros(self._px.shape)
+        marring = np.zeros(self._px.shape)
         s = self.texel_mm
         for sc in self.scratches:
             if sc["age"] > age:
@@ -369,18 +382,20 @@ class CarPaint(Material):
                     c = np.where(on_arc, min(1.0, sc["width"] / s) * np.clip(1 - d / s, 0, 1), 0.0)
                     take = c > cover
                     angle = np.where(take, theta + np.pi / 2, angle)
+                    marring = np.where(take, 1 - np.exp(-(age - sc["age"]) / self.WEATHER_WASHES), marring)
                     cover = np.maximum(cover, c)
-        return cover, angle
+        return cover, angle, marring
 
     def state(self, age):
-        c, groove = self.scratch_maps(age)
+        c, groove, marring = self.scratch_maps(age)
         r = self.resolution
         base = np.asarray((0.015, 0.17, 0.045)) * (0.9 + 0.2 * self.tint[..., None])
-        diffuse = (1 - c[..., None]) * base + c[..., None] * 0.18
+        primer = (0.18 + 0.27 * marring)[..., None]  # micro-marring whitens the groove
+        diffuse = (1 - c[..., None]) * base + c[..., None] * primer
         flake_f0 = np.asarray((0.25, 0.62, 0.30)) * 0.6
         flakes = Lobe((1 - c) * self.flake_strength * 0.5, np.broadcast_to(flake_f0, (r, r, 3)).copy(),
                       self._uniform(0.22), self._uniform(0.22), self._uniform(0.0), normal=self.flake_normal)
-        scratch = Lobe(c, self._rgb(0.06), self._uniform(0.04), self._uniform(0.6), groove)
+        scratch = Lobe(c, self._rgb(0.06), 0.04 + 0.26 * marring, self._uniform(0.6), groove)  # and hazes its glint
         height = 0.003 * (self.peel - 0.5) - 0.01 * c
         return SurfaceState(height, diffuse, [flakes, scratch], self.texel_mm, coat_weight=1 - c, coat_alpha=0.06)
 

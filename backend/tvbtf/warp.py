@@ -20,10 +20,15 @@ Estimated from the two steps alone, from how aging spreads:
 - a region with no such neighbour nucleated inside the interval: it grows from its core,
   onset = 1 - d_old / rho_max (the widest nucleus started at the interval's beginning, all
   fronts moving at one pace);
-- a thin region (at most two texels across: a scratch) appears at once, regions one by one
-  at evenly spread onsets, most pronounced first; which one comes first is not in the data.
-  A thin region is a front only where much of it borders the end state (a narrow ring round
-  old rust); a new scratch that merely crosses an old one stays a scratch.
+- a thin region (at most two texels across: scratches) appears abruptly, scratch by scratch,
+  the most weathered first: onsets spread evenly over the interval in the order of how broad
+  each texel's change is (its median over the samples against its RMS, so whatever share of
+  the texel the groove covers; averaged over its 3 x 3 scratch neighbours), since a groove
+  that appeared early has been marred by more washes and scatters light everywhere, where a
+  fresh one mostly takes the clear coat's highlight away. Per texel, not per region: scratches
+  that cross or run side by side form one region but appeared apart. A thin region is a front
+  only where much of it borders the end state (a narrow ring round old rust); a new scratch
+  that merely crosses an old one stays a scratch.
 Widths: the time a front takes to cross the edge blur of a texel (about 1.5 texels), at
 least MIN_WIDTH; `sharpness` divides them.
 """
@@ -102,6 +107,11 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     rows = max(1, STRIP_BYTES // max(1, w * a.shape[2] * 8))
     strips = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
     change = np.concatenate([change_magnitude(a[r0:r1], b[r0:r1]) for r0, r1 in strips])
+    # the typical change over the samples, against the RMS one: how broad a change is (seen
+    # from every direction, as a marred groove's scattering, or only in a few mirror
+    # configurations, as a clear coat's highlight gone), whatever share of the texel it covers
+    typical = np.concatenate([np.median(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64)),
+                                        axis=-1) for r0, r1 in strips])
     # Otsu separates a change that covers a good part of the sample; a few changed texels
     # among many (new scratches) barely move its measure, so they count when they stand
     # clear of the noise floor (the least-changed tenth of the texels)
@@ -153,15 +163,19 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     m = region(is_nucleus).astype(bool)
     onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0)
     width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
-    # scratches one by one, most pronounced first, at onsets spread evenly over the interval
+    # scratches one by one, the most weathered first, at onsets spread evenly over the interval
     thin = np.flatnonzero(is_thin)
     if len(thin):
-        mean_change = np.asarray(ndimage.mean(change, labels, index))[thin]
-        rank = np.zeros(count)
-        rank[thin[np.lexsort((thin, -mean_change))]] = np.arange(len(thin))
         m = region(is_thin).astype(bool)
-        onset[m] = (region(rank)[m] + 0.5) / len(thin)
-        width[m] = min(MIN_WIDTH, 0.5 / len(thin))
+        texel_broad = typical / np.maximum(change, 1e-12)
+        # averaged over each texel's scratch neighbours (3 x 3): one texel's median is noisy
+        num = ndimage.uniform_filter(np.where(m, texel_broad, 0.0), 3, mode="wrap")
+        den = ndimage.uniform_filter(m.astype(np.float64), 3, mode="wrap")
+        smooth = num[m] / np.maximum(den[m], 1e-12)
+        rank = np.empty(len(smooth))
+        rank[np.argsort(-smooth, kind="stable")] = np.arange(len(smooth))
+        onset[m] = (rank + 0.5) / len(smooth)
+        width[m] = MIN_WIDTH
     kinds.update(front=int(is_front.sum()), nucleus=int(is_nucleus.sum()), scratch=len(thin))
     return IntervalWarp(onset, width, changed, kinds)
 
