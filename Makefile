@@ -23,6 +23,7 @@ demo: $(STAMP)
 	  $(BIN)/tvbtf simulate $(DEMO)/$$m-footage --material $$m --dome tiny --resolution 32 --exposures 2 --overwrite || exit 1; \
 	  $(BIN)/tvbtf process $(DEMO)/$$m-footage $(DEMO)/$$m.tvbtf --resolution 32 --components 16 --overwrite || exit 1; \
 	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --reference $(DEMO)/$$m-footage --plots $(DEMO)/$$m-plots --json > $(DEMO)/$$m-eval.json || exit 1; \
+	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --holdout 2 --json > $(DEMO)/$$m-holdout.json || exit 1; \
 	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 2 --interpolation both --samples 16 \
 	    --resolution 192x192 --components 12 --world 0.15 --json > $(DEMO)/$$m-render.json || exit 1; \
 	done

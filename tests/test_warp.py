@@ -45,6 +45,29 @@ def test_unchanged_texels_stay_linear_and_noise_changes_nothing():
     np.testing.assert_allclose(warp.weight(0.3), 0.3)
 
 
+def test_a_change_over_nearly_the_whole_plate_is_found():
+    """Rust spreading over most of the plate at uneven depth while its first spots only mature:
+    no two clear groups (Otsu's separation about 0.70) and the least-changed tenth is no noise
+    floor, but the change is solid regions, so Otsu's split stands (the demo's rust 10 -> 70 min
+    once found 8 % of its texels changing)."""
+    from tvbtf.materials import tileable_noise
+
+    rng = np.random.default_rng(0)
+    size = 48
+    amount = 0.4 + 0.6 * tileable_noise(size, size, rng, octaves=2, base=1)
+    y, x = np.mgrid[0:size, 0:size]
+    spots = np.zeros((size, size), bool)
+    for cx, cy in rng.uniform(0, size, (8, 2)):
+        spots |= np.hypot(x - cx, y - cy) < 3
+    amount = np.where(spots, 0.1, amount)
+    a = 0.8 + rng.normal(0, 0.01, (size, size, 8))
+    a[spots] = 0.2
+    b = a - amount[..., None] * 0.6 + rng.normal(0, 0.01, a.shape)
+    assert otsu_threshold(np.sqrt(np.mean((b - a) ** 2, -1)))[1] < 0.8
+    warp = estimate_interval(a, b)
+    assert np.mean(warp.changed == ~spots) > 0.98 and warp.kinds["front"] >= 1
+
+
 def test_otsu_separates_two_groups():
     values = np.concatenate([np.full(900, 0.1), np.full(100, 0.9)])
     t, separation = otsu_threshold(values)

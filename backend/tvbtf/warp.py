@@ -48,6 +48,7 @@ WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the
 NOISE_FACTOR = 4.0
 THIN_TEXELS = 2.0  # regions at most this far from their border everywhere are scratches
 FRONT_BORDER = 0.3  # share of a thin region's texels next to the end state that makes it a front
+COHERENT_SHARE = 0.5  # of a change without two clear groups that must be solid regions to count
 MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
 # unimodal spread splits at about 2/pi = 0.64: a normal distribution at its median)
 
@@ -94,6 +95,18 @@ def otsu_threshold(values: np.ndarray, bins: int = 256) -> tuple[float, float]:
     return float(edges[i + 1]), float(between[i] / var) if var > 0 else 0.0
 
 
+def _coherent(mask: np.ndarray) -> bool:
+    """Whether most of `mask` is in solid regions: it survives a 3 x 3 opening (wrapping), which
+    noise split at a threshold inside its own spread (speckle) does not."""
+    from scipy import ndimage
+
+    if not mask.any():
+        return False
+    padded = np.pad(mask, 2, mode="wrap")
+    opened = ndimage.binary_opening(padded, structure=np.ones((3, 3)))[2:-2, 2:-2]
+    return float(opened.sum()) >= COHERENT_SHARE * float(mask.sum())
+
+
 def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     """The warp of the interval from step samples a to b, each (H, W, N) (N: values of the
     texel over views, lights and channels, the same for both)."""
@@ -117,7 +130,15 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     # clear of the noise floor (the least-changed tenth of the texels)
     otsu, separation = otsu_threshold(change)
     floor = NOISE_FACTOR * float(np.quantile(change, 0.1))
-    threshold = max(otsu, floor) if separation >= MIN_SEPARATION else floor
+    if separation >= MIN_SEPARATION:
+        threshold = max(otsu, floor)
+    elif _coherent(change > otsu):
+        # no two clear groups, but Otsu's upper class is whole regions, not speckle: a change
+        # over most of the sample (rust spreading everywhere while its first spots mature), where
+        # the least-changed tenth is no noise floor
+        threshold = otsu
+    else:
+        threshold = floor
     changed = change > threshold
     kinds = {"front": 0, "nucleus": 0, "scratch": 0}
     if not changed.any() or changed.all():
