@@ -118,3 +118,31 @@ def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, t
         assert proc.returncode == 0, stderr[-3000:]
     assert out.read_bytes() == reference.read_bytes()
     assert not list(tmp_path.glob(".*.partial")), "temporaries of the package were left"
+
+
+def test_footage_made_anew_at_the_same_path_is_not_taken_for_the_old(small_footage, tmp_path):
+    """Footage simulated again (or copied over) where the old one was: its work folder is not
+    resumed. Without --overwrite the run is refused and nothing of the work is removed; with it
+    every stage runs again. (The demo once rendered rectified images of the previous session's
+    footage this way.)"""
+    import shutil
+
+    footage = Path(shutil.copytree(small_footage, tmp_path / "footage"))  # copy2: same times
+    out = tmp_path / "p.tvbtf"
+    run = lambda *extra: subprocess.run([sys.executable, "-m", "tvbtf.cli", "process", str(footage), str(out),  # noqa: E731
+                                         *OPTIONS, "--json", *extra], capture_output=True, text=True, timeout=900)
+    first = run()
+    assert first.returncode == 0, first.stderr[-2000:]
+    shot = sorted((footage / "steps").rglob("C000_E0.*"))[-1]
+    st = shot.stat()
+    os.utime(shot, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))  # as a re-simulation would leave it
+    out.unlink()
+    refused = run()
+    assert refused.returncode == 2 and "the footage's files changed" in refused.stderr, refused.stderr
+    work = tmp_path / "p.tvbtf.work"
+    assert (work / "rectified" / "rectified.json").exists() and not out.exists()
+    again = run("--overwrite")
+    assert again.returncode == 0, again.stderr[-2000:]
+    seconds = json.loads(again.stdout)["stage_seconds"]
+    assert seconds["calibrate"] > 0 and seconds["rectify"] > 0 and seconds["assemble"] > 0
+    # (unchanged footage resumes: test_compression.py's end-to-end run, and the kill test above)

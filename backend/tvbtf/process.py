@@ -1,13 +1,16 @@
 """`tvbtf process`: footage -> package in one go, resuming from the stages already done.
 
 Stages and their outputs in the work folder (default: OUT + '.work'), each a dataset the
-stage's own command reads and writes (docs/process.md):
+stage's own command reads and writes (docs/guarantees.md):
   calibrate  -> calibration.json
   register   -> registration.json
   rectify    -> rectified/   (rectified.json when complete)
   assemble   -> matrices/    (matrices.json when complete)
   compress   -> OUT          (the package; written atomically)
 A stage whose output is complete is skipped; rectify and assemble also resume inside.
+The work folder records the footage it was made from (its files' names, sizes and
+modification times): footage simulated or copied anew at the same path is not taken for the
+old one. `--overwrite` then starts the work over; without it the run is refused.
 """
 
 from __future__ import annotations
@@ -20,10 +23,51 @@ from .atomic import remove_partials, write_text_atomic
 from .format.errors import TvbtfError
 
 STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
+WORK_OUTPUTS = ("calibration.json", "registration.json", "rectified", "matrices")
 
 
 def work_folder(out: Path, work: Path | None) -> Path:
     return Path(work) if work else out.with_name(out.name + ".work")
+
+
+def footage_fingerprint(footage_dir) -> str:
+    """A digest of what the footage is (docs/footage-format.md): footage.json and every file
+    under calibration/ and steps/, by relative path, size and modification time (a stat per
+    file, no reading: seconds for a full dome's million shots). What else a user keeps in the
+    folder (a stage's output, notes) does not count."""
+    import hashlib
+
+    root = Path(footage_dir)
+    entries = []
+    stack = [root / "calibration", root / "steps"]
+    while stack:
+        folder = stack.pop()
+        if not folder.is_dir():
+            continue
+        with os.scandir(folder) as it:
+            for entry in it:
+                if entry.is_dir():
+                    stack.append(Path(entry.path))
+                elif not entry.name.startswith("."):  # temporaries of a simulation being written
+                    st = entry.stat()
+                    entries.append(f"{os.path.relpath(entry.path, root)}\t{st.st_size}\t{st.st_mtime_ns}")
+    st = (root / "footage.json").stat()
+    entries.append(f"footage.json\t{st.st_size}\t{st.st_mtime_ns}")
+    digest = hashlib.sha256()
+    for line in sorted(entries):
+        digest.update(line.encode() + b"\n")
+    return digest.hexdigest()
+
+
+def _start_over(work: Path) -> None:
+    import shutil
+
+    for name in WORK_OUTPUTS:
+        path = work / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
 
 
 def process(footage_dir, out, components: int = 16, resolution: int = 64, work=None, workers: int = 0,
@@ -46,10 +90,19 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         raise TvbtfError(out, "already exists (use --overwrite to replace it)")
     work = work_folder(out, work)
     work.mkdir(parents=True, exist_ok=True)
-    settings = {"footage": str(Path(footage_dir).resolve()), "resolution": resolution, "register": register}
+    settings = {"footage": str(Path(footage_dir).resolve()), "resolution": resolution, "register": register,
+                "footage_files": footage_fingerprint(footage_dir)}
     marker = work / "process.json"
-    if marker.exists() and json.loads(marker.read_text()) != settings:
-        raise TvbtfError(work, "holds the work of another footage or resolution; remove it or pass --work elsewhere")
+    if marker.exists():
+        before = json.loads(marker.read_text())
+        if before != settings:
+            what = [k for k in settings if before.get(k) != settings[k]]
+            if not overwrite:
+                reason = ("the footage's files changed since (sizes or modification times)" if what == ["footage_files"]
+                          else f"it was made with another {', '.join(what)}")
+                raise TvbtfError(work, f"holds the work of another footage or settings: {reason}; "
+                                       "--overwrite starts it over, or pass --work elsewhere")
+            _start_over(work)
     write_text_atomic(marker, json.dumps(settings))
     # what a killed run was writing is redone, so its temporaries are only litter
     remove_partials(work)
