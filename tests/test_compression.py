@@ -179,7 +179,9 @@ def test_process_end_to_end(moving_sample_footage, tmp_path, tvbtf_cli):
     report = json.loads(proc.stdout)
     work = Path(report["work"])
     vs_rect = evaluate_package(out, work / "rectified")
-    vs_truth = evaluate_package(out, footage)
+    # against the truth over what the capture could measure: car paint's clear coat at its 75
+    # degree mirror directions reads ~67 x white, clipped at every level (docs/rectified-format.md)
+    vs_truth = evaluate_package(out, footage, unclipped_in=work / "rectified")
     for st in vs_rect["steps"]:
         assert min(st["psnr_db"].values()) >= 40.0, st
         assert max(st["rel_rmse"].values()) < 0.02, st

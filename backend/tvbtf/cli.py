@@ -537,6 +537,8 @@ def evaluate(
     package: Path = typer.Argument(..., help="Package folder or .tvbtf zip (with --holdout: or simulated footage)."),
     reference: Optional[Path] = typer.Option(None, help="Simulated footage (its ground truth) or a rectified dataset."),
     plots: Optional[Path] = typer.Option(None, help="Folder for PNG plots: spectrum, error vs c, error maps."),
+    unclipped_in: Optional[Path] = typer.Option(None, help="A rectified dataset of the same footage: count only "
+                                                           "the texels it did not find clipped at every exposure."),
     holdout: Optional[int] = typer.Option(None, help="Leave out this middle step and predict it from its "
                                                      "neighbours, linearly and time-warped."),
     sharpness: float = typer.Option(1.0, min=0.1, max=100.0, help="Transition sharpness of the warped prediction."),
@@ -563,7 +565,7 @@ def evaluate(
         return
     if reference is None:
         raise TvbtfError("--reference", "is required (or pass --holdout K)")
-    result = evaluate_package(package, reference, plots)
+    result = evaluate_package(package, reference, plots, unclipped_in=unclipped_in)
     if as_json:
         print(json.dumps(result, indent=1))
         return

@@ -198,13 +198,25 @@ def raw_footage_bytes(footage_dir) -> int:
                for c in range(len(f.cameras)) for e in range(len(f.exposures)) if f.shot_path(s, l, c, e).exists())
 
 
-def evaluate_package(package_path, reference_dir, plots_dir=None, error_components=None) -> dict:
+def evaluate_package(package_path, reference_dir, plots_dir=None, error_components=None, unclipped_in=None) -> dict:
     """The figures of `tvbtf eval`: per step and channel PSNR and relative RMSE of the package's
     reconstruction at the measured directions and texel centres against the reference, the
-    error as a function of c, and compression ratios."""
+    error as a function of c, and compression ratios. `unclipped_in`: a rectified dataset of
+    the same footage; only the texels it did not find clipped at every exposure level count
+    (ground truth then says how well what the capture could measure was kept)."""
     from .package import open_package
 
     get, kind, footage_dir = _reference(reference_dir)
+    if unclipped_in is not None:
+        get_truth = get
+        get_capture, capture_kind, _ = _reference(unclipped_in)
+        if capture_kind != "rectified":
+            from .format.errors import TvbtfError
+            raise TvbtfError(unclipped_in, "is not a rectified dataset (the --unclipped-in mask comes from one)")
+
+        def get(step, view):
+            values, valid = get_truth(step, view)
+            return values, valid * (get_capture(step, view)[1] > 0.5)
     with open_package(package_path) as pkg:
         m = pkg.manifest
         n_steps, n_v, n_l = len(m.steps), len(m.views), len(m.lights)
@@ -249,6 +261,7 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
             maps.append(np.sqrt(err_map / np.maximum(count_map, 1)))
         result = {
             "package": str(package_path), "reference": str(reference_dir), "reference_kind": kind,
+            "unclipped_in": str(unclipped_in) if unclipped_in is not None else None,
             "components": cmax, "bytes": pkg.bytes_on_disk(), "compression_ratio_hdr": pkg.compression_ratio_hdr(),
             "steps": steps,
         }
