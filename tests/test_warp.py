@@ -74,17 +74,22 @@ def test_otsu_separates_two_groups():
     assert 0.1 < t < 0.9 and separation > 0.95
 
 
-@pytest.fixture(scope="module")
-def rust_synth(tmp_path_factory):
+def _synth_package(tmp_path_factory, name: str):
+    """A package of the material straight from the simulator (tiny dome, 48 texels, exact PCA
+    at 24 components): the ground truth's own steps, without capture noise."""
     from tvbtf.directions import dome_subset
     from tvbtf.materials import make_material, material_ages
     from tvbtf.package import write_package
     from tvbtf.synth import synth_content
 
     d = dome_subset("tiny")
-    material = make_material("rust", 48, seed=0)
-    content = synth_content(material, material_ages("rust"), d, d, components=24)
-    return write_package(tmp_path_factory.mktemp("warp") / "rust.tvbtf", content)
+    content = synth_content(make_material(name, 48, seed=0), material_ages(name), d, d, components=24)
+    return write_package(tmp_path_factory.mktemp("warp") / f"{name}.tvbtf", content)
+
+
+@pytest.fixture(scope="module")
+def rust_synth(tmp_path_factory):
+    return _synth_package(tmp_path_factory, "rust")
 
 
 def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
@@ -100,15 +105,7 @@ def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
 
 @pytest.fixture(scope="module")
 def carpaint_synth(tmp_path_factory):
-    from tvbtf.directions import dome_subset
-    from tvbtf.materials import make_material, material_ages
-    from tvbtf.package import write_package
-    from tvbtf.synth import synth_content
-
-    d = dome_subset("tiny")
-    material = make_material("carpaint", 48, seed=0)
-    content = synth_content(material, material_ages("carpaint"), d, d, components=24)
-    return write_package(tmp_path_factory.mktemp("warp") / "carpaint.tvbtf", content)
+    return _synth_package(tmp_path_factory, "carpaint")
 
 
 def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
