@@ -185,6 +185,9 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
         pkg.close()
     mat = bpy.data.materials.new(name)
     mat.use_nodes = True
+    # The Emission closure stands for reflected light, not a light source: Cycles' default
+    # (Auto) would add every triangle to the light tree and sample it from other surfaces.
+    mat.cycles.emission_sampling = "NONE"
     tree = mat.node_tree
     tree.nodes.clear()
     out = tree.nodes.new("ShaderNodeOutputMaterial")

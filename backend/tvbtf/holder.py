@@ -43,6 +43,36 @@ class HolderScene:
         window = (np.abs(x) <= h.window_mm[0] / 2) & (np.abs(y) <= h.window_mm[1] / 2)
         return np.where(window, 0.0, albedo), window
 
+    def albedo_grid(self, xs_mm: np.ndarray, ys_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`albedo` over the grid of every (ys_mm[i], xs_mm[j]): (len(ys), len(xs)) albedo and
+        window mask. Every region is an axis-aligned square, so each is painted over the rows and
+        columns it covers instead of being tested at every point (the same values, ~10 x faster)."""
+        h = self.holder
+        xs, ys = np.asarray(xs_mm, float), np.asarray(ys_mm, float)
+        albedo = np.zeros((len(ys), len(xs)))
+
+        def square(cx, cy, half):
+            return np.ix_(np.flatnonzero(np.abs(ys - cy) <= half), np.flatnonzero(np.abs(xs - cx) <= half))
+
+        albedo[square(0.0, 0.0, h.extent_mm / 2)] = h.frame_albedo
+        for m in h.markers:
+            size = h.marker_size_mm
+            u = (xs - (m.centre_mm[0] - size / 2)) / size * self.bits
+            v = ((m.centre_mm[1] + size / 2) - ys) / size * self.bits
+            cols = np.flatnonzero((u >= 0) & (u < self.bits))
+            rows = np.flatnonzero((v >= 0) & (v < self.bits))
+            cell = self.patterns[m.id][np.clip(v[rows].astype(int), 0, self.bits - 1)[:, None],
+                                       np.clip(u[cols].astype(int), 0, self.bits - 1)[None, :]]
+            albedo[np.ix_(rows, cols)] = np.where(cell, h.marker_white, h.marker_black)
+        for t in h.targets:
+            albedo[square(t.centre_mm[0], t.centre_mm[1], h.target_size_mm / 2)] = t.albedo
+        window = np.zeros(albedo.shape, bool)
+        rows = np.flatnonzero(np.abs(ys) <= h.window_mm[1] / 2)
+        cols = np.flatnonzero(np.abs(xs) <= h.window_mm[0] / 2)
+        window[np.ix_(rows, cols)] = True
+        albedo[window] = 0.0
+        return albedo, window
+
 
 class HolderTemplate:
     """The holder's albedo rendered in holder millimetres at `mm_per_px`, with the mask of what
@@ -58,10 +88,8 @@ class HolderTemplate:
         s = supersample
         offs = (np.arange(s) + 0.5) / s
         u = (np.arange(n)[:, None] + offs[None, :]).ravel()
-        xx, yy = np.meshgrid(u, u)
-        pts = np.stack([self.origin[0] + xx.ravel() * self.scale, self.origin[1] - yy.ravel() * self.scale], 1)
-        albedo, window = HolderScene(holder).albedo(pts)
-        # meshgrid of the supersampled axis: row index = y * s + sy, column = x * s + sx
+        albedo, window = HolderScene(holder).albedo_grid(self.origin[0] + u * self.scale, self.origin[1] - u * self.scale)
+        # the supersampled grid: row index = y * s + sy, column = x * s + sx
         self.image = albedo.reshape(n, s, n, s).mean(axis=(1, 3)).astype(np.float32)
         win = window.reshape(n, s, n, s).any(axis=(1, 3))
         grow = max(1, int(np.ceil(1.0 / self.scale)))
@@ -72,6 +100,19 @@ class HolderTemplate:
         """3 x 3: template pixel (x, y, 1) -> holder mm (X, Y, 1); pixel centres at integers."""
         s = self.scale
         return np.array([[s, 0, self.origin[0] + 0.5 * s], [0, -s, self.origin[1] - 0.5 * s], [0, 0, 1.0]])
+
+
+_TEMPLATES: dict = {}
+
+
+def _unit_template(holder: Holder) -> HolderTemplate:
+    """The 1 mm/px template that the coarse search and the highlight cap use, built once per
+    holder and process (rendering it costs more than the search itself)."""
+    key = repr(holder)  # a dataclass: its repr lists every field
+    if key not in _TEMPLATES:
+        _TEMPLATES.clear()
+        _TEMPLATES[key] = HolderTemplate(holder, 1.0)
+    return _TEMPLATES[key]
 
 
 def holder_homography(K: np.ndarray, R: np.ndarray, t_m: np.ndarray) -> np.ndarray:
@@ -109,7 +150,7 @@ def coarse_shift(image: np.ndarray, H: np.ndarray, holder: Holder, rounds: int =
     the rendered holder against the image. Nominal poses can be off by tens of pixels (more at
     grazing views, in holder millimetres), beyond ECC's basin of convergence."""
     h, w = image.shape
-    template = HolderTemplate(holder, 1.0)
+    template = _unit_template(holder)
     T = template.to_holder()
     img = image.astype(np.float32)
     frame = np.float32(holder.frame_albedo)
@@ -140,7 +181,7 @@ def clip_sample_highlights(image: np.ndarray, H: np.ndarray, holder: Holder) -> 
     predicted sample window): a glossy sample can be thousands of times brighter than the
     frame, and blurring or interpolation would spread that over the markers."""
     h, w = image.shape
-    template = HolderTemplate(holder, 1.0)
+    template = _unit_template(holder)
     A = H @ template.to_holder()
     window = cv2.warpPerspective((1 - template.mask).astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
     window = cv2.dilate(window, np.ones((15, 15), np.uint8)) > 0
@@ -152,11 +193,16 @@ def clip_sample_highlights(image: np.ndarray, H: np.ndarray, holder: Holder) -> 
 
 
 def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=None,
-                 iterations: int = 100) -> tuple[np.ndarray, float]:
+                 iterations: tuple[int, int] = (100, 30)) -> tuple[np.ndarray, float]:
     """Refine the homography holder mm -> undistorted image pixels by ECC against the holder's
     rendered albedo. `image` (H, W) float, undistorted, linear; `shading(X, Y)` optionally gives
     the expected irradiance pattern over the holder (divided out before matching).
-    Returns the refined homography and ECC's correlation coefficient (0 if it failed)."""
+    Returns the refined homography and ECC's correlation coefficient (0 if it failed).
+
+    `iterations` caps the coarse and the fine pass. The fine pass rarely meets its tolerance:
+    image noise keeps the correlation moving by more than 1e-7, and from iteration 30 to 100 the
+    marker corners move by at most 0.016 px (the demo's rust, 12 cameras and steps) while the
+    alignment takes 3 x longer."""
     image = clip_sample_highlights(image, H_init, holder)
     H_init = coarse_shift(image, H_init, holder)
     image = clip_sample_highlights(image, H_init, holder)
@@ -180,10 +226,11 @@ def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=
         warped = np.where(mask > 0, np.clip(warped, 0, 3 * float(np.percentile(holder_values, 99))), level)
     W = np.eye(3, dtype=np.float32)
     rho = 0.0
-    for blur, eps in ((max(5, int(4 / template.scale) | 1), 1e-5), (max(3, int(1.0 / template.scale) | 1), 1e-7)):
+    passes = ((max(5, int(4 / template.scale) | 1), 1e-5), (max(3, int(1.0 / template.scale) | 1), 1e-7))
+    for (blur, eps), count in zip(passes, iterations):
         try:
             rho, W = cv2.findTransformECC(template.image, warped, W, cv2.MOTION_HOMOGRAPHY,
-                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps),
+                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, count, eps),
                                           mask, blur)
         except cv2.error:
             return H_init, 0.0
