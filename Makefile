@@ -24,7 +24,7 @@ demo: $(STAMP)
 	  $(BIN)/tvbtf process $(DEMO)/$$m-footage $(DEMO)/$$m.tvbtf --resolution 32 --components 16 --overwrite || exit 1; \
 	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --reference $(DEMO)/$$m-footage --plots $(DEMO)/$$m-plots --json > $(DEMO)/$$m-eval.json || exit 1; \
 	  $(BIN)/tvbtf eval $(DEMO)/$$m.tvbtf --holdout 2 --json > $(DEMO)/$$m-holdout.json || exit 1; \
-	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 1 --interpolation both --samples 16 \
+	  $(BIN)/tvbtf render $(DEMO)/$$m.tvbtf $(DEMO)/$$m-sphere --scene sphere --between 1 --interpolation both --samples 8 \
 	    --resolution 192x192 --components 12 --world 0.15 --json > $(DEMO)/$$m-render.json || exit 1; \
 	done
 	$(BIN)/tvbtf montage $(DEMO)/rust-footage $(DEMO)/rust-footage-across-ages.png --camera 3 --light 8
