@@ -39,11 +39,26 @@ def small_footage(tmp_path_factory) -> Path:
     return out
 
 
-def _start(footage: Path, out: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
-    return subprocess.Popen([sys.executable, "-m", "tvbtf.cli", "process", str(footage), str(out), *OPTIONS, "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+ENV = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+
+
+def _command(footage: Path, out: Path, *extra) -> list[str]:
+    return [sys.executable, "-m", "tvbtf.cli", "process", str(footage), str(out), *OPTIONS, "--json", *extra]
+
+
+def _start(footage: Path, out: Path, *extra) -> subprocess.Popen:
+    return subprocess.Popen(_command(footage, out, *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ENV, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def reference_run(small_footage, tmp_path_factory) -> tuple[Path, Path, dict]:
+    """An uninterrupted `process` of the footage: its package, work folder and stage seconds."""
+    reference = tmp_path_factory.mktemp("reference") / "reference.tvbtf"
+    proc = _start(small_footage, reference)
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stderr[-3000:]
+    return reference, reference.with_name(reference.name + ".work"), json.loads(stdout)["stage_seconds"]
 
 
 def _stage_running(work: Path, out: Path) -> str | None:
@@ -71,13 +86,9 @@ def _session_alive(sid: int) -> list[int]:
     return pids
 
 
-def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, tmp_path):
+def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, reference_run, tmp_path):
     # the uninterrupted run, and how long each of its stages took
-    reference = tmp_path / "reference.tvbtf"
-    proc = _start(small_footage, reference)
-    stdout, stderr = proc.communicate(timeout=900)
-    assert proc.returncode == 0, stderr[-3000:]
-    seconds = json.loads(stdout)["stage_seconds"]
+    reference, _, seconds = reference_run
 
     rng = random.Random(20261216)
     plan = sorted((rng.choice(STAGES) for _ in range(KILLS)), key=STAGES.index)
@@ -120,29 +131,29 @@ def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, t
     assert not list(tmp_path.glob(".*.partial")), "temporaries of the package were left"
 
 
-def test_footage_made_anew_at_the_same_path_is_not_taken_for_the_old(small_footage, tmp_path):
+def test_footage_made_anew_at_the_same_path_is_not_taken_for_the_old(small_footage, reference_run, tmp_path):
     """Footage simulated again (or copied over) where the old one was: its work folder is not
     resumed. Without --overwrite the run is refused and nothing of the work is removed; with it
     every stage runs again. (The demo once rendered rectified images of the previous session's
     footage this way.)"""
     import shutil
 
-    footage = Path(shutil.copytree(small_footage, tmp_path / "footage"))  # copy2: same times
+    _, reference_work, _ = reference_run
+    work = Path(shutil.copytree(reference_work, tmp_path / "work"))  # the finished work of this footage
     out = tmp_path / "p.tvbtf"
-    run = lambda *extra: subprocess.run([sys.executable, "-m", "tvbtf.cli", "process", str(footage), str(out),  # noqa: E731
-                                         *OPTIONS, "--json", *extra], capture_output=True, text=True, timeout=900)
-    first = run()
-    assert first.returncode == 0, first.stderr[-2000:]
-    shot = sorted((footage / "steps").rglob("C000_E0.*"))[-1]
+    shot = sorted((small_footage / "steps").rglob("C000_E0.*"))[-1]
     st = shot.stat()
-    os.utime(shot, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))  # as a re-simulation would leave it
-    out.unlink()
-    refused = run()
-    assert refused.returncode == 2 and "the footage's files changed" in refused.stderr, refused.stderr
-    work = tmp_path / "p.tvbtf.work"
-    assert (work / "rectified" / "rectified.json").exists() and not out.exists()
-    again = run("--overwrite")
-    assert again.returncode == 0, again.stderr[-2000:]
-    seconds = json.loads(again.stdout)["stage_seconds"]
+    try:
+        os.utime(shot, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))  # as a re-simulation would leave it
+        refused = subprocess.run(_command(small_footage, out, "--work", str(work)), capture_output=True, text=True,
+                                 timeout=900, env=ENV)
+        assert refused.returncode == 2 and "the footage's files changed" in refused.stderr, refused.stderr
+        assert (work / "rectified" / "rectified.json").exists() and not out.exists()
+        again = _start(small_footage, out, "--work", str(work), "--overwrite")
+        stdout, stderr = again.communicate(timeout=900)
+        assert again.returncode == 0, stderr[-2000:]
+    finally:
+        os.utime(shot, ns=(st.st_atime_ns, st.st_mtime_ns))  # the module's footage, as it was
+    seconds = json.loads(stdout)["stage_seconds"]
     assert seconds["calibrate"] > 0 and seconds["rectify"] > 0 and seconds["assemble"] > 0
     # (unchanged footage resumes: test_compression.py's end-to-end run, and the kill test above)
