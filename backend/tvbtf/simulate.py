@@ -120,7 +120,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     # Focal length so that the whole holder fits 90 % of the image height from the zenith.
     f_nom = 0.9 * height * radius / (holder.extent_mm / 1000.0)
     centre = ((width - 1) / 2.0, (height - 1) / 2.0)
-    cameras, flashes, truths = [], [], []
+    cameras, flashes, truths, true_flashes = [], [], [], []
     zooms = tuple(config.zoom_steps)
     for i, d in enumerate(dirs.vectors):
         pos = radius * d
@@ -129,6 +129,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
                               f_nom * zooms[-1], centre, flash=i))
         flashes.append(Flash(i, tuple(pos.tolist())))
         true_pos = pos + rng.normal(0, 0.0015, 3)
+        true_flashes.append(true_pos.tolist())  # mounted on its camera: it sits where the camera does
         R = small_rotation(rng, np.radians(0.3)) @ look_at(true_pos)
         t = -R @ true_pos
         f_true = f_nom * (1 + rng.normal(0, 0.01))
@@ -158,7 +159,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
             s_angle.append(float(rng.normal(0, config.sample_rotation_deg)))
             s_shift.append(rng.normal(0, config.sample_shift_mm / np.sqrt(2), 2).tolist())
     truth = Truth(
-        cameras=truths, flash_position_m=[list(f.position_m) for f in flashes],
+        cameras=truths, flash_position_m=true_flashes,
         flash_tint_rgb=(1 + rng.normal(0, 0.04, (len(flashes), 3))).tolist(),
         flash_power=rng.uniform(0.9, 1.1, len(flashes)).tolist(),
         holder_R=holder_R, holder_t_m=holder_t, sample_angle_deg=s_angle, sample_shift_mm=s_shift,
