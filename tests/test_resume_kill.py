@@ -149,11 +149,11 @@ def test_footage_made_anew_at_the_same_path_is_not_taken_for_the_old(small_foota
                                  timeout=900, env=ENV)
         assert refused.returncode == 2 and "the footage's files changed" in refused.stderr, refused.stderr
         assert (work / "rectified" / "rectified.json").exists() and not out.exists()
-        again = _start(small_footage, out, "--work", str(work), "--overwrite")
-        stdout, stderr = again.communicate(timeout=900)
-        assert again.returncode == 0, stderr[-2000:]
+        again = subprocess.run(_command(small_footage, out, "--work", str(work), "--overwrite"), capture_output=True,
+                               text=True, timeout=900, env=ENV)
+        assert again.returncode == 0, again.stderr[-2000:]
     finally:
         os.utime(shot, ns=(st.st_atime_ns, st.st_mtime_ns))  # the module's footage, as it was
-    seconds = json.loads(stdout)["stage_seconds"]
+    seconds = json.loads(again.stdout)["stage_seconds"]
     assert seconds["calibrate"] > 0 and seconds["rectify"] > 0 and seconds["assemble"] > 0
     # (unchanged footage resumes: test_compression.py's end-to-end run, and the kill test above)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -102,8 +103,8 @@ class StepCamera:
     cam: int
     H: np.ndarray  # holder mm -> undistorted pixels at this step
     rho: float
-    # what every flash of this (step, camera) shares: target masks, raw-pixel maps per point set
-    _shared: dict = field(default_factory=dict, repr=False)
+    # raw-pixel maps of the point sets asked for: every flash of this (step, camera) shares them
+    _pixel_maps: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def locate(cls, footage: Footage, calibration: Calibration, step: int, cam: int) -> "StepCamera":
@@ -119,6 +120,10 @@ class StepCamera:
         H, rho = locate_holder(footage, image, K, dist, holder_homography(K, R, t), calibration.flash_positions_m[light],
                                where=str(footage.shot_path(step, light, cam, 0)))
         return cls(footage, calibration, step, cam, H, rho)
+
+    @cached_property
+    def target_masks(self) -> list[np.ndarray]:
+        return target_mask(self.footage, self.H, self.K, self.dist)
 
     @property
     def K(self):
@@ -147,17 +152,15 @@ class StepCamera:
         (sub)sample positions; with `supersample` s > 1 they are s x s per texel, averaged."""
         f = self.footage
         levels = read_bracket(f, self.step, light, self.cam)
-        if "masks" not in self._shared:
-            self._shared["masks"] = target_mask(f, self.H, self.K, self.dist)
-        masks = self._shared["masks"]
+        masks = self.target_masks
         nominal = np.array([e.nominal_factor for e in f.exposures])
         factors = measure_exposure_factors(levels, f.sensor, masks, nominal)
         merged = merge_bracket(levels, f.sensor, factors)
         rgb, valid = merged.demosaic()
-        key = ("map", points_mm.shape, points_mm.tobytes())
-        if key not in self._shared:
-            self._shared[key] = raw_pixel_map(points_mm, self.H, self.K, self.dist)
-        mx, my = self._shared[key]
+        key = (points_mm.shape, points_mm.tobytes())
+        if key not in self._pixel_maps:
+            self._pixel_maps[key] = raw_pixel_map(points_mm, self.H, self.K, self.dist)
+        mx, my = self._pixel_maps[key]
         sampled = np.stack([cv2.remap(rgb[:, :, c], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                             for c in range(3)], -1)
         ok = np.stack([cv2.remap(valid[:, :, c], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
