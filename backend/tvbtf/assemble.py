@@ -236,6 +236,9 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         "matrices": [[matrix_name(s, ch) for ch in CHANNELS] for s in range(steps)],
         "column_sums": "column_sums.npy", "column_energy": "column_energy.npy",
         "saturated_texels": int(saturated.sum()),
+        # columns clipped at every exposure for some texel in some step: their values are not
+        # measurements (the time warp is estimated without them)
+        "unmeasured_columns": np.flatnonzero(saturated.sum(axis=0) > 0).tolist(),
         "layout": "row = texel (y * W + x, row 0 at the top), column = view * L + light; float32 reflectance factor",
     }
     with atomic_file(out / MATRICES_NAME, overwrite=True) as tmp:

@@ -137,7 +137,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         material_name=material or root.name, size_mm=tuple(doc["size_mm"]), views=views, lights=lights,
         time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
         factors=factors, material_description=description,
-        time_warp=estimate_warps(factors) if len(factors) > 1 else None)
+        time_warp=estimate_warps(factors, unmeasured=doc.get("unmeasured_columns", ())) if len(factors) > 1 else None,
+        unmeasured_columns=doc.get("unmeasured_columns", ()))
     write_package(out, content, overwrite=overwrite)
     if isinstance(scheduler, str) and client is not None:
         client.close()

@@ -11,6 +11,7 @@ with the measured step K:
   whose state at K (past half-way to their K+1 appearance, or not) is predicted right.
 
 SOURCE is a package (its decoded steps are the data) or simulated footage (its ground truth).
+The warp leaves out the package's unmeasured columns, as compress does.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .format.errors import TvbtfError
-from .warp import blend, estimate_interval, sample_columns, step_values
+from .warp import blend, estimate_interval, measured_columns, sample_columns, step_values
 
 FRONTAL_LIGHTS = 8
 
@@ -55,6 +56,7 @@ class _Steps:
             self.views = spherical_to_vectors(cams[:, 0], cams[:, 1])
             self.lights = np.array(self.truth.truth.flash_position_m, dtype=np.float64)
             self.lights /= np.linalg.norm(self.lights, axis=1, keepdims=True)
+            self.unmeasured = ()  # the ground truth is known everywhere
         else:
             from .package import open_package
 
@@ -63,12 +65,15 @@ class _Steps:
             self.ages = [s.age for s in m.steps]
             self.unit = m.time_unit
             self.views, self.lights = np.asarray(m.views.vectors), np.asarray(m.lights.vectors)
+            self.unmeasured = m.unmeasured_columns
         n_v, n_l = len(self.views), len(self.lights)
         sample = sample_columns(n_v, n_l, seed)
         self.frontal_view, self.frontal_lights = _frontal_columns(self.views, self.lights)
         frontal = [self.frontal_view * n_l + l for l in self.frontal_lights]
         self.columns = np.concatenate([frontal, np.setdiff1d(sample, frontal)]).astype(int)
         self.n_frontal = len(frontal)
+        # which of the columns the warp is estimated from: as compress does, not unmeasured ones
+        self.warp_columns = np.isin(self.columns, measured_columns(self.columns, self.unmeasured))
 
     def values(self, step: int) -> np.ndarray:
         n_l = len(self.lights)
@@ -119,7 +124,8 @@ def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
     tau = (steps.ages[k] - t0) / (t1 - t0)
     h, w = a.shape[:2]
     flat = lambda x: x.reshape(h, w, -1)  # noqa: E731
-    warp = estimate_interval(flat(a), flat(b))
+    measured = steps.warp_columns
+    warp = estimate_interval(flat(a[:, :, measured]), flat(b[:, :, measured]))
     # a texel's state at K: past half-way from its K-1 toward its K+1 appearance
     direction = flat(b - a)
     norm2 = np.sum(direction ** 2, axis=-1)

@@ -74,6 +74,8 @@ class PackageContent:
     material_description: str = ""
     # per interval between steps, (H, W, 3) onset, width, changed (tvbtf.warp); None: linear only
     time_warp: Sequence[np.ndarray] | None = None
+    # flat columns clipped at every exposure for part of the sample (kept with the time warp)
+    unmeasured_columns: Sequence[int] = ()
 
 
 def _file_name(step: int, channel: str, role: str) -> str:
@@ -149,6 +151,7 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
         views=content.views, lights=content.lights, time_unit=content.time_unit,
         steps=tuple(content.steps), channels=tuple(content.channels), factors=tuple(entries),
         generator=f"tvbtf {__version__}", time_warp=tuple(warps),
+        unmeasured_columns=tuple(sorted({int(c) for c in content.unmeasured_columns})) if warps else (),
     )
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read

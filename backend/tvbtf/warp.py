@@ -12,25 +12,28 @@ hi = min(1, onset + width/2), so every texel is exactly at its measured state at
 and onset 1/2 with width 1 is exactly linear (what texels that do not change keep).
 
 Estimated from the two steps alone, from how aging spreads:
-- texels whose appearance changed markedly (Otsu threshold on the per-texel change) are
-  split into connected regions;
+- texels whose appearance changed markedly (Otsu threshold on the per-texel change, never
+  below the noise floor) are split into connected regions; samples that were not measured
+  (clipped at every exposure for part of the sample: `unmeasured`) are left out, since their
+  values are the compression's fill-in and change everywhere;
 - a region next to texels that already look like its end state grows out of them: a
   front moving at a uniform pace, onset = d_new / (d_new + d_old), the distances to the
   nearest texel already in the new state and the nearest texel still in the old one;
 - a region with no such neighbour nucleated inside the interval: it grows from its core,
   onset = 1 - d_old / rho_max (the widest nucleus started at the interval's beginning, all
   fronts moving at one pace);
-- a thin region (at most two texels across: scratches) appears abruptly, scratch by scratch,
-  the most weathered first: onsets spread evenly over the interval in the order of how broad
-  each texel's change is (its median over the samples against its RMS, so whatever share of
-  the texel the groove covers; averaged over its 3 x 3 scratch neighbours), since a groove
-  that appeared early has been marred by more washes and scatters light everywhere, where a
-  fresh one mostly takes the clear coat's highlight away. Per texel, not per region: scratches
-  that cross or run side by side form one region but appeared apart. A thin region is a front
-  only where much of it borders the end state (a narrow ring round old rust); a new scratch
-  that merely crosses an old one stays a scratch.
-Widths: the time a front takes to cross the edge blur of a texel (about 1.5 texels), at
-least MIN_WIDTH; `sharpness` divides them.
+- a thin region (nearly every texel at most two texels from its border: scratches, crossings
+  allowed) appears scratch by scratch, the most weathered first: onsets spread evenly over
+  the interval in the order of how broad each texel's change is (its median over the samples,
+  less each sample's noise, against its RMS, so whatever share of the texel the groove covers;
+  averaged over its 3 x 3 scratch neighbours), since a groove that appeared early has been
+  marred by more washes and scatters light everywhere, where a fresh one mostly takes the
+  clear coat's highlight away. Per texel, not per region: scratches that cross or run side by
+  side form one region but appeared apart. A thin region stays scratches where it runs along
+  old ones.
+Widths: fronts and nuclei span EDGE_TEXELS of their travel, scratches SCRATCH_WIDTH of the
+interval (both hedge where the estimate is least sure), at least MIN_WIDTH; `sharpness`
+divides them.
 """
 
 from __future__ import annotations
@@ -41,13 +44,22 @@ import numpy as np
 
 from .format.interp import ramp_weight
 
-EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
+# How many texels a front's ramp spans: its place half-way through an interval is uncertain by a
+# few texels (fronts slow down or speed up: the simulator's rust grows as (t - t0)^0.7), and a
+# ramp that hedges over that band beats a hard edge in the wrong place (holdouts: 1.5 texels lost
+# to linear on rust 40 min from 10 and 70 in the demo's package, 6 wins on 22 of 25 holdouts)
+EDGE_TEXELS = 6.0
 MIN_WIDTH = 0.04
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
-THIN_TEXELS = 2.0  # regions at most this far from their border everywhere are scratches
-FRONT_BORDER = 0.3  # share of a thin region's texels next to the end state that makes it a front
+THIN_TEXELS = 2.0  # regions (nearly) everywhere at most this far from their border are scratches
+DEEP_SHARE = 0.1  # share of a thin region's texels that may lie deeper (where scratches cross)
+# A scratch's ramp, as a share of the interval: the weathering order is right for about four
+# texels in five (state accuracy 75-94 % on the simulator), and where it is wrong an abrupt
+# change costs the whole difference squared against linear's quarter; a ramp over 30 % of the
+# interval hedges the middle of the order. Sharpness 7.5 makes them abrupt (MIN_WIDTH).
+SCRATCH_WIDTH = 0.3
 COHERENT_SHARE = 0.5  # of a change without two clear groups that must be solid regions to count
 MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
 # unimodal spread splits at about 2/pi = 0.64: a normal distribution at its median)
@@ -107,6 +119,24 @@ def _coherent(mask: np.ndarray) -> bool:
     return float(opened.sum()) >= COHERENT_SHARE * float(mask.sum())
 
 
+def change_threshold(change: np.ndarray) -> float:
+    """The per-texel change (H, W) above which a texel changes distinctly: Otsu's split of the
+    change, but never below 4 x the change of the least-changed tenth (the noise floor), so that
+    noise alone changes nothing."""
+    otsu, separation = otsu_threshold(change)
+    floor = NOISE_FACTOR * float(np.quantile(change, 0.1))
+    if separation < MIN_SEPARATION and _coherent(change > otsu):
+        # no two clear groups, but Otsu's upper class is whole regions, not speckle: a change
+        # over most of the sample (rust spreading everywhere while its first spots mature), where
+        # the least-changed tenth is no noise floor
+        return otsu
+    # (an earlier rule fell back to the noise floor alone whenever Otsu's two groups were not
+    # crisp; with capture noise that took in every texel next to a scratch: the demo's car paint
+    # found 45 % of its texels changing instead of 21 %)
+    return max(otsu, floor)
+    return threshold
+
+
 def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     """The warp of the interval from step samples a to b, each (H, W, N) (N: values of the
     texel over views, lights and channels, the same for both)."""
@@ -120,29 +150,23 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     rows = max(1, STRIP_BYTES // max(1, w * a.shape[2] * 8))
     strips = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
     change = np.concatenate([change_magnitude(a[r0:r1], b[r0:r1]) for r0, r1 in strips])
-    # the typical change over the samples, against the RMS one: how broad a change is (seen
-    # from every direction, as a marred groove's scattering, or only in a few mirror
-    # configurations, as a clear coat's highlight gone), whatever share of the texel it covers
-    typical = np.concatenate([np.median(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64)),
-                                        axis=-1) for r0, r1 in strips])
-    # Otsu separates a change that covers a good part of the sample; a few changed texels
-    # among many (new scratches) barely move its measure, so they count when they stand
-    # clear of the noise floor (the least-changed tenth of the texels)
-    otsu, separation = otsu_threshold(change)
-    floor = NOISE_FACTOR * float(np.quantile(change, 0.1))
-    if separation >= MIN_SEPARATION:
-        threshold = max(otsu, floor)
-    elif _coherent(change > otsu):
-        # no two clear groups, but Otsu's upper class is whole regions, not speckle: a change
-        # over most of the sample (rust spreading everywhere while its first spots mature), where
-        # the least-changed tenth is no noise floor
-        threshold = otsu
-    else:
-        threshold = floor
+    threshold = change_threshold(change)
     changed = change > threshold
     kinds = {"front": 0, "nucleus": 0, "scratch": 0}
     if not changed.any() or changed.all():
         return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds)
+    # the typical change over the samples, against the RMS one: how broad a change is (seen
+    # from every direction, as a marred groove's scattering, or only in a few mirror
+    # configurations, as a clear coat's highlight gone), whatever share of the texel it covers.
+    # Less each sample's noise (its mean change over the unchanged texels): noise would make a
+    # faint change look broad.
+    noise = 0.0
+    for r0, r1 in strips:
+        m = ~changed[r0:r1]
+        noise = noise + np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))[m].sum(axis=0)
+    noise = noise / max(1, int((~changed).sum()))
+    typical = np.concatenate([np.median(np.maximum(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64)) - noise, 0.0),
+                                        axis=-1) for r0, r1 in strips])
     # unchanged texels that already look like the changed ones' end state are where it spreads from
     new_sum, old_sum = 0.0, 0.0
     for r0, r1 in strips:
@@ -165,11 +189,12 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     # per-region reductions in one pass each (a mask per region would cost regions x texels)
     index = np.arange(1, count + 1)
     radius = np.asarray(ndimage.maximum(d_old, labels, index))
-    thin_shape = radius <= THIN_TEXELS
-    # a thin region grows out of the end state along its length (a narrow front ring), while a
-    # new scratch only crosses an older one here and there: it stays a scratch
-    bordering = np.asarray(ndimage.mean(d_new <= 1.5, labels, index))
-    is_front = (np.asarray(ndimage.minimum(d_new, labels, index)) <= 1.5) & (~thin_shape | (bordering >= FRONT_BORDER))
+    # thin: (nearly) every texel within THIN_TEXELS of the region's border; where scratches
+    # cross, a few texels lie deeper, and they do not make a scratch network a blob
+    thin_shape = np.asarray(ndimage.mean(d_old > THIN_TEXELS, labels, index)) <= DEEP_SHARE
+    # a thin region is scratches even where it runs along old ones: a ring of rust thin enough
+    # to pass for one moves at most two texels, where the timing of a front matters little
+    is_front = (np.asarray(ndimage.minimum(d_new, labels, index)) <= 1.5) & ~thin_shape
     is_thin = ~is_front & thin_shape
     is_nucleus = ~is_front & ~is_thin
     rho_max = float(radius[is_nucleus].max()) if is_nucleus.any() else 1.0
@@ -196,7 +221,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
         rank = np.empty(len(smooth))
         rank[np.argsort(-smooth, kind="stable")] = np.arange(len(smooth))
         onset[m] = (rank + 0.5) / len(smooth)
-        width[m] = MIN_WIDTH
+        width[m] = SCRATCH_WIDTH
     kinds.update(front=int(is_front.sum()), nucleus=int(is_nucleus.sum()), scratch=len(thin))
     return IntervalWarp(onset, width, changed, kinds)
 
@@ -246,12 +271,18 @@ class LazyStep:
         return np.concatenate([_reconstruct(f, rows, self.columns) for f in self.factors], axis=-1)
 
 
-def estimate_warps(factors, seed: int = 0) -> list[np.ndarray]:
+def estimate_warps(factors, seed: int = 0, unmeasured=()) -> list[np.ndarray]:
     """(H, W, 3) maps (onset, width, changed) for every interval of a package's factors
     ([step][channel] ChannelFactors), estimated from the compressed steps themselves, so the
-    warp follows exactly what a renderer shows. Memory: a few scalars per texel, plus two
-    strips of rows (LazyStep)."""
+    warp follows exactly what a renderer shows; `unmeasured` flat (view * L + light) columns
+    are left out. Memory: a few scalars per texel, plus two strips of rows (LazyStep)."""
     v, l = factors[0][0].angular.shape[:2]
-    columns = sample_columns(v, l, seed)
+    columns = measured_columns(sample_columns(v, l, seed), unmeasured)
     steps = [LazyStep(per_channel, columns) for per_channel in factors]
     return [estimate_interval(a, b).maps() for a, b in zip(steps, steps[1:])]
+
+
+def measured_columns(columns: np.ndarray, unmeasured) -> np.ndarray:
+    """`columns` less the unmeasured ones (all of them if none would be left)."""
+    kept = np.setdiff1d(columns, np.asarray(unmeasured, dtype=np.int64))
+    return kept if len(kept) else columns

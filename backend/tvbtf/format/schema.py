@@ -16,9 +16,11 @@ import numpy as np
 from .errors import PackageError
 
 FORMAT_NAME = "tvbtf"
-FORMAT_VERSION = 2  # the newest this reader understands; writers use the oldest that holds the content
+FORMAT_VERSION = 3  # the newest this reader understands; writers use the oldest that holds the content
 # Version 2 adds the optional `time_warp` (per-texel onsets between steps); a package without
-# one is still written as version 1, which every reader since the first understands.
+# one is still written as version 1, which every reader since the first understands. Version 3
+# adds `time_warp.unmeasured_columns` (columns clipped at every exposure for part of the sample,
+# left out of warp estimation); a package without any is still written as version 2.
 TIME_WARP_MODEL = "per-texel-ramp"
 TIME_WARP_DEFINITION = (
     "between steps i and i+1, at fraction tau = (age - age_i) / (age_i+1 - age_i): "
@@ -143,6 +145,9 @@ class Manifest:
     generator: str = ""
     format_version: int = FORMAT_VERSION
     time_warp: tuple[WarpEntry, ...] = ()  # one per interval between steps, or none
+    # flat (view * L + light) columns whose values were not measured everywhere (clipped at
+    # every exposure for some texels in some step): the compression filled them in
+    unmeasured_columns: tuple[int, ...] = ()
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -409,9 +414,10 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
                 f.fail(f"{where}.{role}.path", f"{_show(refs[role].path)} is already used by {other}")
         factors.append(FactorEntry(step, channel, comps, sv, refs["mean"], refs["spatial"], refs["angular"]))
 
-    warps = []
+    warps, unmeasured = [], ()
     if "time_warp" in data:
-        warp = f.obj(data["time_warp"], "time_warp", {"model", "definition", "intervals"})
+        warp = f.obj(data["time_warp"], "time_warp", {"model", "definition", "intervals"},
+                     optional={"unmeasured_columns"} if version >= 3 else set())
         f.const(warp["model"], "time_warp.model", TIME_WARP_MODEL)
         f.text(warp["definition"], "time_warp.definition")
         raw = f.array(warp["intervals"], "time_warp.intervals", MAX_STEPS)
@@ -428,11 +434,18 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
             if other != f"{where}.file":
                 f.fail(f"{where}.file.path", f"{_show(ref.path)} is already used by {other}")
             warps.append(WarpEntry(i, ref))
+        if "unmeasured_columns" in warp:
+            raw = f.array(warp["unmeasured_columns"], "time_warp.unmeasured_columns", len(views) * len(lights))
+            unmeasured = tuple(f.integer(c, f"time_warp.unmeasured_columns[{i}]", 0, len(views) * len(lights) - 1)
+                               for i, c in enumerate(raw))
+            if list(unmeasured) != sorted(set(unmeasured)):
+                f.fail("time_warp.unmeasured_columns", "must be increasing column indices, each once")
 
     return Manifest(
         material_name=name, material_description=description, size_mm=size_mm, resolution=resolution,
         views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
         factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
+        unmeasured_columns=unmeasured,
     )
 
 
@@ -564,7 +577,7 @@ def manifest_to_dict(m: Manifest) -> dict:
 
     doc = {
         "format": FORMAT_NAME,
-        "format_version": 2 if m.time_warp else 1,
+        "format_version": 3 if m.unmeasured_columns else (2 if m.time_warp else 1),
         "generator": m.generator,
         "material": {"name": m.material_name, "description": m.material_description},
         "sample": {"size_mm": [float(s) for s in m.size_mm], "resolution": [int(r) for r in m.resolution]},
@@ -586,4 +599,6 @@ def manifest_to_dict(m: Manifest) -> dict:
     if m.time_warp:
         doc["time_warp"] = {"model": TIME_WARP_MODEL, "definition": TIME_WARP_DEFINITION,
                             "intervals": [{"from_step": w.interval, "file": ref(w.file)} for w in m.time_warp]}
+        if m.unmeasured_columns:
+            doc["time_warp"]["unmeasured_columns"] = [int(c) for c in m.unmeasured_columns]
     return doc
