@@ -94,7 +94,7 @@ def rust_synth(tmp_path_factory):
 
 def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
     """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil
-    (measured 21.7 vs 19.9 dB, SSIM 0.87 vs 0.78, state 82 vs 38 %)."""
+    (measured 22.0 vs 19.9 dB, SSIM 0.86 vs 0.78, state 81 vs 38 %)."""
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "2", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["tau"] == pytest.approx(0.5) and report["changed_fraction"] > 0.3
