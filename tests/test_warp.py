@@ -101,6 +101,12 @@ def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
     assert war["psnr_db"] > lin["psnr_db"] + 1.0
     assert war["ssim"] > lin["ssim"] + 0.05
     assert war["state_accuracy"] > lin["state_accuracy"] + 0.3
+    # 10 min from a clean plate and 40 min: nuclei, fast at first (measured 24.8 vs 24.1 dB,
+    # SSIM 0.934 vs 0.900; state 82 vs 84 %, linear calling every texel "not yet" at tau 0.25)
+    report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "1", "--json", check=True).stdout)
+    lin, war = report["linear"], report["warped"]
+    assert report["regions"]["nucleus"] >= 1
+    assert war["psnr_db"] > lin["psnr_db"] + 0.3 and war["ssim"] > lin["ssim"] + 0.02
 
 
 @pytest.fixture(scope="module")

@@ -20,8 +20,8 @@ Estimated from the two steps alone, from how aging spreads:
   front moving at a uniform pace, onset = d_new / (d_new + d_old), the distances to the
   nearest texel already in the new state and the nearest texel still in the old one;
 - a region with no such neighbour nucleated inside the interval: it grows from its core,
-  onset = 1 - d_old / rho_max (the widest nucleus started at the interval's beginning, all
-  fronts moving at one pace);
+  onset = (1 - d_old / rho_max)^(1 / NUCLEUS_GROWTH) (the widest nucleus started at the
+  interval's beginning, all growing alike, fast at first);
 - a thin region (nearly every texel at most two texels from its border: scratches, crossings
   allowed) appears scratch by scratch, the most weathered first: onsets spread evenly over
   the interval in the order of how broad each texel's change is (its median over the samples,
@@ -46,10 +46,15 @@ from .format.interp import ramp_weight
 
 # How many texels a front's ramp spans: its place half-way through an interval is uncertain by a
 # few texels (fronts slow down or speed up: the simulator's rust grows as (t - t0)^0.7), and a
-# ramp that hedges over that band beats a hard edge in the wrong place (holdouts: 1.5 texels lost
-# to linear on rust 40 min from 10 and 70 in the demo's package, 6 wins on 22 of 25 holdouts)
+# ramp that hedges over that band beats a hard edge in the wrong place (1.5 texels lost to
+# linear on rust 40 min from 10 and 70 in the demo's package; docs/compression.md)
 EDGE_TEXELS = 6.0
 MIN_WIDTH = 0.04
+# Nuclei grow as (t - t0)^alpha, fast at first: growth that diffusion limits slows as the
+# square root of time (the parabolic law of oxide growth). A prior, not fitted: the simulator's
+# rust grows with 0.7; 0.5 against uniform growth (1) turns rust's first interval (nuclei on a
+# clean plate) from a loss to linear into a win on 4 of 5 hold-outs
+NUCLEUS_GROWTH = 0.5
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
@@ -207,7 +212,8 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
         onset[m] = np.clip(np.where(np.isfinite(do) & (do < far), dn / total, dn / dn_max), 0.0, 1.0)
         width[m] = np.clip(EDGE_TEXELS / total, MIN_WIDTH, 1.0)
     m = region(is_nucleus).astype(bool)
-    onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0)
+    # a nucleus reaches the share f of its final radius at interval fraction f^(1 / alpha)
+    onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0) ** (1.0 / NUCLEUS_GROWTH)
     width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
     # scratches one by one, the most weathered first, at onsets spread evenly over the interval
     thin = np.flatnonzero(is_thin)
