@@ -28,13 +28,13 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
 
 
 def test_radiometric_calibration(processed_footage):
-    """Median within 1 %. The worst factors (flashes at 75 degrees) are off by up to ~4 %: there a
+    """Median within 1 %. The worst factors (flashes at 75 degrees) are off by up to ~2.5 %: there a
     3 mm error of the flash's position along its camera's axis (the 0.3 % focal-length
     uncertainty) moves cos(theta_light) of the targets by 2 % (docs/calibration-format.md)."""
     footage, _ = processed_footage
     g = calibration_summary(load_calibration(footage / "calibration.json"), footage)["vs_ground_truth"]
     assert g["radiometric_rel_err_median"] < 0.01
-    assert g["radiometric_rel_err_max"] < 0.05
+    assert g["radiometric_rel_err_max"] < 0.035  # measured 0.024 (0.032 with the targets alone)
 
 
 def test_rectified_hdr_meets_its_accuracy(processed_footage):

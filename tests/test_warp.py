@@ -27,13 +27,19 @@ def test_a_growing_front_is_timed_by_distance():
     # onset rises linearly from the old edge (radius 6) to the new one (18)
     expected = (r[ring] - 6) / 12
     assert np.abs(warp.onset[ring] - expected).mean() < 0.06
-    # half-way through the interval the disc has radius 12 (+- a texel), not a half-dark veil
+    # half-way through the interval the disc has radius 12 (+- a texel), not a half-dark veil:
+    # the ramps hedge (at least 70 % of the interval), so the weight falls with the radius
     w = warp.weight(0.5)
     dark = w > 0.5
     inside = r < 11
     outside = r > 13
     assert dark[ring & inside].all() and not dark[ring & outside].any()
-    assert np.isin(np.round(w[ring & (inside | outside)], 6), [0.0, 1.0]).mean() > 0.6  # mostly settled
+    by_radius = [w[ring & (r >= k) & (r < k + 1)].mean() for k in range(6, 18)]
+    assert np.all(np.diff(by_radius) < 0) and by_radius[0] > 0.85 and by_radius[-1] < 0.15
+    # sharpened to the texel footprint's ramps (1.5 texels of 12), it settles: an edge, not a blend
+    w = warp.weight(0.5, sharpness=6.0)
+    assert dark[ring & inside].all() and not (w > 0.5)[ring & outside].any()
+    assert np.isin(np.round(w[ring & (inside | outside)], 6), [0.0, 1.0]).mean() > 0.6
 
 
 def test_unchanged_texels_stay_linear_and_noise_changes_nothing():
@@ -94,15 +100,15 @@ def rust_synth(tmp_path_factory):
 
 def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
     """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil
-    (measured 22.0 vs 19.9 dB, SSIM 0.86 vs 0.78, state 81 vs 38 %)."""
+    (measured 23.0 vs 19.9 dB, SSIM 0.87 vs 0.78, state 81 vs 38 %)."""
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "2", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["tau"] == pytest.approx(0.5) and report["changed_fraction"] > 0.3
     assert war["psnr_db"] > lin["psnr_db"] + 1.0
     assert war["ssim"] > lin["ssim"] + 0.05
     assert war["state_accuracy"] > lin["state_accuracy"] + 0.3
-    # 10 min from a clean plate and 40 min: nuclei, fast at first (measured 24.8 vs 24.1 dB,
-    # SSIM 0.934 vs 0.900; state 82 vs 84 %, linear calling every texel "not yet" at tau 0.25)
+    # 10 min from a clean plate and 40 min: nuclei, fast at first (measured 25.2 vs 24.1 dB,
+    # SSIM 0.932 vs 0.900; state 80 vs 84 %, linear calling every texel "not yet" at tau 0.25)
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "1", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["regions"]["nucleus"] >= 1

@@ -104,6 +104,28 @@ class Holder:
     targets: list[Target] = field(default_factory=lambda: [
         Target(0.05, (0.0, 38.0)), Target(0.2, (38.0, 0.0)), Target(0.5, (0.0, -38.0)), Target(0.9, (-38.0, 0.0))])
 
+    def frame_tiles_mm(self, tile_mm: float = 6.0, margin_mm: float = 1.5) -> list[tuple[float, float, float, float]]:
+        """(x0, y0, x1, y1) squares of bare frame on a grid of `tile_mm`, at least `margin_mm`
+        from the window, the markers, the targets and the frame's edge: uniform regions besides
+        the targets, on which the exposure levels of a shot are compared (tvbtf.hdr)."""
+        e, window = self.extent_mm / 2 - margin_mm, self.window_mm[0] / 2
+        n = int(self.extent_mm // tile_mm)
+        start = -n * tile_mm / 2
+        keep_out = [(0.0, 0.0, window)] + [(*m.centre_mm, self.marker_size_mm / 2) for m in self.markers] \
+            + [(*t.centre_mm, self.target_size_mm / 2) for t in self.targets]
+        tiles = []
+        for i in range(n):
+            for j in range(n):
+                x0, y0 = max(start + i * tile_mm, -e), max(start + j * tile_mm, -e)
+                x1, y1 = min(start + (i + 1) * tile_mm, e), min(start + (j + 1) * tile_mm, e)
+                if min(x1 - x0, y1 - y0) < tile_mm / 2:
+                    continue
+                if any(x1 > cx - half - margin_mm and x0 < cx + half + margin_mm and
+                       y1 > cy - half - margin_mm and y0 < cy + half + margin_mm for cx, cy, half in keep_out):
+                    continue
+                tiles.append((x0, y0, x1, y1))
+        return tiles
+
     def marker_corners_mm(self, marker: Marker) -> np.ndarray:
         """(4, 2) outer corners in ArUco order: top-left, top-right, bottom-right, bottom-left."""
         h = self.marker_size_mm / 2

@@ -32,7 +32,8 @@ import numpy as np
 from . import __version__
 from .atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
-    CALIBRATION_NAME, Calibration, distort_pixels, load_calibration, locate_holder, read_bracket, target_mask,
+    CALIBRATION_NAME, Calibration, distort_pixels, exposure_regions, load_calibration, locate_holder, read_bracket,
+    target_mask,
 )
 from .footage import Footage, load_footage
 from .format.errors import TvbtfError
@@ -125,6 +126,11 @@ class StepCamera:
     def target_masks(self) -> list[np.ndarray]:
         return target_mask(self.footage, self.H, self.K, self.dist)
 
+    @cached_property
+    def exposure_masks(self) -> list[np.ndarray]:
+        """The targets and the bare frame's tiles, where the exposure levels are compared."""
+        return exposure_regions(self.footage, self.H, self.K, self.dist)
+
     @property
     def K(self):
         return np.array(self.calibration.cameras[self.cam].K)
@@ -154,7 +160,7 @@ class StepCamera:
         levels = read_bracket(f, self.step, light, self.cam)
         masks = self.target_masks
         nominal = np.array([e.nominal_factor for e in f.exposures])
-        factors = measure_exposure_factors(levels, f.sensor, masks, nominal)
+        factors = measure_exposure_factors(levels, f.sensor, self.exposure_masks, nominal)
         merged = merge_bracket(levels, f.sensor, factors)
         rgb, valid = merged.demosaic()
         key = (points_mm.shape, points_mm.tobytes())

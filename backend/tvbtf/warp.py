@@ -31,9 +31,9 @@ Estimated from the two steps alone, from how aging spreads:
   clear coat's highlight away. Per texel, not per region: scratches that cross or run side by
   side form one region but appeared apart. A thin region stays scratches where it runs along
   old ones.
-Widths: fronts and nuclei span EDGE_TEXELS of their travel, scratches SCRATCH_WIDTH of the
-interval (both hedge where the estimate is least sure), at least MIN_WIDTH; `sharpness`
-divides them.
+Widths: fronts and nuclei the time they take to cross the edge blur of a texel (EDGE_TEXELS),
+but at least FRONT_WIDTH of the interval, scratches SCRATCH_WIDTH (both hedge where the
+estimate is least sure); `sharpness` divides them.
 """
 
 from __future__ import annotations
@@ -44,16 +44,18 @@ import numpy as np
 
 from .format.interp import ramp_weight
 
-# How many texels a front's ramp spans: its place half-way through an interval is uncertain by a
-# few texels (fronts slow down or speed up: the simulator's rust grows as (t - t0)^0.7), and a
-# ramp that hedges over that band beats a hard edge in the wrong place (1.5 texels lost to
-# linear on rust 40 min from 10 and 70 in the demo's package; docs/compression.md)
-EDGE_TEXELS = 6.0
+EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
+# A front's or nucleus's ramp spans at least this share of the interval: when it passes a texel
+# is uncertain (fronts slow down or speed up, nuclei start at unknown times), and a ramp that
+# hedges beats a hard edge in the wrong place. Over 25 hold-outs (docs/compression.md) a
+# minimum of 0.3 / 0.5 / 0.7 lost to linear on PSNR in 6 / 2 / 0; a width in texels (6 / front
+# travel) instead made a coarse package's warp nearly linear.
+FRONT_WIDTH = 0.7
 MIN_WIDTH = 0.04
 # Nuclei grow as (t - t0)^alpha, fast at first: growth that diffusion limits slows as the
 # square root of time (the parabolic law of oxide growth). A prior, not fitted: the simulator's
-# rust grows with 0.7; 0.5 against uniform growth (1) turns rust's first interval (nuclei on a
-# clean plate) from a loss to linear into a win on 4 of 5 hold-outs
+# rust grows with 0.7. On rust's first interval (nuclei on a clean plate) uniform growth (1) lost
+# to linear on PSNR in 3 of 5 hold-outs (by up to 0.2 dB); 0.5 wins all 5 (docs/compression.md)
 NUCLEUS_GROWTH = 0.5
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
@@ -210,11 +212,11 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
         total = dn + do
         dn_max = region(np.asarray(ndimage.maximum(d_new, labels, index)))[m]
         onset[m] = np.clip(np.where(np.isfinite(do) & (do < far), dn / total, dn / dn_max), 0.0, 1.0)
-        width[m] = np.clip(EDGE_TEXELS / total, MIN_WIDTH, 1.0)
+        width[m] = np.clip(EDGE_TEXELS / total, FRONT_WIDTH, 1.0)
     m = region(is_nucleus).astype(bool)
     # a nucleus reaches the share f of its final radius at interval fraction f^(1 / alpha)
     onset[m] = np.clip(1.0 - d_old[m] / rho_max, 0.0, 1.0) ** (1.0 / NUCLEUS_GROWTH)
-    width[m] = np.clip(EDGE_TEXELS / rho_max, MIN_WIDTH, 1.0)
+    width[m] = np.clip(EDGE_TEXELS / rho_max, FRONT_WIDTH, 1.0)
     # scratches one by one, the most weathered first, at onsets spread evenly over the interval
     thin = np.flatnonzero(is_thin)
     if len(thin):
