@@ -188,10 +188,12 @@ def target_mask(footage: Footage, H: np.ndarray, K: np.ndarray, dist: np.ndarray
 
 
 def exposure_regions(footage: Footage, H: np.ndarray, K: np.ndarray, dist: np.ndarray) -> list[np.ndarray]:
-    """Raw-pixel masks of the uniform regions the exposure levels are compared on: the targets
-    and tiles of bare frame. The frame has about 20 times the targets' area, which halves the
-    error of the measured exposure factors (median 0.25 -> 0.09 %, worst 1.6 -> 0.66 %)."""
-    return target_mask(footage, H, K, dist) + _rect_masks(footage, H, K, dist, footage.holder.frame_tiles_mm())
+    """Flat raw-pixel indices of the uniform regions the exposure levels are compared on: the
+    targets and tiles of bare frame. The frame has about 20 times the targets' area, which halves
+    the error of the measured exposure factors (median 0.25 -> 0.09 %, worst 1.6 -> 0.66 %).
+    Indices, not masks: 52 full-frame masks would cost 15 x the reading of a shot's values."""
+    masks = target_mask(footage, H, K, dist) + _rect_masks(footage, H, K, dist, footage.holder.frame_tiles_mm())
+    return [np.flatnonzero(m) for m in masks]
 
 
 def _rect_masks(footage: Footage, H, K, dist, rects) -> list[np.ndarray]:

@@ -84,17 +84,27 @@ def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: 
     A region takes part in a pair of levels when it is wholly unclipped in both and its mean in
     the shorter one is above `min_mean_dn`. The choice is made per region, never per pixel:
     selecting pixels by their noisy values would bias the ratio. Where no region qualifies the
-    nominal ratio is used. levels: (E) mosaics in DN above black; regions: boolean masks."""
+    nominal ratio is used. levels: (E) mosaics in DN above black; regions: boolean masks or
+    flat pixel indices (faster for many small regions)."""
     clip = clip_threshold(sensor)
     factors = np.ones(len(levels))
+    # every region's pixels gathered once per level, reduced per region (52 regions one by one
+    # cost 5 x the rest of the measurement)
+    indices = [np.flatnonzero(r) if r.dtype == bool else np.asarray(r, dtype=np.int64) for r in regions]
+    indices = [i for i in indices if i.size]
+    if not indices:
+        return np.concatenate([[1.0], np.asarray(nominal[1:], np.float64) / np.asarray(nominal[:-1], np.float64)]).cumprod()
+    starts = np.cumsum([0] + [i.size for i in indices[:-1]])
+    sizes = np.array([i.size for i in indices])
+    flat = np.concatenate(indices)
+    stats = []
+    for level in levels:
+        v = np.asarray(level).ravel()[flat].astype(np.float64)
+        stats.append((np.maximum.reduceat(v, starts), np.add.reduceat(v, starts)))
     for k in range(1, len(levels)):
-        lo_sum = hi_sum = 0.0
-        for region in regions:
-            lo, hi = levels[k - 1][region], levels[k][region]
-            if lo.size and hi.max() < clip and lo.max() < clip and lo.mean() > min_mean_dn:
-                lo_sum += float(lo.sum())
-                hi_sum += float(hi.sum())
-        ratio = hi_sum / lo_sum if lo_sum > 0 else nominal[k] / nominal[k - 1]
+        (lo_max, lo_sum), (hi_max, hi_sum) = stats[k - 1], stats[k]
+        ok = (hi_max < clip) & (lo_max < clip) & (lo_sum / sizes > min_mean_dn)
+        ratio = hi_sum[ok].sum() / lo_sum[ok].sum() if ok.any() and lo_sum[ok].sum() > 0 else nominal[k] / nominal[k - 1]
         factors[k] = factors[k - 1] * ratio
     return factors
 

@@ -128,7 +128,8 @@ class StepCamera:
 
     @cached_property
     def exposure_masks(self) -> list[np.ndarray]:
-        """The targets and the bare frame's tiles, where the exposure levels are compared."""
+        """The targets and the bare frame's tiles (flat raw-pixel indices), where the exposure
+        levels are compared."""
         return exposure_regions(self.footage, self.H, self.K, self.dist)
 
     @property
