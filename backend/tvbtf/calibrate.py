@@ -270,12 +270,11 @@ def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.nda
 # ----------------------------------------------------------------------------- radiometry
 
 
-def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.ndarray],
-                    regions: list[np.ndarray] | None = None):
+def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.ndarray], regions: list[np.ndarray]):
     """Per target (T, 3) mean level-0 DN of the HDR-merged shot, and the exposure factors used,
-    measured on `regions` (exposure_regions; default: the targets alone)."""
+    measured on `regions` (exposure_regions)."""
     nominal = np.array([e.nominal_factor for e in footage.exposures])
-    factors = measure_exposure_factors(levels, footage.sensor, masks if regions is None else regions, nominal)
+    factors = measure_exposure_factors(levels, footage.sensor, regions, nominal)
     merged = merge_bracket(levels, footage.sensor, factors)
     h, w = merged.mosaic.shape
     from .hdr import bayer_masks

@@ -92,15 +92,14 @@ def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: 
     # cost 5 x the rest of the measurement)
     indices = [np.flatnonzero(r) if r.dtype == bool else np.asarray(r, dtype=np.int64) for r in regions]
     indices = [i for i in indices if i.size]
-    if not indices:
-        return np.concatenate([[1.0], np.asarray(nominal[1:], np.float64) / np.asarray(nominal[:-1], np.float64)]).cumprod()
-    starts = np.cumsum([0] + [i.size for i in indices[:-1]])
-    sizes = np.array([i.size for i in indices])
-    flat = np.concatenate(indices)
+    sizes = np.array([i.size for i in indices], dtype=np.int64)
+    starts = np.cumsum(sizes) - sizes
+    flat = np.concatenate(indices) if indices else np.zeros(0, np.int64)
     stats = []
     for level in levels:
         v = np.asarray(level).ravel()[flat].astype(np.float64)
-        stats.append((np.maximum.reduceat(v, starts), np.add.reduceat(v, starts)))
+        # (no region: empty statistics, so every pair takes the nominal ratio below)
+        stats.append((np.maximum.reduceat(v, starts), np.add.reduceat(v, starts)) if indices else (v, v))
     for k in range(1, len(levels)):
         (lo_max, lo_sum), (hi_max, hi_sum) = stats[k - 1], stats[k]
         ok = (hi_max < clip) & (lo_max < clip) & (lo_sum / sizes > min_mean_dn)

@@ -127,7 +127,7 @@ class StepCamera:
         return target_mask(self.footage, self.H, self.K, self.dist)
 
     @cached_property
-    def exposure_masks(self) -> list[np.ndarray]:
+    def exposure_pixels(self) -> list[np.ndarray]:
         """The targets and the bare frame's tiles (flat raw-pixel indices), where the exposure
         levels are compared."""
         return exposure_regions(self.footage, self.H, self.K, self.dist)
@@ -161,7 +161,7 @@ class StepCamera:
         levels = read_bracket(f, self.step, light, self.cam)
         masks = self.target_masks
         nominal = np.array([e.nominal_factor for e in f.exposures])
-        factors = measure_exposure_factors(levels, f.sensor, self.exposure_masks, nominal)
+        factors = measure_exposure_factors(levels, f.sensor, self.exposure_pixels, nominal)
         merged = merge_bracket(levels, f.sensor, factors)
         rgb, valid = merged.demosaic()
         key = (points_mm.shape, points_mm.tobytes())

@@ -141,7 +141,21 @@ def change_threshold(change: np.ndarray) -> float:
     # crisp; with capture noise that took in every texel next to a scratch: the demo's car paint
     # found 45 % of its texels changing instead of 21 %)
     return max(otsu, floor)
-    return threshold
+
+
+def _typical_change(a, b, strips, changed: np.ndarray) -> np.ndarray:
+    """(H, W) the typical change over the samples, to set against the RMS one: how broad a
+    change is (seen from every direction, as a marred groove's scattering, or only in a few
+    mirror configurations, as a clear coat's highlight gone), whatever share of the texel it
+    covers. Less each sample's noise (its mean change over the unchanged texels): noise would
+    make a faint change look broad. Two more passes over the steps: only scratches need it."""
+    noise = 0.0
+    for r0, r1 in strips:
+        m = ~changed[r0:r1]
+        noise = noise + np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))[m].sum(axis=0)
+    noise = noise / max(1, int((~changed).sum()))
+    return np.concatenate([np.median(np.maximum(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))
+                                                - noise, 0.0), axis=-1) for r0, r1 in strips])
 
 
 def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
@@ -162,18 +176,6 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     kinds = {"front": 0, "nucleus": 0, "scratch": 0}
     if not changed.any() or changed.all():
         return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds)
-    # the typical change over the samples, against the RMS one: how broad a change is (seen
-    # from every direction, as a marred groove's scattering, or only in a few mirror
-    # configurations, as a clear coat's highlight gone), whatever share of the texel it covers.
-    # Less each sample's noise (its mean change over the unchanged texels): noise would make a
-    # faint change look broad.
-    noise = 0.0
-    for r0, r1 in strips:
-        m = ~changed[r0:r1]
-        noise = noise + np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))[m].sum(axis=0)
-    noise = noise / max(1, int((~changed).sum()))
-    typical = np.concatenate([np.median(np.maximum(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64)) - noise, 0.0),
-                                        axis=-1) for r0, r1 in strips])
     # unchanged texels that already look like the changed ones' end state are where it spreads from
     new_sum, old_sum = 0.0, 0.0
     for r0, r1 in strips:
@@ -221,7 +223,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     thin = np.flatnonzero(is_thin)
     if len(thin):
         m = region(is_thin).astype(bool)
-        texel_broad = typical / np.maximum(change, 1e-12)
+        texel_broad = _typical_change(a, b, strips, changed) / np.maximum(change, 1e-12)
         # averaged over each texel's scratch neighbours (3 x 3): one texel's median is noisy
         num = ndimage.uniform_filter(np.where(m, texel_broad, 0.0), 3, mode="wrap")
         den = ndimage.uniform_filter(m.astype(np.float64), 3, mode="wrap")
