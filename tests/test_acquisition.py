@@ -28,13 +28,19 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
 
 
 def test_radiometric_calibration(processed_footage):
-    """Median within 1 %. The worst factors (flashes at 75 degrees) are off by up to ~2.5 %: there a
-    3 mm error of the flash's position along its camera's axis (the 0.3 % focal-length
-    uncertainty) moves cos(theta_light) of the targets by 2 % (docs/calibration-format.md)."""
+    """What the factors promise, a Lambertian of albedo a on the sample reading a, within 1 % for
+    every camera, flash and channel (measured 0.43 % on seed 0; 1.6 % with per-pair factors).
+    The bare factor also carries each flash's distance error (twice the focal length's, up to
+    0.4 %), which the falloff takes back on the sample: it may be off by more."""
     footage, _ = processed_footage
-    g = calibration_summary(load_calibration(footage / "calibration.json"), footage)["vs_ground_truth"]
-    assert g["radiometric_rel_err_median"] < 0.01
-    assert g["radiometric_rel_err_max"] < 0.035  # measured 0.024 (0.032 with the targets alone)
+    s = calibration_summary(load_calibration(footage / "calibration.json"), footage)
+    g = s["vs_ground_truth"]
+    assert s["radiometric_model"] == "separable"
+    assert g["radiometric_rel_err_max"] < 0.01, g
+    assert g["radiometric_rel_err_median"] < 0.003, g
+    assert g["radiometric_factor_rel_err_max"] < 0.02, g  # measured 0.011 (0.024 per pair)
+    # the separable model describes the simulated dome: the measured factors scatter about it by noise
+    assert s["measured_vs_factors_rel_rms"] < 0.005, s
 
 
 def test_rectified_hdr_meets_its_accuracy(processed_footage):

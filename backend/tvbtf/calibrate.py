@@ -13,7 +13,9 @@ Per camera:
 3. Radiometric factors per camera and flash: every step-0 shot is HDR-merged and the four
    reflectance targets' readings are fitted by albedo * cos(theta_light) * falloff, so that
    a Lambertian surface of albedo a reads a (in relative units: a white Lambertian facing the
-   flash at the dome radius reads 1).
+   flash at the dome radius reads 1). A factor is a camera's gain times a flash's output, per
+   channel, so the (camera, flash) table is fitted by that product (robustly, in logs): each
+   factor then rests on every shot of its camera and of its flash, not on one shot's targets.
 
 The result is `calibration.json` (docs/calibration-format.md).
 """
@@ -42,6 +44,9 @@ CALIBRATION_NAME = "calibration.json"
 MAX_RMS_PX = 0.5
 MIN_POSES = 4
 MIN_ECC = 0.8
+# A (camera, flash) factor this far (log) from the separable fit, in robust standard deviations,
+# is a bad reading (a glint on a target, a shadow) and is left out of the fit.
+SEPARABLE_OUTLIER_SIGMAS = 4.0
 
 
 @dataclass
@@ -71,6 +76,8 @@ class Calibration:
     flash_positions_m: np.ndarray  # (flashes, 3) in the dome frame
     reference_distance_m: float
     generator: str = ""
+    measured: np.ndarray | None = None  # per-pair factors from each shot's targets alone
+    model: str = "per-pair"  # "separable" (camera gain x flash output) or "per-pair"
 
     def to_dict(self) -> dict:
         return {
@@ -82,7 +89,10 @@ class Calibration:
             "radiometric": {
                 "meaning": "per camera, flash and RGB channel: raw digital numbers above black, at exposure level 0, "
                            "that a white Lambertian facing the flash at reference_distance_m would give",
+                "model": self.model,
                 "factors": self.radiometric.tolist(),
+                **({"measured_factors": self.measured.tolist(), **separable_residual(self.measured, self.radiometric)}
+                   if self.measured is not None else {}),
             },
         }
 
@@ -108,8 +118,13 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     radiometric = np.asarray(d["radiometric"]["factors"], dtype=np.float64)
     if radiometric.shape != (len(cams), len(d["flash_positions_m"]), 3) or not np.isfinite(radiometric).all():
         raise TvbtfError(path, "radiometric.factors has the wrong shape or non-finite values")
+    measured = d["radiometric"].get("measured_factors")
+    measured = None if measured is None else np.asarray(measured, dtype=np.float64)
+    if measured is not None and (measured.shape != radiometric.shape or not np.isfinite(measured).all()):
+        raise TvbtfError(path, "radiometric.measured_factors has the wrong shape or non-finite values")
     return Calibration(cams, radiometric, np.asarray(d["flash_positions_m"], dtype=np.float64),
-                       float(d["reference_distance_m"]), d.get("generator", ""))
+                       float(d["reference_distance_m"]), d.get("generator", ""), measured,
+                       d["radiometric"].get("model", "per-pair"))
 
 
 # ----------------------------------------------------------------------------- intrinsics
@@ -309,6 +324,51 @@ def radiometric_factors(footage: Footage, cam: int, cal: CameraCalibration, flas
     return out
 
 
+def separable_factors(measured: np.ndarray) -> np.ndarray:
+    """Fit the (cameras, flashes, 3) factor table by gain[camera] * output[flash] per channel.
+
+    In logs the product is a two-way additive table: a median polish first (robust to a bad
+    shot), then the pairs within SEPARABLE_OUTLIER_SIGMAS of it are refitted in least squares
+    (row and column means, which average the readings' noise over 25-151 shots). Zero rows
+    (refused cameras) stay zero; fewer than two cameras or flashes keep the table as measured."""
+    good = (measured > 0).all(axis=(1, 2))
+    if good.sum() < 2 or measured.shape[1] < 2:
+        return measured.copy()
+    L = np.log(measured[good])  # (cameras, flashes, 3)
+    keep = np.ones(L.shape, bool)
+    for robust in (True, False):
+        a = np.zeros((L.shape[0], 1, 3))
+        b = np.zeros((1, L.shape[1], 3))
+        for _ in range(30):
+            res = np.where(keep, L - b, np.nan)
+            a = (np.nanmedian(res, axis=1) if robust else np.nanmean(res, axis=1))[:, None, :]
+            res = np.where(keep, L - a, np.nan)
+            b_new = (np.nanmedian(res, axis=0) if robust else np.nanmean(res, axis=0))[None, :, :]
+            if np.abs(b_new - b).max() < 1e-10:
+                b = b_new
+                break
+            b = b_new
+        if robust:
+            res = L - a - b
+            scale = 1.4826 * np.median(np.abs(res), axis=(0, 1), keepdims=True)
+            keep = np.abs(res) <= SEPARABLE_OUTLIER_SIGMAS * np.maximum(scale, 1e-6)
+    out = np.zeros_like(measured)
+    out[good] = np.exp(a + b)
+    return out
+
+
+def separable_residual(measured: np.ndarray, fitted: np.ndarray) -> dict:
+    """How far the measured factors lie from the fitted ones (relative): the separable model's check."""
+    good = (measured > 0).all(axis=(1, 2)) & (fitted > 0).all(axis=(1, 2))
+    if not good.any():
+        return {}
+    r = measured[good] / fitted[good] - 1
+    worst = np.unravel_index(np.argmax(np.abs(r)), r.shape)
+    return {"measured_vs_factors_rel_rms": float(np.sqrt(np.mean(r ** 2))),
+            "measured_vs_factors_rel_max": float(np.abs(r).max()),
+            "measured_vs_factors_worst": {"camera": int(np.flatnonzero(good)[worst[0]]), "flash": int(worst[1])}}
+
+
 # ----------------------------------------------------------------------------- driver
 
 
@@ -345,8 +405,12 @@ def _map(fn, items, workers: int, root: str, progress=None):
 
 
 def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = None, workers: int = 0,
-              skip_bad: bool = False, progress=None) -> Calibration:
-    """Calibrate the dome from its footage and write calibration.json (default: into the footage folder)."""
+              skip_bad: bool = False, progress=None, per_pair: bool = False) -> Calibration:
+    """Calibrate the dome from its footage and write calibration.json (default: into the footage folder).
+
+    per_pair keeps each (camera, flash) factor as its shot's targets give it, for a dome whose
+    flashes differ in spectrum so much that gain x output does not describe it (the separable
+    fit's residual, in calibration.json, says whether it does)."""
     footage = load_footage(footage_dir)
     root = str(footage.root)
     out = Path(out) if out else footage.root / CALIBRATION_NAME
@@ -369,8 +433,11 @@ def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = No
     for cam, factors in _map(_radiometric_task, [(c.id, c.__dict__, flash_positions.tolist()) for c in good],
                              workers, root, step):
         radiometric[cam] = factors
-    radiometric = np.nan_to_num(radiometric, nan=0.0)
-    cal = Calibration(cams, radiometric, flash_positions, footage.dome_radius_m, f"tvbtf {__version__} calibrate")
+    measured = np.nan_to_num(radiometric, nan=0.0)
+    model = "per-pair" if per_pair else "separable"
+    factors = measured if per_pair else separable_factors(measured)
+    cal = Calibration(cams, factors, flash_positions, footage.dome_radius_m, f"tvbtf {__version__} calibrate",
+                      measured, model)
     cal.save(out)
     return cal
 
@@ -384,6 +451,8 @@ def calibration_summary(cal: Calibration, footage_dir: str | os.PathLike) -> dic
         "reprojection_rms_px_mean": float(np.mean([c.rms_px for c in good])) if good else None,
         "reprojection_rms_px_max": float(np.max([c.rms_px for c in good])) if good else None,
         "holder_ecc_min": float(np.min([c.holder_ecc for c in good])) if good else None,
+        "radiometric_model": cal.model,
+        **(separable_residual(cal.measured, cal.radiometric) if cal.measured is not None else {}),
     }
     truth_path = Path(footage_dir) / "ground_truth" / "truth.json"
     if truth_path.is_file() and good:
@@ -392,14 +461,29 @@ def calibration_summary(cal: Calibration, footage_dir: str | os.PathLike) -> dic
 
 
 def compare_with_truth(cal: Calibration, footage_dir) -> dict:
+    """Calibration against the simulator's truth.
+
+    radiometric_rel_err_*: what the factors promise, a Lambertian of albedo a on the sample
+    reading a, checked: factor x cos x falloff from the calibrated flash position against the
+    true flash's output x cos x falloff, over a 5 x 5 grid of the sample window, per camera,
+    flash and channel. radiometric_factor_rel_err_*: the bare factor against the true gain x
+    output; it also carries the flash's distance error (2 x the focal length's), which the
+    falloff term takes back on the sample."""
     from .simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
 
     footage = load_footage(footage_dir)
     gt = load_ground_truth(footage_dir)
     t = gt.truth
     geo = gt.geometry(0)
-    f_err, pp_err, rot_err, pos_err, rad_err = [], [], [], [], []
+    f_err, pp_err, rot_err, pos_err, rad_err, read_err = [], [], [], [], [], []
     dn_per_e = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
+    # true flash positions in the dome frame (the holder's at step 0)
+    true_flash = (np.asarray(t.flash_position_m) - np.asarray(geo.holder_t)) @ np.asarray(geo.holder_R)
+    half = np.asarray(footage.holder.sample_mm) / 2
+    gx, gy = np.meshgrid(np.linspace(-half[0], half[0], 5), np.linspace(-half[1], half[1], 5))
+    eye = np.eye(3), np.zeros(3)
+    shade = np.array([[shading_function(p, *eye, cal.reference_distance_m)(gx.ravel(), gy.ravel())
+                       for p in positions] for positions in (cal.flash_positions_m, true_flash)])
     for c in cal.cameras:
         if c.refused:
             continue
@@ -416,6 +500,10 @@ def compare_with_truth(cal: Calibration, footage_dir) -> dict:
         true_f = (ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
                   * np.array(t.flash_power)[:, None] * dn_per_e)
         rad_err.extend(np.abs(cal.radiometric[c.id] / true_f - 1).ravel().tolist())
+        ratio = (cal.radiometric[c.id][:, None, :] * shade[0][:, :, None]) / (true_f[:, None, :] * shade[1][:, :, None])
+        read_err.extend(np.abs(ratio - 1).max(axis=1).ravel().tolist())
     return {"focal_rel_err_max": max(f_err), "principal_point_err_px_max": max(pp_err),
             "rotation_err_deg_max": max(rot_err), "position_err_mm_max": max(pos_err),
-            "radiometric_rel_err_max": max(rad_err), "radiometric_rel_err_median": float(np.median(rad_err))}
+            "radiometric_rel_err_max": max(read_err), "radiometric_rel_err_median": float(np.median(read_err)),
+            "radiometric_factor_rel_err_max": max(rad_err),
+            "radiometric_factor_rel_err_median": float(np.median(rad_err))}

@@ -306,6 +306,8 @@ def calibrate(
     out: Optional[Path] = typer.Option(None, help="Where to write calibration.json [default: FOOTAGE/calibration.json]."),
     workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
     skip_bad: bool = typer.Option(False, help="Record cameras that cannot be calibrated instead of stopping."),
+    per_pair_factors: bool = typer.Option(False, help="Keep each (camera, flash) radiometric factor as its shot's "
+                                          "targets give it, instead of fitting camera gain x flash output."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
 ):
     """Calibrate the dome: intrinsics (Zhang, zoom carry), extrinsics (holder markers), radiometry (targets)."""
@@ -317,7 +319,8 @@ def calibrate(
     n = len(load_footage(footage).cameras)
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("calibrating cameras", total=2 * n)
-        cal = run(footage, out, workers=workers, skip_bad=skip_bad, progress=lambda k: progress.advance(task, k))
+        cal = run(footage, out, workers=workers, skip_bad=skip_bad, progress=lambda k: progress.advance(task, k),
+                  per_pair=per_pair_factors)
     summary = calibration_summary(cal, footage)
     if as_json:
         print(json.dumps(summary, indent=1))
