@@ -41,3 +41,55 @@ def test_frame_tiles_are_bare_frame():
         X, Y = np.meshgrid(np.linspace(x0 - 1.45, x1 + 1.45, 25), np.linspace(y0 - 1.45, y1 + 1.45, 25))
         albedo, window = scene.albedo(np.stack([X.ravel(), Y.ravel()], 1))
         assert not window.any() and np.all(albedo == holder.frame_albedo)
+
+
+def _rendered_holder(R, t_m, K, dist, gain=(900.0, 1000.0, 700.0), seed=0):
+    """The holder as a camera records it: albedo integrated over each raw pixel (the simulator's
+    integrate_pixels), one gain per Bayer channel, shot noise of a few hundred electrons."""
+    from tvbtf.geometry import intersect_plane, pixel_rays
+    from tvbtf.simulate import integrate_pixels, pixel_corner_grid
+
+    w, h = 320, 240
+    scene = HolderScene(Holder())
+    origin, dirs = pixel_rays(pixel_corner_grid(w, h), R, t_m, K, dist)
+    points, hit = intersect_plane(origin, dirs, np.zeros(3), np.array([0, 0, 1.0]))
+    corners_mm = np.nan_to_num(points[:, :2] * 1000.0, nan=1e6)
+    rng = np.random.default_rng(seed)
+    albedo = integrate_pixels(corners_mm, hit, lambda p: scene.albedo(p)[0], w, h, rng).reshape(h, w)
+    channel = np.zeros((h, w), int)
+    channel[0::2, 1::2] = channel[1::2, 0::2] = 1
+    channel[1::2, 1::2] = 2
+    mosaic = albedo * np.asarray(gain)[channel]
+    return mosaic + rng.normal(0, 1, mosaic.shape) * np.sqrt(np.maximum(mosaic, 0) * 0.4 + 4.0)
+
+
+def test_marker_fit_finds_the_markers_in_the_raw_mosaic():
+    """From a start 0.6 px off, the fit puts the marker corners within 0.05 px of the truth
+    (measured 0.008 and 0.029 px), at a frontal view with strong barrel distortion and at a
+    grazing (70 degree) view."""
+    import cv2
+
+    from tvbtf.geometry import look_at, project
+    from tvbtf.holder import MarkerModel, holder_homography
+
+    holder = Holder()
+    K = np.array([[1526.0, 0, 161.3], [0, 1526.0, 118.2], [0, 0, 1]])
+    corners_mm = np.concatenate([holder.marker_corners_mm(m) for m in holder.markers])
+    for theta, dist in ((0.0, np.array([-0.35, 0.1, 2e-4, -1e-4, 0.0])), (70.0, np.array([-0.2, 0.0, 0, 0, 0.0]))):
+        a = np.radians(theta)
+        pos = 0.65 * np.array([np.sin(a) * np.cos(0.7), np.sin(a) * np.sin(0.7), np.cos(a)])
+        R = look_at(pos)
+        t = -R @ pos
+        mosaic = _rendered_holder(R, t, K, dist)
+        truth_px = project(np.concatenate([corners_mm / 1000.0, np.zeros((16, 1))], 1), R, t, K, dist)
+        H_true = holder_homography(K, R, t)
+        H_start = np.array([[1, 0, 0.5], [0, 1, -0.35], [0, 0, 1.0]]) @ H_true
+        model = MarkerModel(mosaic, np.ones_like(mosaic), H_start, K, dist, holder)
+        H, info = model.fit()
+        assert info["refined"], info
+        und = cv2.perspectiveTransform(corners_mm.reshape(-1, 1, 2), H).reshape(-1, 2)
+        n = (und - K[:2, 2]) / K[0, 0]
+        found, _ = cv2.projectPoints(np.concatenate([n, np.ones((16, 1))], 1).reshape(-1, 1, 3), np.zeros(3),
+                                     np.zeros(3), K, dist)
+        err = np.linalg.norm(found.reshape(-1, 2) - truth_px, axis=1).max()
+        assert err < 0.05, (theta, err)

@@ -278,3 +278,28 @@ def test_an_interrupted_simulation_resumes_to_the_same_bytes(tmp_path):
     simulate(part, config)
     a, b = _digest(whole), _digest(part)
     assert a == b
+
+
+def test_pixels_integrate_sharp_edges_over_their_area():
+    """A pixel reads the share of its area on each side of an edge, wherever the edge lies in it:
+    a disc's centroid (an LED) and an edge aligned with the pixel rows (a marker seen square on)
+    land where they are, not on the sample grid (2 x 2 point samples moved them by up to 0.25 px)."""
+    from tvbtf.simulate import integrate_pixels, pixel_corner_grid
+
+    w = h = 24
+    corners = pixel_corner_grid(w, h)
+    valid = np.ones(len(corners), bool)
+    rng = np.random.default_rng(0)
+    ys, xs = np.mgrid[0:h, 0:w]
+    for x0 in (10.0, 10.13, 10.26, 10.41):
+        # the half plane x < x0: column 10 (spanning 9.5 .. 10.5) is covered by x0 - 9.5
+        img = integrate_pixels(corners, valid, lambda p: (p[:, 0] < x0).astype(float), w, h, rng).reshape(h, w)
+        assert np.allclose(img[:, :10], 1) and np.allclose(img[:, 11:], 0)
+        assert abs(img[:, 10].mean() - (x0 - 9.5)) < 0.01
+        assert np.abs(img[:, 10] - (x0 - 9.5)).max() < 0.05
+    for cx, cy in ((11.0, 12.0), (11.2, 12.37), (11.45, 11.9)):
+        disc = lambda p: ((p[:, 0] - cx) ** 2 + (p[:, 1] - cy) ** 2 <= 3.1 ** 2).astype(float)
+        img = integrate_pixels(corners, valid, disc, w, h, rng).reshape(h, w)
+        assert abs(img.sum() - np.pi * 3.1 ** 2) < 0.15
+        centroid = np.array([(img * xs).sum(), (img * ys).sum()]) / img.sum()
+        assert np.abs(centroid - [cx, cy]).max() < 0.02, centroid  # jittered samples: ~0.01 px of noise

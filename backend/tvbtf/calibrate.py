@@ -37,7 +37,7 @@ from .footage import Footage, load_footage, read_raw
 from .format.errors import TvbtfError
 from .geometry import camera_centre
 from .hdr import demosaic_float, measure_exposure_factors, merge_bracket
-from .holder import align_holder, holder_homography, pose_from_homography
+from .holder import MarkerModel, align_holder, holder_homography, pose_from_homography
 from .parallel import run_tasks, worker_count
 
 CALIBRATION_NAME = "calibration.json"
@@ -242,16 +242,25 @@ def shading_function(flash_pos: np.ndarray, holder_R: np.ndarray, holder_t: np.n
     return shade
 
 
-def locate_holder(footage: Footage, image: np.ndarray, K: np.ndarray, dist: np.ndarray, H_guess: np.ndarray,
+def locate_holder(footage: Footage, levels: list[np.ndarray], K: np.ndarray, dist: np.ndarray, H_guess: np.ndarray,
                   flash_pos: np.ndarray, holder_R=np.eye(3), holder_t=np.zeros(3), where: str = "") -> tuple:
-    """Undistort a (H, W) linear image and align the holder model to it: (H refined, ECC rho)."""
+    """Locate the holder in one shot's exposure bracket: (H holder mm -> undistorted px, ECC rho).
+
+    The holder model is first aligned (ECC) to the undistorted HDR luminance; then the markers
+    are fitted in the raw HDR mosaic itself (holder.MarkerModel), which takes out the pull that
+    resampling the image puts on the alignment."""
+    image = hdr_luminance(footage, levels)
     und = cv2.undistort(image.astype(np.float32), K, np.asarray(dist, float))
-    H, rho = align_holder(und, H_guess, footage.holder,
-                          shading=shading_function(flash_pos, holder_R, holder_t, footage.dome_radius_m))
+    shade = shading_function(flash_pos, holder_R, holder_t, footage.dome_radius_m)
+    H, rho = align_holder(und, H_guess, footage.holder, shading=shade)
     if rho < MIN_ECC:
         raise TvbtfError(where or footage.root, f"the holder's markers could not be located (image/model correlation "
                                                 f"{rho:.2f} < {MIN_ECC}): holder out of view, or far from where "
                                                 "the calibration predicts it")
+    nominal = np.array([e.nominal_factor for e in footage.exposures])
+    factors = measure_exposure_factors(levels, footage.sensor, exposure_regions(footage, H, K, dist), nominal)
+    merged = merge_bracket(levels, footage.sensor, factors)
+    H, _ = MarkerModel(merged.mosaic, merged.usable, H, K, dist, footage.holder, shading=shade).fit()
     return H, rho
 
 
@@ -272,11 +281,11 @@ def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.nda
     """Camera pose in the dome frame (holder at step 0), from its step-0 shot under the locating flash."""
     camera = footage.cameras[cam]
     light = locating_flash(footage)
-    image = hdr_luminance(footage, read_bracket(footage, 0, light, cam))
+    levels = read_bracket(footage, 0, light, cam)
     R_nom = np.array(camera.rotation)
     t_nom = -R_nom @ np.array(camera.position_m)
     where = str(footage.shot_path(0, light, cam, 0))
-    H, rho = locate_holder(footage, image, K, dist, holder_homography(K, R_nom, t_nom),
+    H, rho = locate_holder(footage, levels, K, dist, holder_homography(K, R_nom, t_nom),
                            np.array(footage.flashes[light].position_m), where=where)
     R, t = pose_from_homography(H, K)
     return {"R": R.tolist(), "t_m": t.tolist(), "holder_ecc": rho}

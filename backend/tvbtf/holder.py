@@ -1,6 +1,8 @@
 """The sample holder as the acquisition stages see it: its albedo layout, a rendered template,
-and the alignment of that template to a camera image (ECC), which locates the markers to a
-fraction of a pixel even where they are too small or oblique for ArUco to read.
+the alignment of that template to a camera image (ECC), which finds the holder from where the
+calibration predicts it even where the markers are too small or oblique for ArUco to read,
+and the markers' fit in the raw HDR mosaic (MarkerModel), which places them to a few
+hundredths of a pixel.
 """
 
 from __future__ import annotations
@@ -236,3 +238,199 @@ def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=
             return H_init, 0.0
     H = A @ W.astype(np.float64) @ np.linalg.inv(T)
     return H / H[2, 2], float(rho)
+
+
+# ----------------------------------------------------------------------------- marker refinement
+
+
+def _box_cover_2(centre: np.ndarray, half_width: np.ndarray, n_cells: int):
+    """For 1-D boxes [centre - hw, centre + hw] (cell units, hw <= 0.5 so a box meets at most
+    two cells): the first cell each box meets (N,), clipped to the grid, and the share of the
+    box in it (N,); the rest lies in the next cell. Continuous in the centre, so the model
+    below is smooth in the homography."""
+    lo = centre - half_width
+    first = np.floor(lo)
+    share = np.clip((first + 1 - lo) / (2 * half_width), 0.0, 1.0)
+    first = first.astype(np.int64)
+    # outside the grid: the outermost ring (the grid is built with rings to spare)
+    return np.clip(first, 0, n_cells - 2), np.where((first < 0) | (first > n_cells - 2), 1.0, share)
+
+
+def _homography_from_points(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The homography taking four points to four points (float64, unlike cv2's float32 path)."""
+    A, b = [], []
+    for (x, y), (u, v) in zip(src, dst):
+        A.append([x, y, 1, 0, 0, 0, -u * x, -u * y])
+        A.append([0, 0, 0, x, y, 1, -v * x, -v * y])
+        b.extend([u, v])
+    h = np.linalg.solve(np.array(A, float), np.array(b, float))
+    return np.append(h, 1.0).reshape(3, 3)
+
+
+class MarkerModel:
+    """The raw pixels around the four corner markers, as the camera records them: each raw pixel
+    (split in sub x sub parts) integrates the holder's albedo over its footprint, mapped through
+    the lens distortion and the homography, times the flash's shading; per marker and colour
+    channel an unknown gain and offset (flash, white balance, flare). `fit` moves the
+    homography so that this model matches the HDR mosaic: the markers located in the raw data
+    themselves, without resampling the image (the ECC alignment compares a resampled, blurred
+    image with a sharp template, which pulls grazing views' markers by up to 0.3 px)."""
+
+    def __init__(self, mosaic: np.ndarray, usable: np.ndarray, H: np.ndarray, K: np.ndarray, dist: np.ndarray,
+                 holder: Holder, shading=None, margin_mm: float = 1.5, sub: int = 1):
+        from .hdr import bayer_masks
+
+        self.holder = holder
+        self.scene = HolderScene(holder)
+        h, w = mosaic.shape
+        size, bits = holder.marker_size_mm, self.scene.bits
+        self.cell = size / bits
+        # raw pixels whose centre falls within a marker (plus margin) under the starting homography,
+        # looked for in the raw-pixel box around each marker's outline
+        channel_of = np.argmax(bayer_masks(2, 2).reshape(3, -1), axis=0).reshape(2, 2)
+        self.pixels, self.groups, self.markers, centres = [], [], [], []
+        reach = size / 2 + margin_mm
+        outline = np.concatenate([np.stack([np.linspace(-1, 1, 9), np.full(9, s)], 1) for s in (-1, 1)]
+                                 + [np.stack([np.full(9, s), np.linspace(-1, 1, 9)], 1) for s in (-1, 1)])
+        for m in holder.markers:
+            box = _distort(_apply(H, np.asarray(m.centre_mm) + reach * outline), K, dist)
+            x0, y0 = np.maximum(np.floor(box.min(axis=0)).astype(int) - 1, 0)
+            x1, y1 = np.minimum(np.ceil(box.max(axis=0)).astype(int) + 1, [w - 1, h - 1])
+            if x1 < x0 or y1 < y0:
+                continue
+            ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+            c = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+            mm = _apply(np.linalg.inv(H), self._undistort(c, K, dist))
+            near = ((np.abs(mm[:, 0] - m.centre_mm[0]) <= reach) & (np.abs(mm[:, 1] - m.centre_mm[1]) <= reach)
+                    & (usable[ys.ravel(), xs.ravel()] > 0))
+            c = c[near]
+            idx = ys.ravel()[near] * w + xs.ravel()[near]
+            self.pixels.append(idx)
+            self.groups.append(channel_of[ys.ravel()[near] % 2, xs.ravel()[near] % 2])
+            self.markers.append(m)
+            centres.append(c)
+        self.values = [mosaic.ravel()[idx].astype(np.float64) for idx in self.pixels]
+        # sub-pixel sample positions, undistorted once (they do not depend on the homography),
+        # with each sample's footprint: the sub-pixel square through the distortion's Jacobian
+        offs = (np.arange(sub) + 0.5) / sub - 0.5
+        oy, ox = np.meshgrid(offs, offs, indexing="ij")
+        step = 1.0 / sub
+        self.samples, self.jac = [], []
+        for c in centres:
+            pts = (c[:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]).reshape(-1, 2)
+            u0 = self._undistort(pts, K, dist)
+            ux = self._undistort(pts + [0.5 * step, 0], K, dist) - self._undistort(pts - [0.5 * step, 0], K, dist)
+            uy = self._undistort(pts + [0, 0.5 * step], K, dist) - self._undistort(pts - [0, 0.5 * step], K, dist)
+            self.samples.append(u0)
+            self.jac.append(np.stack([ux, uy], 2))  # (N, 2, 2): columns = footprint's edge vectors
+        self.sub = sub
+        self.H0 = H.copy()
+        # the flash's shading is smooth: evaluated once, where the starting homography puts the samples
+        # and so is each sample's footprint in holder mm: the sub-pixel square through the
+        # distortion's and the homography's Jacobians, as a box of the same second moments
+        # along the holder's axes (in cells)
+        Hinv0 = np.linalg.inv(H)
+        self.shade, self.half = [], []
+        for und, jac in zip(self.samples, self.jac):
+            q = np.concatenate([und, np.ones((len(und), 1))], 1) @ Hinv0.T
+            mm0 = q[:, :2] / q[:, 2:]
+            self.shade.append(shading(mm0[:, 0], mm0[:, 1]) if shading is not None and len(mm0) else np.ones(len(mm0)))
+            a = Hinv0[:2, :2][None] - mm0[:, :, None] * Hinv0[2, :2][None, None, :]
+            J = (a / q[:, 2:, None]) @ jac  # (N, 2, 2): footprint edge vectors in holder mm
+            self.half.append(np.minimum(0.5 * np.sqrt((J ** 2).sum(axis=2)) / self.cell, 0.5))
+        e = holder.extent_mm / 2
+        self.ref_mm = np.array([[-e, e], [e, e], [e, -e], [-e, -e]], float)  # the holder's corners
+        self.ref_px = _apply(H, self.ref_mm)
+        # the albedo per marker cell, with two rings of cells around it (frame, or beyond the
+        # holder's edge), so that footprints reaching past the margin still see what is there
+        self.ring = 2
+        n = bits + 2 * self.ring
+        cells = (np.arange(n) - self.ring + 0.5) * self.cell
+        self.grids = {}
+        for m in holder.markers:
+            X = m.centre_mm[0] - size / 2 + cells
+            Y = m.centre_mm[1] + size / 2 - cells
+            gx, gy = np.meshgrid(X, Y)
+            albedo, _ = self.scene.albedo(np.stack([gx.ravel(), gy.ravel()], 1))
+            self.grids[m.id] = albedo.reshape(n, n)
+
+    @staticmethod
+    def _undistort(px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        n = cv2.undistortPointsIter(px.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(dist, float), None, K,
+                                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
+        return n.reshape(-1, 2)
+
+    def homography(self, delta: np.ndarray) -> np.ndarray:
+        """Holder mm -> undistorted pixels with the holder's four corners moved by delta (px)."""
+        return _homography_from_points(self.ref_mm, self.ref_px + delta.reshape(4, 2))
+
+    def residuals(self, delta: np.ndarray) -> np.ndarray:
+        H = self.homography(delta)
+        Hinv = np.linalg.inv(H)
+        out = []
+        for m, und, half, idx, values, groups, shade in zip(self.markers, self.samples, self.half, self.pixels,
+                                                             self.values, self.groups, self.shade):
+            if idx.size == 0:
+                continue
+            mm = _apply(Hinv, und)
+            size = self.holder.marker_size_mm
+            u = (mm[:, 0] - (m.centre_mm[0] - size / 2)) / self.cell + self.ring  # in cells
+            v = ((m.centre_mm[1] + size / 2) - mm[:, 1]) / self.cell + self.ring
+            grid = self.grids[m.id]
+            iu, su = _box_cover_2(u, half[:, 0], grid.shape[1])
+            iv, sv = _box_cover_2(v, half[:, 1], grid.shape[0])
+            albedo = (sv * (su * grid[iv, iu] + (1 - su) * grid[iv, iu + 1])
+                      + (1 - sv) * (su * grid[iv + 1, iu] + (1 - su) * grid[iv + 1, iu + 1]))
+            albedo = albedo * shade
+            model = albedo.reshape(-1, self.sub * self.sub).mean(axis=1)
+            # gain and offset per colour channel, in closed form (least squares of values on model)
+            n = np.bincount(groups, minlength=3).astype(float)
+            sx, sy = np.bincount(groups, model, 3), np.bincount(groups, values, 3)
+            sxx, sxy = np.bincount(groups, model * model, 3), np.bincount(groups, model * values, 3)
+            det = n * sxx - sx * sx
+            ok = (n >= 3) & (det > 1e-12 * np.maximum(n * sxx, 1e-300))
+            gain = np.where(ok, (n * sxy - sx * sy) / np.where(ok, det, 1.0), 0.0)
+            offset = np.where(ok, (sy - gain * sx) / np.maximum(n, 1.0), 0.0)
+            res = values - (gain[groups] * model + offset[groups])
+            out.append(np.where(ok[groups], res, 0.0))
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def fit(self, iterations: int = 10, step_px: float = 0.02, tol_px: float = 1e-3) -> tuple[np.ndarray, dict]:
+        """Gauss-Newton on the holder corners' eight image coordinates; the refined homography and what
+        the fit did. Keeps the starting homography if the fit does not lower the residual or
+        wanders off (more than 2 px: not a refinement any more)."""
+        delta = np.zeros(8)
+        r = self.residuals(delta)
+        start = cost = float(r @ r)
+        for _ in range(iterations):
+            J = np.empty((r.size, 8))
+            for k in range(8):
+                e = np.zeros(8)
+                e[k] = step_px
+                J[:, k] = (self.residuals(delta + e) - r) / step_px
+            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+            trial = delta + step
+            r_trial = self.residuals(trial)
+            c_trial = float(r_trial @ r_trial)
+            if c_trial >= cost:
+                break
+            delta, r, cost = trial, r_trial, c_trial
+            if np.abs(step).max() < tol_px:
+                break
+        moved = float(np.abs(delta.reshape(4, 2)).max()) if delta.any() else 0.0
+        if not delta.any() or moved > 2.0 or cost >= start:
+            return self.H0, {"refined": False, "moved_px": moved}
+        H = self.homography(delta)
+        return H / H[2, 2], {"refined": True, "moved_px": moved, "residual_ratio": float(np.sqrt(cost / start))}
+
+
+def _distort(undistorted_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    n = (undistorted_px - K[:2, 2]) / [K[0, 0], K[1, 1]]
+    pts = np.concatenate([n, np.ones((len(n), 1))], 1)
+    out, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
+    return out.reshape(-1, 2)
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    q = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ H.T
+    return q[:, :2] / q[:, 2:]

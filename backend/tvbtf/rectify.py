@@ -113,13 +113,11 @@ class StepCamera:
         if c.refused:
             raise TvbtfError(footage.root / CALIBRATION_NAME, f"camera {cam} was not calibrated: {c.refused}")
         K, dist, R, t = c.matrices()
-        from .calibrate import hdr_luminance, locating_flash
+        from .calibrate import locating_flash
 
         light = locating_flash(footage)
-
-        image = hdr_luminance(footage, read_bracket(footage, step, light, cam))
-        H, rho = locate_holder(footage, image, K, dist, holder_homography(K, R, t), calibration.flash_positions_m[light],
-                               where=str(footage.shot_path(step, light, cam, 0)))
+        H, rho = locate_holder(footage, read_bracket(footage, step, light, cam), K, dist, holder_homography(K, R, t),
+                               calibration.flash_positions_m[light], where=str(footage.shot_path(step, light, cam, 0)))
         return cls(footage, calibration, step, cam, H, rho)
 
     @cached_property

@@ -10,7 +10,8 @@ Rendering model (docs/footage-format.md, "The simulator"): a pixel sees the hold
 through its true, distorted camera; the sample's radiance is the material's reflectance
 factor for the shot's (view, light) directions, bilinear between texel centres, times the
 flash's irradiance at that point (inverse square, its tint and power) over pi; Lambertian
-parts read albedo * cos(theta_light) likewise. Pixels integrate supersamples.
+parts read albedo * cos(theta_light) likewise. Pixels integrate supersamples, and over
+their whole area where a sharp edge (marker, target, LED) passes (integrate_pixels).
 
 Every shot is seeded by (seed, step, light, camera, exposure), so the output is the same
 bytes whatever the number of workers or the order, and an interrupted run resumes.
@@ -237,6 +238,65 @@ def _supersample_grid(width: int, height: int, s: int) -> np.ndarray:
     return np.stack([px.ravel(), py.ravel()], axis=1)
 
 
+# Pixels where a sharp edge (marker cell, target, LED) passes are integrated with this many
+# jittered samples per side: 2 x 2 point samples put an edge aligned with the pixel rows at
+# one of two places per pixel, which moved the markers' apparent corners by up to a quarter
+# of a pixel and the LEDs' centres by a few hundredths.
+EDGE_SAMPLES = 8
+
+
+def pixel_corner_grid(width: int, height: int) -> np.ndarray:
+    """((H + 1) * (W + 1), 2) pixel-corner positions (pixel centres at integers)."""
+    ys, xs = np.mgrid[0:height + 1, 0:width + 1]
+    return np.stack([xs.ravel() - 0.5, ys.ravel() - 0.5], axis=1).astype(np.float64)
+
+
+def integrate_pixels(corners: np.ndarray, valid: np.ndarray, value_at, width: int, height: int,
+                     rng: np.random.Generator) -> np.ndarray:
+    """(H * W,) average of value_at over each pixel's area, for piecewise-constant scenes.
+
+    corners: ((H + 1) * (W + 1), 2) where each pixel corner lands in the plane value_at is
+    defined on (mm), valid: which corners hit it. Over one pixel that mapping (perspective and
+    lens distortion) is bilinear to far better than a micrometre, so points inside a pixel are
+    interpolated from its corners. Each pixel is read at its centre; a pixel whose centre value
+    differs from one of its 8 neighbours' has an edge through it (any straight edge between
+    regions wider than ~1.5 px passes a centre on each side within that neighbourhood) and
+    takes EDGE_SAMPLES^2 stratified, jittered samples instead. Pixels with a corner off the
+    plane read 0."""
+    c = corners.reshape(height + 1, width + 1, 2)
+    ok = valid.reshape(height + 1, width + 1)
+    pixel_ok = (ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]).ravel()
+    c00 = c[:-1, :-1].reshape(-1, 2)
+    du = c[:-1, 1:].reshape(-1, 2) - c00
+    dv = c[1:, :-1].reshape(-1, 2) - c00
+    duv = c[1:, 1:].reshape(-1, 2) - c00 - du - dv
+    out = np.zeros(width * height)
+    px = np.flatnonzero(pixel_ok)
+    out[px] = value_at(c00[px] + 0.5 * du[px] + 0.5 * dv[px] + 0.25 * duv[px])
+    centre = out.reshape(height, width)
+    edge = np.zeros((height, width), bool)
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = centre[dy:, max(dx, 0):width + min(dx, 0)]
+        b = centre[:height - dy, max(-dx, 0):width - max(dx, 0)]
+        differ = a != b
+        edge[dy:, max(dx, 0):width + min(dx, 0)] |= differ
+        edge[:height - dy, max(-dx, 0):width - max(dx, 0)] |= differ
+    edge = np.flatnonzero(edge.ravel() & pixel_ok)
+    if edge.size:
+        e = EDGE_SAMPLES
+        base = (np.arange(e) / e).astype(np.float32)
+        bu, bv = np.meshgrid(base, base)
+        # float32 is plenty inside a pixel (a few 1e-5 px at 100 mm) and halves the traffic
+        u = bu.ravel()[None] + rng.random((edge.size, e * e), dtype=np.float32) / e
+        v = bv.ravel()[None] + rng.random((edge.size, e * e), dtype=np.float32) / e
+        uv = u * v
+        f32 = [a[edge].astype(np.float32) for a in (c00, du, dv, duv)]
+        pts = np.stack([f32[0][:, k, None] + u * f32[1][:, k, None] + v * f32[2][:, k, None] + uv * f32[3][:, k, None]
+                        for k in (0, 1)], axis=-1)
+        out[edge] = value_at(pts.reshape(-1, 2)).reshape(edge.size, -1).mean(axis=1)
+    return out
+
+
 @dataclass
 class StepGeometry:
     holder_R: np.ndarray
@@ -270,7 +330,7 @@ class CameraView:
     sparse map from the sample's texel image to the (supersample-averaged) pixels."""
 
     def __init__(self, footage: Footage, truth: Truth, cam: int, geo: StepGeometry, scene: HolderScene,
-                 resolution: int, supersample: int):
+                 resolution: int, supersample: int, rng: np.random.Generator):
         ct = truth.cameras[cam]
         self.K, self.dist = np.array(ct.K), np.array(ct.dist)
         self.R, self.t = np.array(ct.R), np.array(ct.t)
@@ -282,10 +342,15 @@ class CameraView:
         points, hit = intersect_plane(origin, dirs, geo.holder_t, normal)
         holder_mm = ((points - geo.holder_t) @ geo.holder_R)[:, :2] * 1000.0
         holder_mm[~hit] = 1e6
-        albedo, window = scene.albedo(holder_mm)
+        _, window = scene.albedo(holder_mm)
         n_pix = w * h
         group = s * s
-        self.albedo = albedo.reshape(n_pix, group).mean(axis=1)
+        # the holder's albedo integrated over each pixel's area (its edges are sharp)
+        c_origin, c_dirs = pixel_rays(pixel_corner_grid(w, h), self.R, self.t, self.K, self.dist)
+        c_points, c_hit = intersect_plane(c_origin, c_dirs, geo.holder_t, normal)
+        corners_mm = ((c_points - geo.holder_t) @ geo.holder_R)[:, :2] * 1000.0
+        self.albedo = integrate_pixels(np.nan_to_num(corners_mm, nan=1e6), c_hit, lambda p: scene.albedo(p)[0],
+                                       w, h, rng)
         # Geometric light factors are smooth: evaluate them at pixel centres.
         centres = points.reshape(n_pix, group, 3).mean(axis=1)
         self.points = centres
@@ -378,7 +443,8 @@ class _Worker:
         """Render every light and exposure for one camera at one step; write shots and truth."""
         self._prepare_step(step)
         f, t, cfg = self.footage, self.truth, self.config
-        view = CameraView(f, t, cam, self.geo, self.scene, cfg.resolution, cfg.supersample)
+        view = CameraView(f, t, cam, self.geo, self.scene, cfg.resolution, cfg.supersample,
+                          np.random.default_rng([cfg.seed, 41, step, cam]))
         view_dir = self.geo.to_sample_dir(camera_centre(view.R, view.t))
         truth_path = self.out / TRUTH_DIR / f"btf_S{step:02d}.npy"
         gt = np.load(truth_path, mmap_mode="r+")
@@ -421,30 +487,31 @@ class _Worker:
         f, t, cfg = self.footage, self.truth, self.config
         ct = t.cameras[cam]
         R, tv = np.array(ct.R), np.array(ct.t)
-        s = 2
         w, h = f.sensor.width, f.sensor.height
-        sub = _supersample_grid(w, h, s)
+        corners = pixel_corner_grid(w, h)
         led = f.led_target
         written = 0
         for z in range(len(f.zoom_steps)):
             K, dist = np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z])
-            origin, dirs = pixel_rays(sub, R, tv, K, dist)
-            dirs32 = dirs.astype(np.float32)
+            origin, dirs = pixel_rays(corners, R, tv, K, dist)
             for p in range(cfg.calibration_poses):
                 BR, Bt = np.array(t.board_R[cam][z][p]), np.array(t.board_t_m[cam][z][p])
                 # Rays in board coordinates (mm): origin o_b + s * d_b meets the board where z_b = 0.
-                o_b = ((origin - Bt) @ BR * 1000.0).astype(np.float32)
-                d_b = dirs32 @ BR.astype(np.float32)
+                o_b = (origin - Bt) @ BR * 1000.0
+                d_b = dirs @ BR
                 s_hit = -o_b[2] / d_b[:, 2]
                 hit = s_hit > 0
-                x = o_b[0] + s_hit * d_b[:, 0]
-                y = o_b[1] + s_hit * d_b[:, 1]
-                c = np.clip(np.rint(x / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
-                r = np.clip(np.rint((led.rows - 1) / 2 - y / led.pitch_mm), 0, led.rows - 1)
-                cx = (c - (led.cols - 1) / 2) * led.pitch_mm
-                cy = ((led.rows - 1) / 2 - r) * led.pitch_mm
-                on = ((x - cx) ** 2 + (y - cy) ** 2 <= led.led_radius_mm ** 2) & hit
-                lit = on.reshape(h * w, s * s).mean(axis=1).reshape(h, w)
+                xy = np.stack([o_b[0] + s_hit * d_b[:, 0], o_b[1] + s_hit * d_b[:, 1]], 1)
+
+                def led_on(q):
+                    c = np.clip(np.rint(q[:, 0] / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
+                    r = np.clip(np.rint((led.rows - 1) / 2 - q[:, 1] / led.pitch_mm), 0, led.rows - 1)
+                    cx = (c - (led.cols - 1) / 2) * led.pitch_mm
+                    cy = ((led.rows - 1) / 2 - r) * led.pitch_mm
+                    return ((q[:, 0] - cx) ** 2 + (q[:, 1] - cy) ** 2 <= led.led_radius_mm ** 2).astype(np.float64)
+
+                lit = integrate_pixels(np.where(hit[:, None], xy, 1e6), hit, led_on, w, h,
+                                       np.random.default_rng([cfg.seed, 43, cam, z, p])).reshape(h, w)
                 rng = np.random.default_rng([cfg.seed, 31, cam, z, p])
                 electrons = (lit * LED_ELECTRONS + 15.0)[:, :, None] * np.array(ct.gain_rgb)
                 dn = expose(mosaic_rgb(electrons), 100.0, f.sensor, None if cfg.noise_free else rng)
