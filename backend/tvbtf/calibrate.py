@@ -212,15 +212,29 @@ def exposure_regions(footage: Footage, H: np.ndarray, K: np.ndarray, dist: np.nd
 
 
 def _rect_masks(footage: Footage, H, K, dist, rects) -> list[np.ndarray]:
-    """Raw-pixel masks of holder-frame rectangles (x0, y0, x1, y1) in mm."""
+    """Raw-pixel masks of holder-frame rectangles (x0, y0, x1, y1) in mm: the pixels whose whole
+    footprint (all four corners, through the lens distortion and H) lies inside. At a 75 degree
+    view a pixel spans 1.6 mm of the holder; a mask by pixel centre took in pixels that were
+    partly the frame, which read a bright target 2 % low."""
     h, w = footage.sensor.height, footage.sensor.width
+    Hinv = np.linalg.inv(H)
     masks = []
     for x0, y0, x1, y1 in rects:
         corners = np.array([[x0, y1], [x1, y1], [x1, y0], [x0, y0]], dtype=np.float64)
         px = distort_pixels(cv2.perspectiveTransform(corners.reshape(-1, 1, 2), H).reshape(-1, 2), K, dist)
-        m = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(m, np.round(px * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
-        masks.append(m.astype(bool))
+        m = np.zeros((h, w), bool)
+        # the pixels around the rectangle's raw-pixel box (its edges bow a little with distortion)
+        bx0, by0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - 2, 0)
+        bx1, by1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + 2, [w - 1, h - 1])
+        if bx1 >= bx0 and by1 >= by0:
+            gy, gx = np.mgrid[by0:by1 + 2, bx0:bx1 + 2]  # pixel corners: (x - 0.5, y - 0.5)
+            pts = np.stack([gx.ravel() - 0.5, gy.ravel() - 0.5], 1).astype(np.float64)
+            und = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, np.asarray(dist, float), None, K,
+                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
+            mm = cv2.perspectiveTransform(und.reshape(-1, 1, 2), Hinv).reshape(gy.shape + (2,))
+            inside = (mm[..., 0] >= x0) & (mm[..., 0] <= x1) & (mm[..., 1] >= y0) & (mm[..., 1] <= y1)
+            m[by0:by1 + 1, bx0:bx1 + 1] = inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
+        masks.append(m)
     return masks
 
 
@@ -259,14 +273,14 @@ def locate_holder(footage: Footage, levels: list[np.ndarray], K: np.ndarray, dis
                                                 "the calibration predicts it")
     nominal = np.array([e.nominal_factor for e in footage.exposures])
     factors = measure_exposure_factors(levels, footage.sensor, exposure_regions(footage, H, K, dist), nominal)
-    merged = merge_bracket(levels, footage.sensor, factors)
+    merged = merge_bracket(levels, footage.sensor, factors, footage.isos())
     H, _ = MarkerModel(merged.mosaic, merged.usable, H, K, dist, footage.holder, shading=shade).fit()
     return H, rho
 
 
 def hdr_luminance(footage: Footage, levels: list[np.ndarray]) -> np.ndarray:
     nominal = np.array([e.nominal_factor for e in footage.exposures])
-    merged = merge_bracket(levels, footage.sensor, nominal)
+    merged = merge_bracket(levels, footage.sensor, nominal, footage.isos())
     rgb, _ = merged.demosaic()
     return rgb.mean(axis=2)
 
@@ -299,7 +313,7 @@ def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.n
     measured on `regions` (exposure_regions)."""
     nominal = np.array([e.nominal_factor for e in footage.exposures])
     factors = measure_exposure_factors(levels, footage.sensor, regions, nominal)
-    merged = merge_bracket(levels, footage.sensor, factors)
+    merged = merge_bracket(levels, footage.sensor, factors, footage.isos())
     h, w = merged.mosaic.shape
     from .hdr import bayer_masks
     sites = bayer_masks(h, w).astype(bool)

@@ -38,6 +38,12 @@ class Sensor:
     bits: int = 16
     black_level: int = 512
     white_level: int = 16383
+    # Noise model (optional; from the camera's photon transfer curve): digital numbers per
+    # electron at ISO 100, read noise (electrons, before the ISO gain), ADC noise (DN, after it).
+    # With it the exposure levels are merged by inverse variance.
+    dn_per_electron: float | None = None
+    read_noise_e: float | None = None
+    adc_noise_dn: float | None = None
 
 
 @dataclass
@@ -194,6 +200,10 @@ class Footage:
     def calibration_name(self, camera: int, pose: int, zoom: int = 0) -> str:
         return f"calibration/Z{zoom}/C{camera:03d}_P{pose:02d}.{self.raw_format}"
 
+    def isos(self) -> list[float]:
+        """The ISO of each exposure level (the noise model's gain per level)."""
+        return [e.iso for e in self.exposures]
+
     def shots_per_step(self) -> int:
         return len(self.flashes) * len(self.cameras) * len(self.exposures)
 
@@ -308,6 +318,13 @@ def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
         width=c.get(s, "width", "sensor", int), height=c.get(s, "height", "sensor", int),
         cfa=c.get(s, "cfa", "sensor", str), bits=c.get(s, "bits", "sensor", int),
         black_level=c.get(s, "black_level", "sensor", int), white_level=c.get(s, "white_level", "sensor", int))
+    noise = [s.get(k) for k in ("dn_per_electron", "read_noise_e", "adc_noise_dn")]
+    if any(v is not None for v in noise):
+        if any(v is None for v in noise):
+            c.fail("sensor.dn_per_electron", "the noise model needs dn_per_electron, read_noise_e and adc_noise_dn")
+        sensor.dn_per_electron = c.positive(noise[0], "sensor.dn_per_electron")
+        sensor.read_noise_e, sensor.adc_noise_dn = (c.positive(v, f"sensor.{k}") if v != 0 else 0.0
+                                                    for v, k in zip(noise[1:], ("read_noise_e", "adc_noise_dn")))
     for name in ("width", "height"):
         if not 8 <= getattr(sensor, name) <= MAX_IMAGE_SIDE or getattr(sensor, name) % 2:
             c.fail(f"sensor.{name}", f"{getattr(sensor, name)} must be even and within [8, {MAX_IMAGE_SIDE}]")

@@ -108,12 +108,13 @@ def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: 
     return factors
 
 
-def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray) -> MergedShot:
+def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray, iso=None) -> MergedShot:
     """HDR-merge a bracket of mosaics (DN above black, darkest level first).
 
     Per raw pixel, each unclipped level estimates value / factor; levels are weighted by their
-    factor (the inverse of their variance in level-0 units for shot-noise-limited data), and a
-    level below the noise floor is dropped wherever a longer unclipped level exists. A pixel
+    factor, and a level below the noise floor is dropped wherever a longer unclipped level
+    exists. When the sensor has a noise model and the levels' ISO is given, that merge only
+    sets the signal at which the levels are then weighted by their inverse variance. A pixel
     clipped at every level keeps level 0's (clipped) value and is marked unusable.
     """
     clip = clip_threshold(sensor)
@@ -130,4 +131,25 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray)
         longer_ok |= unclipped[k]
     usable = den > 0
     merged = np.where(usable, num / np.where(usable, den, 1.0), levels[0])
+    if iso is not None and sensor.dn_per_electron is not None and usable.any():
+        merged = _inverse_variance(levels, sensor, np.asarray(factors, float), np.asarray(iso, float), merged,
+                                   unclipped, usable)
     return MergedShot(merged.astype(np.float32), usable.astype(np.float32), np.asarray(factors, dtype=np.float64))
+
+
+def _inverse_variance(levels, sensor: Sensor, factors, iso, first, unclipped, usable) -> np.ndarray:
+    """Every unclipped level weighted by the inverse of its variance in level-0 units, from the
+    sensor's noise model at the first merge's value (not at each level's own noisy value, which
+    would bias the weights): shot noise g * DN, read noise (g * R)^2 and ADC noise A^2 in DN at
+    the level's gain g. A dark pixel then takes its short levels too, each by how little it
+    knows, instead of only the longest one above the noise floor."""
+    x = np.maximum(first.astype(np.float64), 0.0)
+    num = np.zeros(x.shape)
+    den = np.zeros(x.shape)
+    for k, level in enumerate(levels):
+        g = sensor.dn_per_electron * iso[k] / 100.0
+        var = g * factors[k] * x + (g * sensor.read_noise_e) ** 2 + sensor.adc_noise_dn ** 2
+        weight = np.where(unclipped[k], factors[k] ** 2 / var, 0.0)
+        num += weight * levels[k] / factors[k]
+        den += weight
+    return np.where(usable, num / np.where(den > 0, den, 1.0), first)

@@ -25,7 +25,7 @@ def aging_strip(footage_dir, camera: int, light: int) -> np.ndarray:
     nominal = np.array([e.nominal_factor for e in f.exposures])
     shots = []
     for s in range(len(f.steps)):
-        merged = merge_bracket(read_bracket(f, s, light, camera), f.sensor, nominal)
+        merged = merge_bracket(read_bracket(f, s, light, camera), f.sensor, nominal, f.isos())
         rgb, _ = merged.demosaic()
         shots.append(rgb)
     white = float(np.percentile(shots[0], 99.5)) or 1.0

@@ -160,7 +160,7 @@ class StepCamera:
         masks = self.target_masks
         nominal = np.array([e.nominal_factor for e in f.exposures])
         factors = measure_exposure_factors(levels, f.sensor, self.exposure_pixels, nominal)
-        merged = merge_bracket(levels, f.sensor, factors)
+        merged = merge_bracket(levels, f.sensor, factors, f.isos())
         rgb, valid = merged.demosaic()
         key = (points_mm.shape, points_mm.tobytes())
         if key not in self._pixel_maps:

@@ -169,7 +169,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     exposures = [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(config.exposures)]
     unit = make_material(config.material, 4).unit
     footage = Footage(
-        sensor=Sensor(width, height), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
+        sensor=_sensor(width, height), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
         calibration=[CalibrationShot(c, p, z, "") for c in range(len(cameras)) for z in range(len(zooms))
                      for p in range(config.calibration_poses)],
         exposures=exposures, time_unit=unit, steps=[Step(float(a), f"{a:g} {unit}") for a in ages],
@@ -179,6 +179,15 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     for shot in footage.calibration:
         shot.file = footage.calibration_name(shot.camera, shot.pose, shot.zoom)
     return footage, truth
+
+
+def _sensor(width: int, height: int) -> Sensor:
+    """The simulated sensor, with the noise model `expose` applies (what a photon transfer
+    curve would give for a real camera)."""
+    sensor = Sensor(width, height)
+    sensor.dn_per_electron = (sensor.white_level - sensor.black_level) / FULL_WELL
+    sensor.read_noise_e, sensor.adc_noise_dn = READ_NOISE_E, ADC_NOISE_DN
+    return sensor
 
 
 def _board_poses(config: SimConfig, cameras: list[Camera], truth: Truth, rng):
