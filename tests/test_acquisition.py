@@ -29,8 +29,8 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
 
 def test_radiometric_calibration(processed_footage):
     """What the factors promise, a Lambertian of albedo a on the sample reading a, within 1 % for
-    every camera, flash and channel (measured 0.36 % on seed 0; 1.6 % with per-pair factors),
-    and the bare factors within 1 % too (measured 0.63 %). A bare factor also carries its
+    every camera, flash and channel (measured 0.44 % on seed 0; 1.6 % with per-pair factors),
+    and the bare factors within 1 % too (measured 0.86 %). A bare factor also carries its
     flash's distance error, twice the focal length's (0.2 % at worst), which the falloff takes
     back on the sample."""
     footage, _ = processed_footage
@@ -39,7 +39,7 @@ def test_radiometric_calibration(processed_footage):
     assert s["radiometric_model"] == "separable"
     assert g["radiometric_rel_err_max"] < 0.01, g
     assert g["radiometric_rel_err_median"] < 0.003, g
-    assert g["radiometric_factor_rel_err_max"] < 0.01, g  # measured 0.0063 (0.024 per pair, before
+    assert g["radiometric_factor_rel_err_max"] < 0.01, g  # measured 0.0086 (0.024 per pair, before
     # the simulator integrated LED discs and marker edges over the pixel: 0.011)
     # the separable model describes the simulated dome: the measured factors scatter about it by noise
     assert s["measured_vs_factors_rel_rms"] < 0.005, s
@@ -51,7 +51,7 @@ def test_rectified_hdr_meets_its_accuracy(processed_footage):
     assert r["images_compared"] == 3 * 25 * 25
     assert r["psnr_db_median"] >= 35.0, r
     assert r["rel_err_median"] < 0.02, r
-    assert r["marker_err_px_max"] < 0.12, r  # measured 0.044 (0.236 with ECC alone)
+    assert r["marker_err_px_max"] < 0.12, r  # measured 0.047 (0.236 with ECC alone)
     assert r["registration_err_px_max"] < 0.25, r
     # the frontal views are the sharpest; grazing ones lose resolution along one axis
     by_theta = r["psnr_db_median_by_view_theta"]
