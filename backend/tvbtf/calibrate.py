@@ -35,7 +35,7 @@ from .atomic import atomic_file
 from .detect import detect_led_grid, facing_board_hint
 from .footage import Footage, load_footage, read_raw
 from .format.errors import TvbtfError
-from .geometry import camera_centre
+from .geometry import camera_centre, distort_pixels, undistort_pixels
 from .hdr import demosaic_float, measure_exposure_factors, merge_bracket
 from .holder import MarkerModel, align_holder, holder_homography, pose_from_homography
 from .parallel import run_tasks, worker_count
@@ -229,21 +229,12 @@ def _rect_masks(footage: Footage, H, K, dist, rects) -> list[np.ndarray]:
         if bx1 >= bx0 and by1 >= by0:
             gy, gx = np.mgrid[by0:by1 + 2, bx0:bx1 + 2]  # pixel corners: (x - 0.5, y - 0.5)
             pts = np.stack([gx.ravel() - 0.5, gy.ravel() - 0.5], 1).astype(np.float64)
-            und = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, np.asarray(dist, float), None, K,
-                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
+            und = undistort_pixels(pts, K, dist)
             mm = cv2.perspectiveTransform(und.reshape(-1, 1, 2), Hinv).reshape(gy.shape + (2,))
             inside = (mm[..., 0] >= x0) & (mm[..., 0] <= x1) & (mm[..., 1] >= y0) & (mm[..., 1] <= y1)
             m[by0:by1 + 1, bx0:bx1 + 1] = inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
         masks.append(m)
     return masks
-
-
-def distort_pixels(undistorted_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Map undistorted pixel positions to raw (distorted) pixel positions of the same camera."""
-    n = (undistorted_px - K[:2, 2]) / [K[0, 0], K[1, 1]]
-    pts = np.concatenate([n, np.ones((len(n), 1))], 1)
-    out, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
-    return out.reshape(-1, 2)
 
 
 def shading_function(flash_pos: np.ndarray, holder_R: np.ndarray, holder_t: np.ndarray, reference_m: float):
@@ -362,15 +353,12 @@ def separable_factors(measured: np.ndarray) -> np.ndarray:
     for robust in (True, False):
         a = np.zeros((L.shape[0], 1, 3))
         b = np.zeros((1, L.shape[1], 3))
+        centre = np.nanmedian if robust else np.nanmean
         for _ in range(30):
-            res = np.where(keep, L - b, np.nan)
-            a = (np.nanmedian(res, axis=1) if robust else np.nanmean(res, axis=1))[:, None, :]
-            res = np.where(keep, L - a, np.nan)
-            b_new = (np.nanmedian(res, axis=0) if robust else np.nanmean(res, axis=0))[None, :, :]
-            if np.abs(b_new - b).max() < 1e-10:
-                b = b_new
+            a = centre(np.where(keep, L - b, np.nan), axis=1)[:, None, :]
+            b_prev, b = b, centre(np.where(keep, L - a, np.nan), axis=0)[None, :, :]
+            if np.abs(b - b_prev).max() < 1e-10:
                 break
-            b = b_new
         if robust:
             res = L - a - b
             scale = 1.4826 * np.median(np.abs(res), axis=(0, 1), keepdims=True)

@@ -51,6 +51,23 @@ def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dis
     return px.reshape(-1, 2)
 
 
+def distort_pixels(undistorted_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Map undistorted pixel positions to raw (distorted) pixel positions of the same camera."""
+    n = (np.asarray(undistorted_px, dtype=np.float64) - K[:2, 2]) / [K[0, 0], K[1, 1]]
+    pts = np.concatenate([n, np.ones((len(n), 1))], 1)
+    out, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
+    return out.reshape(-1, 2)
+
+
+def undistort_pixels(raw_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Map raw (distorted) pixel positions to undistorted ones: iterated to convergence, since
+    OpenCV's default 5 iterations fall short near the corners of a strongly barrelled lens."""
+    out = cv2.undistortPointsIter(np.asarray(raw_px, dtype=np.float64).reshape(-1, 1, 2), K,
+                                  np.asarray(dist, dtype=np.float64), None, K,
+                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
+    return out.reshape(-1, 2)
+
+
 def pixel_rays(pixels: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dist: np.ndarray):
     """Ray origins (3,) and unit world directions (N, 3) through pixel positions (N, 2)."""
     norm = cv2.undistortPointsIter(np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2), K,

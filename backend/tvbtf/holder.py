@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from .footage import Holder
+from .geometry import distort_pixels, undistort_pixels
 
 
 class HolderScene:
@@ -269,15 +270,15 @@ def _homography_from_points(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 class MarkerModel:
     """The raw pixels around the four corner markers, as the camera records them: each raw pixel
-    (split in sub x sub parts) integrates the holder's albedo over its footprint, mapped through
-    the lens distortion and the homography, times the flash's shading; per marker and colour
-    channel an unknown gain and offset (flash, white balance, flare). `fit` moves the
-    homography so that this model matches the HDR mosaic: the markers located in the raw data
-    themselves, without resampling the image (the ECC alignment compares a resampled, blurred
-    image with a sharp template, which pulls grazing views' markers by up to 0.3 px)."""
+    integrates the holder's albedo over its footprint, mapped through the lens distortion and
+    the homography, times the flash's shading; per marker and colour channel an unknown gain
+    and offset (flash, white balance, flare). `fit` moves the homography so that this model
+    matches the HDR mosaic: the markers located in the raw data themselves, without resampling
+    the image (the ECC alignment compares a resampled, blurred image with a sharp template,
+    which pulls grazing views' markers by up to 0.3 px)."""
 
     def __init__(self, mosaic: np.ndarray, usable: np.ndarray, H: np.ndarray, K: np.ndarray, dist: np.ndarray,
-                 holder: Holder, shading=None, margin_mm: float = 1.5, sub: int = 1):
+                 holder: Holder, shading=None, margin_mm: float = 1.5):
         from .hdr import bayer_masks
 
         self.holder = holder
@@ -285,59 +286,45 @@ class MarkerModel:
         h, w = mosaic.shape
         size, bits = holder.marker_size_mm, self.scene.bits
         self.cell = size / bits
+        Hinv = np.linalg.inv(H)
         # raw pixels whose centre falls within a marker (plus margin) under the starting homography,
         # looked for in the raw-pixel box around each marker's outline
         channel_of = np.argmax(bayer_masks(2, 2).reshape(3, -1), axis=0).reshape(2, 2)
-        self.pixels, self.groups, self.markers, centres = [], [], [], []
+        self.pixels, self.groups, self.markers, self.samples, self.shade, self.half = [], [], [], [], [], []
         reach = size / 2 + margin_mm
         outline = np.concatenate([np.stack([np.linspace(-1, 1, 9), np.full(9, s)], 1) for s in (-1, 1)]
                                  + [np.stack([np.full(9, s), np.linspace(-1, 1, 9)], 1) for s in (-1, 1)])
         for m in holder.markers:
-            box = _distort(_apply(H, np.asarray(m.centre_mm) + reach * outline), K, dist)
+            box = distort_pixels(_apply(H, np.asarray(m.centre_mm) + reach * outline), K, dist)
             x0, y0 = np.maximum(np.floor(box.min(axis=0)).astype(int) - 1, 0)
             x1, y1 = np.minimum(np.ceil(box.max(axis=0)).astype(int) + 1, [w - 1, h - 1])
             if x1 < x0 or y1 < y0:
                 continue
             ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
             c = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-            mm = _apply(np.linalg.inv(H), self._undistort(c, K, dist))
+            und = undistort_pixels(c, K, dist)  # fixed: the homography moves, the pixels do not
+            mm = _apply(Hinv, und)
             near = ((np.abs(mm[:, 0] - m.centre_mm[0]) <= reach) & (np.abs(mm[:, 1] - m.centre_mm[1]) <= reach)
                     & (usable[ys.ravel(), xs.ravel()] > 0))
-            c = c[near]
-            idx = ys.ravel()[near] * w + xs.ravel()[near]
-            self.pixels.append(idx)
+            self.pixels.append(ys.ravel()[near] * w + xs.ravel()[near])
             self.groups.append(channel_of[ys.ravel()[near] % 2, xs.ravel()[near] % 2])
             self.markers.append(m)
-            centres.append(c)
-        self.values = [mosaic.ravel()[idx].astype(np.float64) for idx in self.pixels]
-        # sub-pixel sample positions, undistorted once (they do not depend on the homography),
-        # with each sample's footprint: the sub-pixel square through the distortion's Jacobian
-        offs = (np.arange(sub) + 0.5) / sub - 0.5
-        oy, ox = np.meshgrid(offs, offs, indexing="ij")
-        step = 1.0 / sub
-        self.samples, self.jac = [], []
-        for c in centres:
-            pts = (c[:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]).reshape(-1, 2)
-            u0 = self._undistort(pts, K, dist)
-            ux = self._undistort(pts + [0.5 * step, 0], K, dist) - self._undistort(pts - [0.5 * step, 0], K, dist)
-            uy = self._undistort(pts + [0, 0.5 * step], K, dist) - self._undistort(pts - [0, 0.5 * step], K, dist)
-            self.samples.append(u0)
-            self.jac.append(np.stack([ux, uy], 2))  # (N, 2, 2): columns = footprint's edge vectors
-        self.sub = sub
-        self.H0 = H.copy()
-        # the flash's shading is smooth: evaluated once, where the starting homography puts the samples
-        # and so is each sample's footprint in holder mm: the sub-pixel square through the
-        # distortion's and the homography's Jacobians, as a box of the same second moments
-        # along the holder's axes (in cells)
-        Hinv0 = np.linalg.inv(H)
-        self.shade, self.half = [], []
-        for und, jac in zip(self.samples, self.jac):
-            q = np.concatenate([und, np.ones((len(und), 1))], 1) @ Hinv0.T
+            self.samples.append(und[near])
+            # The flash's shading is smooth and each pixel's footprint changes little over the
+            # fit: both evaluated once, where the starting homography puts the pixels. The
+            # footprint is the pixel square through the distortion's and the homography's
+            # Jacobians, as a box of the same second moments along the holder's axes (in cells).
+            c = c[near]
+            ux = undistort_pixels(c + [0.5, 0], K, dist) - undistort_pixels(c - [0.5, 0], K, dist)
+            uy = undistort_pixels(c + [0, 0.5], K, dist) - undistort_pixels(c - [0, 0.5], K, dist)
+            q = np.concatenate([und[near], np.ones((len(c), 1))], 1) @ Hinv.T
             mm0 = q[:, :2] / q[:, 2:]
-            self.shade.append(shading(mm0[:, 0], mm0[:, 1]) if shading is not None and len(mm0) else np.ones(len(mm0)))
-            a = Hinv0[:2, :2][None] - mm0[:, :, None] * Hinv0[2, :2][None, None, :]
-            J = (a / q[:, 2:, None]) @ jac  # (N, 2, 2): footprint edge vectors in holder mm
+            self.shade.append(shading(mm0[:, 0], mm0[:, 1]) if shading is not None else np.ones(len(c)))
+            a = Hinv[:2, :2][None] - mm0[:, :, None] * Hinv[2, :2][None, None, :]
+            J = (a / q[:, 2:, None]) @ np.stack([ux, uy], 2)  # (N, 2, 2): footprint edge vectors, holder mm
             self.half.append(np.minimum(0.5 * np.sqrt((J ** 2).sum(axis=2)) / self.cell, 0.5))
+        self.values = [mosaic.ravel()[idx].astype(np.float64) for idx in self.pixels]
+        self.H0 = H.copy()
         e = holder.extent_mm / 2
         self.ref_mm = np.array([[-e, e], [e, e], [e, -e], [-e, -e]], float)  # the holder's corners
         self.ref_px = _apply(H, self.ref_mm)
@@ -353,12 +340,6 @@ class MarkerModel:
             gx, gy = np.meshgrid(X, Y)
             albedo, _ = self.scene.albedo(np.stack([gx.ravel(), gy.ravel()], 1))
             self.grids[m.id] = albedo.reshape(n, n)
-
-    @staticmethod
-    def _undistort(px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-        n = cv2.undistortPointsIter(px.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(dist, float), None, K,
-                                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12))
-        return n.reshape(-1, 2)
 
     def homography(self, delta: np.ndarray) -> np.ndarray:
         """Holder mm -> undistorted pixels with the holder's four corners moved by delta (px)."""
@@ -381,8 +362,7 @@ class MarkerModel:
             iv, sv = _box_cover_2(v, half[:, 1], grid.shape[0])
             albedo = (sv * (su * grid[iv, iu] + (1 - su) * grid[iv, iu + 1])
                       + (1 - sv) * (su * grid[iv + 1, iu] + (1 - su) * grid[iv + 1, iu + 1]))
-            albedo = albedo * shade
-            model = albedo.reshape(-1, self.sub * self.sub).mean(axis=1)
+            model = albedo * shade
             # gain and offset per colour channel, in closed form (least squares of values on model)
             n = np.bincount(groups, minlength=3).astype(float)
             sx, sy = np.bincount(groups, model, 3), np.bincount(groups, values, 3)
@@ -422,13 +402,6 @@ class MarkerModel:
             return self.H0, {"refined": False, "moved_px": moved}
         H = self.homography(delta)
         return H / H[2, 2], {"refined": True, "moved_px": moved, "residual_ratio": float(np.sqrt(cost / start))}
-
-
-def _distort(undistorted_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    n = (undistorted_px - K[:2, 2]) / [K[0, 0], K[1, 1]]
-    pts = np.concatenate([n, np.ones((len(n), 1))], 1)
-    out, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.asarray(dist, float))
-    return out.reshape(-1, 2)
 
 
 def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:

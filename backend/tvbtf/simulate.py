@@ -499,6 +499,15 @@ class _Worker:
         w, h = f.sensor.width, f.sensor.height
         corners = pixel_corner_grid(w, h)
         led = f.led_target
+
+        def led_on(q):
+            """1 where board points (mm) lie on an LED disc, else 0."""
+            c = np.clip(np.rint(q[:, 0] / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
+            r = np.clip(np.rint((led.rows - 1) / 2 - q[:, 1] / led.pitch_mm), 0, led.rows - 1)
+            cx = (c - (led.cols - 1) / 2) * led.pitch_mm
+            cy = ((led.rows - 1) / 2 - r) * led.pitch_mm
+            return ((q[:, 0] - cx) ** 2 + (q[:, 1] - cy) ** 2 <= led.led_radius_mm ** 2).astype(np.float64)
+
         written = 0
         for z in range(len(f.zoom_steps)):
             K, dist = np.array(ct.zoom_K[z]), np.array(ct.zoom_dist[z])
@@ -511,14 +520,6 @@ class _Worker:
                 s_hit = -o_b[2] / d_b[:, 2]
                 hit = s_hit > 0
                 xy = np.stack([o_b[0] + s_hit * d_b[:, 0], o_b[1] + s_hit * d_b[:, 1]], 1)
-
-                def led_on(q):
-                    c = np.clip(np.rint(q[:, 0] / led.pitch_mm + (led.cols - 1) / 2), 0, led.cols - 1)
-                    r = np.clip(np.rint((led.rows - 1) / 2 - q[:, 1] / led.pitch_mm), 0, led.rows - 1)
-                    cx = (c - (led.cols - 1) / 2) * led.pitch_mm
-                    cy = ((led.rows - 1) / 2 - r) * led.pitch_mm
-                    return ((q[:, 0] - cx) ** 2 + (q[:, 1] - cy) ** 2 <= led.led_radius_mm ** 2).astype(np.float64)
-
                 lit = integrate_pixels(np.where(hit[:, None], xy, 1e6), hit, led_on, w, h,
                                        np.random.default_rng([cfg.seed, 43, cam, z, p])).reshape(h, w)
                 rng = np.random.default_rng([cfg.seed, 31, cam, z, p])
