@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.synth import random_content  # noqa: E402
-from tvbtf.decode import Decoder  # noqa: E402
+from tvbtf.simulation.synth import random_content  # noqa: E402
+from tvbtf.package.decode import Decoder  # noqa: E402
 from tvbtf.format.interp import bilinear_taps, temporal_weights  # noqa: E402
-from tvbtf.package import open_package, write_package  # noqa: E402
+from tvbtf.package.io import open_package, write_package  # noqa: E402
 
 
 def baseline(dec: Decoder, uv, views, lights, ages) -> np.ndarray:

@@ -18,10 +18,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.calibrate import calibrate  # noqa: E402
-from tvbtf.evaluate import calibration_from_truth, rectified_vs_truth  # noqa: E402
-from tvbtf.rectify import rectify  # noqa: E402
-from tvbtf.simulate import SimConfig, simulate  # noqa: E402
+from tvbtf.acquisition.calibrate import calibrate  # noqa: E402
+from tvbtf.quality.evaluate import calibration_from_truth, rectified_vs_truth  # noqa: E402
+from tvbtf.acquisition.rectify import rectify  # noqa: E402
+from tvbtf.simulation.simulate import SimConfig, simulate  # noqa: E402
 
 
 def main() -> None:

@@ -25,8 +25,8 @@ TASK = """
 import sys
 from pathlib import Path
 import numpy as np
-from tvbtf.memory import peak_resident_bytes
-from tvbtf.simulate import SimConfig, TRUTH_DIR, _Worker
+from tvbtf.compression.memory import peak_resident_bytes
+from tvbtf.simulation.simulate import SimConfig, TRUTH_DIR, _Worker
 dome, r, out, render = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), sys.argv[4] == "1"
 config = SimConfig(material="rust", dome=dome, resolution=r, workers=1)
 w = _Worker(config, out)

@@ -21,10 +21,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.calibrate import calibrate  # noqa: E402
-from tvbtf.footage import load_footage, read_raw  # noqa: E402
-from tvbtf.rectify import rectify  # noqa: E402
-from tvbtf.simulate import SimConfig, simulate  # noqa: E402
+from tvbtf.acquisition.calibrate import calibrate  # noqa: E402
+from tvbtf.acquisition.footage import load_footage, read_raw  # noqa: E402
+from tvbtf.acquisition.rectify import rectify  # noqa: E402
+from tvbtf.simulation.simulate import SimConfig, simulate  # noqa: E402
 
 
 def main() -> None:

@@ -30,11 +30,11 @@ def main() -> None:
 
     import bpy
 
-    from tvbtf.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
-    from tvbtf.directions import dome_subset
-    from tvbtf.materials import make_material
-    from tvbtf.package import write_package
-    from tvbtf.synth import synth_content
+    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.simulation.materials import make_material
+    from tvbtf.package.io import write_package
+    from tvbtf.simulation.synth import synth_content
 
     work = Path(tempfile.mkdtemp(prefix="tvbtf-bench-render-"))
     pkg = work / "rust.tvbtf"

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.simulate import SimConfig, _Worker, TRUTH_DIR  # noqa: E402
+from tvbtf.simulation.simulate import SimConfig, _Worker, TRUTH_DIR  # noqa: E402
 
 
 def peak_rss_mb() -> float:

@@ -26,10 +26,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "backend"))
 
-from tvbtf.directions import dome_subset  # noqa: E402
-from tvbtf.images import write_rgba  # noqa: E402
-from tvbtf.materials import Rust, reflectance, shadow_map  # noqa: E402
-from tvbtf.rectify import RECTIFIED_NAME, image_name  # noqa: E402
+from tvbtf.common.directions import dome_subset  # noqa: E402
+from tvbtf.common.images import write_rgba  # noqa: E402
+from tvbtf.simulation.materials import Rust, reflectance, shadow_map  # noqa: E402
+from tvbtf.acquisition.rectify import RECTIFIED_NAME, image_name  # noqa: E402
 
 
 def write_rectified(folder: Path, dome: str, r: int) -> int:
@@ -54,7 +54,7 @@ def write_rectified(folder: Path, dome: str, r: int) -> int:
 
 
 def timed(args: list[str]) -> dict:
-    code = ("import sys, time; from tvbtf.cli import main; from tvbtf.memory import peak_resident_bytes; "
+    code = ("import sys, time; from tvbtf.cli import main; from tvbtf.compression.memory import peak_resident_bytes; "
             "t = time.perf_counter(); rc = main(sys.argv[1:]); "
             "print('FIGURES', time.perf_counter() - t, peak_resident_bytes() / 2 ** 20); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,

@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca, set_threads  # noqa: E402
+from tvbtf.compression.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca, set_threads  # noqa: E402
 
 
 def btf_like(rows: int, cols: int, rank: int = 600, noise: float = 0.005, seed: int = 0) -> np.ndarray:
@@ -68,9 +68,9 @@ def pca_figures(rows: int, cols: int, cs, device: str) -> dict:
 
 def assembly_vs_disk(quick: bool) -> dict:
     """Assemble synthetic rectified images and compare with a plain sequential write of as many bytes."""
-    from tvbtf.assemble import assemble
-    from tvbtf.images import write_rgba
-    from tvbtf.rectify import RECTIFIED_NAME, image_name
+    from tvbtf.compression.assemble import assemble
+    from tvbtf.common.images import write_rgba
+    from tvbtf.acquisition.rectify import RECTIFIED_NAME, image_name
 
     r, n = (64, 24) if quick else (128, 48)
     rng = np.random.default_rng(0)

@@ -37,7 +37,7 @@ def main():
             bpy.context.scene.cycles.shading_system = args.engine == "osl"
     else:  # the bpy module: load the extension from this repository
         sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "backend"))
-        from tvbtf.blender_render import reset_blender
+        from tvbtf.render.blender_render import reset_blender
 
         reset_blender(args.engine, 32, (512, 512))
     from tvbtf_scene import build  # noqa: E402  (sample_scenes/tvbtf_scene.py, no add-on imports)

@@ -12,10 +12,10 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "backend"))
 
-from tvbtf.materials import Rust  # noqa: E402
-from tvbtf.synth import random_content, synth_content  # noqa: E402
-from tvbtf.directions import dome_subset  # noqa: E402
-from tvbtf.package import write_package  # noqa: E402
+from tvbtf.simulation.materials import Rust  # noqa: E402
+from tvbtf.simulation.synth import random_content, synth_content  # noqa: E402
+from tvbtf.common.directions import dome_subset  # noqa: E402
+from tvbtf.package.io import write_package  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -72,7 +72,7 @@ def tvbtf_cli():
 @pytest.fixture(scope="session")
 def sim_footage(tmp_path_factory) -> Path:
     """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws."""
-    from tvbtf.simulate import SimConfig, simulate
+    from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("sim") / "footage"
     simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0))
@@ -82,8 +82,8 @@ def sim_footage(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def processed_footage(sim_footage, tmp_path_factory):
     """The tiny simulated dome calibrated, registered and rectified (16 x 16 texels)."""
-    from tvbtf.calibrate import calibrate
-    from tvbtf.rectify import rectify, register_steps
+    from tvbtf.acquisition.calibrate import calibrate
+    from tvbtf.acquisition.rectify import rectify, register_steps
 
     calibrate(sim_footage)
     register_steps(sim_footage, resolution=16)
@@ -95,8 +95,8 @@ def processed_footage(sim_footage, tmp_path_factory):
 @pytest.fixture(scope="session")
 def moving_sample_footage(tmp_path_factory):
     """Car paint whose sample also moves inside the holder between steps (registration needed)."""
-    from tvbtf.calibrate import calibrate
-    from tvbtf.simulate import SimConfig, simulate
+    from tvbtf.acquisition.calibrate import calibrate
+    from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("simc") / "footage"
     simulate(out, SimConfig(material="carpaint", dome="tiny", steps=3, resolution=16, exposures=3, seed=0,

@@ -46,15 +46,15 @@ if str(ROOT / "backend") not in sys.path:
 
 import OpenEXR  # noqa: E402
 
-from tvbtf import images  # noqa: E402
-from tvbtf.directions import direction_set, spherical_to_vectors  # noqa: E402
+from tvbtf.common import images  # noqa: E402
+from tvbtf.common.directions import direction_set, spherical_to_vectors  # noqa: E402
 from tvbtf.format.bonn import BonnBTF, BonnChannel, parse_bonn, read_bonn, write_bonn  # noqa: E402
 from tvbtf.format.container import PackageSource, read_manifest  # noqa: E402
 from tvbtf.format.errors import TvbtfError  # noqa: E402
 from tvbtf.format.exr_float import write_rgba_float  # noqa: E402
 from tvbtf.format.schema import MANIFEST_NAME, TimeStep  # noqa: E402
-from tvbtf.interop import bonn_to_content  # noqa: E402
-from tvbtf.package import ChannelFactors, PackageContent, open_package, write_package  # noqa: E402
+from tvbtf.package.interop import bonn_to_content  # noqa: E402
+from tvbtf.package.io import ChannelFactors, PackageContent, open_package, write_package  # noqa: E402
 
 TARGETS = ("manifest", "zip", "folder", "exr", "bonn")
 TIME_LIMIT_S = 2.0
@@ -984,7 +984,7 @@ def _peak_rss() -> int:
 
 
 class _GuardedOpenEXR:
-    """Stands in for the OpenEXR module inside tvbtf.images: before a full decode it adds up
+    """Stands in for the OpenEXR module inside tvbtf.common.images: before a full decode it adds up
     the pixel bytes the headers claim. OpenEXR's binding turns a failed allocation into a
     printed warning, so without this an over-allocation would go unseen."""
 

@@ -9,19 +9,20 @@ import numpy as np
 import pytest
 
 from conftest import clone_tree
-from tvbtf.calibrate import calibration_summary, load_calibration
-from tvbtf.evaluate import rectified_vs_truth
+from tvbtf.acquisition.calibrate import calibration_summary, load_calibration
+from tvbtf.quality.evaluate import calibration_vs_truth, rectified_vs_truth
 from tvbtf.format.errors import TvbtfError
-from tvbtf.images import read_rgba
-from tvbtf.rectify import image_name, load_rectified, rectify, register_steps
+from tvbtf.common.images import read_rgba
+from tvbtf.acquisition.rectify import image_name, load_rectified, rectify, register_steps
 
 
 def test_geometric_calibration_meets_its_accuracy(processed_footage):
     footage, _ = processed_footage
-    s = calibration_summary(load_calibration(footage / "calibration.json"), footage)
+    cal = load_calibration(footage / "calibration.json")
+    s = calibration_summary(cal)
     assert s["calibrated"] == 25 and not s["refused"]
     assert s["reprojection_rms_px_mean"] < 0.3
-    g = s["vs_ground_truth"]
+    g = calibration_vs_truth(cal, footage)
     assert g["focal_rel_err_max"] < 0.005
     assert g["principal_point_err_px_max"] < 1.0
     assert g["rotation_err_deg_max"] < 0.3
@@ -34,8 +35,9 @@ def test_radiometric_calibration(processed_footage):
     flash's distance error, twice the focal length's (0.2 % at worst), which the falloff takes
     back on the sample."""
     footage, _ = processed_footage
-    s = calibration_summary(load_calibration(footage / "calibration.json"), footage)
-    g = s["vs_ground_truth"]
+    cal = load_calibration(footage / "calibration.json")
+    s = calibration_summary(cal)
+    g = calibration_vs_truth(cal, footage)
     assert s["radiometric_model"] == "separable"
     assert g["radiometric_rel_err_max"] < 0.01, g
     assert g["radiometric_rel_err_median"] < 0.003, g
@@ -69,7 +71,7 @@ def test_rectified_dataset_layout(processed_footage):
 
 
 def test_registration_recovers_a_sample_that_moved_in_its_holder(moving_sample_footage):
-    from tvbtf.evaluate import registration_error_texels
+    from tvbtf.quality.evaluate import registration_error_texels
 
     doc = register_steps(moving_sample_footage, resolution=16)
     used = [s["image_alignment_used"] for s in doc["steps"][1:]]
@@ -82,7 +84,7 @@ def test_registration_does_not_invent_motion(processed_footage):
     registration keeps the markers' alignment (the sample did not move in its holder)."""
     footage, _ = processed_footage
     doc = json.loads((footage / "registration.json").read_text())
-    from tvbtf.evaluate import registration_error_texels
+    from tvbtf.quality.evaluate import registration_error_texels
     assert registration_error_texels(footage, doc["steps"], 16) < 0.25
 
 
@@ -107,7 +109,7 @@ def _replace(path, data: bytes):
 
 
 def test_missing_shot_is_named(footage_copy, tmp_path):
-    from tvbtf.footage import load_footage
+    from tvbtf.acquisition.footage import load_footage
 
     f = load_footage(footage_copy)
     os.unlink(f.shot_path(1, 4, 3, 2))
@@ -118,7 +120,7 @@ def test_missing_shot_is_named(footage_copy, tmp_path):
 
 
 def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
-    from tvbtf.footage import load_footage
+    from tvbtf.acquisition.footage import load_footage
 
     f = load_footage(footage_copy)
     bad = f.shot_path(0, 9, 5, 1)
@@ -133,9 +135,9 @@ def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
 
 
 def test_holder_that_cannot_be_found(footage_copy, tmp_path):
-    from tvbtf.footage import load_footage, write_raw
+    from tvbtf.acquisition.footage import load_footage, write_raw
 
-    from tvbtf.calibrate import locating_flash
+    from tvbtf.acquisition.calibrate import locating_flash
 
     f = load_footage(footage_copy)
     for e in range(len(f.exposures)):  # the bracket the holder is located in
@@ -148,7 +150,7 @@ def test_holder_that_cannot_be_found(footage_copy, tmp_path):
 
 
 def test_completely_clipped_shot(footage_copy, tmp_path):
-    from tvbtf.footage import load_footage, write_raw
+    from tvbtf.acquisition.footage import load_footage, write_raw
 
     f = load_footage(footage_copy)
     for e in range(len(f.exposures)):
@@ -167,8 +169,8 @@ def test_rectify_needs_a_calibration(footage_copy, tmp_path):
 
 
 def test_camera_without_led_target_is_refused(footage_copy):
-    from tvbtf.calibrate import calibrate
-    from tvbtf.footage import load_footage, write_raw
+    from tvbtf.acquisition.calibrate import calibrate
+    from tvbtf.acquisition.footage import load_footage, write_raw
 
     f = load_footage(footage_copy)
     for shot in f.calibration:

@@ -235,7 +235,7 @@ def test_full_disk_leaves_no_package(tmp_path):
 def test_footage_shot_of_another_bit_depth(footage, tmp_path):
     """A 16-bit shot in footage that declares a 14-bit sensor."""
     import numpy as np
-    from tvbtf.footage import _dng_bytes, load_footage
+    from tvbtf.acquisition.footage import _dng_bytes, load_footage
 
     desc_path = footage / "footage.json"
     desc = json.loads(desc_path.read_text())
@@ -263,7 +263,7 @@ def _an_image(rect: Path) -> Path:
 
 def test_rectified_image_with_nan(rectified, tmp_path):
     import numpy as np
-    from tvbtf.images import read_rgba, write_rgba
+    from tvbtf.common.images import read_rgba, write_rgba
 
     image = _an_image(rectified)
     pixels = read_rgba(image.read_bytes(), str(image))
@@ -276,7 +276,7 @@ def test_rectified_image_with_nan(rectified, tmp_path):
 
 def test_rectified_image_of_the_wrong_size(rectified, tmp_path):
     import numpy as np
-    from tvbtf.images import write_rgba
+    from tvbtf.common.images import write_rgba
 
     image = _an_image(rectified)
     image.unlink()
@@ -293,7 +293,7 @@ def test_rectified_index_missing(rectified, tmp_path):
 
 @pytest.fixture
 def matrices(processed_footage, tmp_path_factory) -> Path:
-    from tvbtf.assemble import assemble
+    from tvbtf.compression.assemble import assemble
 
     out = tmp_path_factory.mktemp("bad_matrices") / "m"
     assemble(processed_footage[1], out, memory_budget=64 << 20)

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from tvbtf.decode import Decoder
-from tvbtf.directions import spherical_to_vectors
-from tvbtf.images import read_rgb_exr
-from tvbtf.package import open_package
+from tvbtf.package.decode import Decoder
+from tvbtf.common.directions import spherical_to_vectors
+from tvbtf.common.images import read_rgb_exr
+from tvbtf.package.io import open_package
 
 COMMANDS = ["info", "decode", "export-btf", "import-btf", "convert", "synth", "simulate"]
 

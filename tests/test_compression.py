@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tvbtf.assemble import assemble, load_matrices
-from tvbtf.directions import dome_subset
-from tvbtf.evaluate import evaluate_package
-from tvbtf.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca
+from tvbtf.compression.assemble import assemble, load_matrices
+from tvbtf.common.directions import dome_subset
+from tvbtf.quality.evaluate import evaluate_package
+from tvbtf.compression.pca import RowBlocks, pca_svd_lowrank, relative_error, run_pca
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,8 +86,8 @@ def test_resumed_assembly_is_bit_identical(processed_footage, tmp_path):
     assert doc["rows"] == 256 and doc["columns"] == 625
     # the matrix really holds the images: one column against its EXR
     import zarr
-    from tvbtf.images import read_rgba
-    from tvbtf.rectify import image_name
+    from tvbtf.common.images import read_rgba
+    from tvbtf.acquisition.rectify import image_name
     m = zarr.open_array(str(whole / doc["matrices"][1][2]), mode="r")
     img = read_rgba((rect / image_name(1, 3, 7)).read_bytes(), "x")
     np.testing.assert_array_equal(m[:, 3 * 25 + 7], img[:, :, 2].ravel())
@@ -96,7 +96,7 @@ def test_resumed_assembly_is_bit_identical(processed_footage, tmp_path):
 def _peak_rss_mb(args) -> tuple[float, subprocess.CompletedProcess]:
     """Peak RSS (MiB) of `tvbtf ARGS` in a fresh process: the kernel's high-water mark of its
     memory map (VmHWM; ru_maxrss would carry over the forking pytest's size across exec)."""
-    code = ("import sys; from tvbtf.cli import main; from tvbtf.memory import peak_resident_bytes; "
+    code = ("import sys; from tvbtf.cli import main; from tvbtf.compression.memory import peak_resident_bytes; "
             "rc = main(sys.argv[1:]); print('PEAK', peak_resident_bytes() / 2 ** 20); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=600,
                           env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "backend")})
@@ -108,8 +108,8 @@ def test_memory_budget_holds(tmp_path):
     """`--memory-budget` bounds the whole process: assembling 180 MB of images and compressing
     the matrices peak within the budget + 10 %, however small the budget; a budget below what
     the process needs is refused up front with the figure it needs."""
-    from tvbtf.images import write_rgba
-    from tvbtf.rectify import RECTIFIED_NAME, image_name
+    from tvbtf.common.images import write_rgba
+    from tvbtf.acquisition.rectify import RECTIFIED_NAME, image_name
 
     rect = tmp_path / "rect"
     rng = np.random.default_rng(0)
@@ -155,7 +155,7 @@ def test_memory_budget_holds(tmp_path):
 def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):
     from distributed import Client, LocalCluster
 
-    from tvbtf.compress import compress_matrices
+    from tvbtf.compression.compress import compress_matrices
 
     _, rect = processed_footage
     mats = tmp_path / "m"

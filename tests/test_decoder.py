@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from tvbtf.decode import Decoder, decode
-from tvbtf.directions import spherical_to_vectors
+from tvbtf.package.decode import Decoder, decode
+from tvbtf.common.directions import spherical_to_vectors
 from tvbtf.format.interp import texel_centres_uv
-from tvbtf.package import open_package
+from tvbtf.package.io import open_package
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +98,7 @@ def test_zero_length_directions_are_treated_as_the_normal(pkg):
 
 def test_package_of_a_material_model_matches_the_model(rust_package, rust_material):
     """End to end: material model -> PCA (all components) -> EXR -> zip -> decoder, at measured samples."""
-    from tvbtf.synth import material_btf
+    from tvbtf.simulation.synth import material_btf
 
     with open_package(rust_package) as pkg:
         m = pkg.manifest

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tvbtf.directions import DOME_RINGS, dome_direction_set, dome_subset, spherical_to_vectors
+from tvbtf.common.directions import DOME_RINGS, dome_direction_set, dome_subset, spherical_to_vectors
 from tvbtf.format.interp import SphericalInterpolator
 from tvbtf.format.schema import triangulation_problem
 

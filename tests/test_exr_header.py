@@ -8,7 +8,7 @@ import pytest
 
 from tvbtf.format.errors import PackageError
 from tvbtf.format.exr_float import read_data_window, write_rgba_float
-from tvbtf.images import write_rgba
+from tvbtf.common.images import write_rgba
 
 
 @pytest.mark.parametrize("writer", ["openexr-float", "openexr-half", "extension"])

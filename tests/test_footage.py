@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tvbtf.footage import FOOTAGE_NAME, load_footage, read_raw
+from tvbtf.acquisition.footage import FOOTAGE_NAME, load_footage, read_raw
 from tvbtf.format.errors import TvbtfError
 
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 import fuzz_targets as fz
 from tvbtf.format.bonn import parse_bonn
 from tvbtf.format.errors import TvbtfError
-from tvbtf.images import read_rgba
+from tvbtf.common.images import read_rgba
 
 # A few hundred inputs per target, sized so the file runs in well under a minute on 2 cores.
 EXAMPLES = {"manifest": 800, "zip": 400, "folder": 300, "exr": 800, "bonn": 600}
@@ -268,7 +268,7 @@ def test_bonn_with_a_colour_transform_row_of_zeros_imports_as_a_constant_channel
     """Found by fuzzing: np.concatenate of no factors raised ValueError."""
     t = np.array([[1, 0, 0], [0, 0, 0], [0, 0, 1]], np.float32)
     assert _bonn_outcome(_bonn(color_transform=t)) == "ok"
-    from tvbtf.interop import bonn_to_content
+    from tvbtf.package.interop import bonn_to_content
 
     content = bonn_to_content(parse_bonn(_bonn(color_transform=t)), "m.btf", "m")
     g = content.factors[0][1]
@@ -310,7 +310,7 @@ def test_bonn_with_rotations_is_refused_unless_they_are_ignored():
     rotations = np.tile(np.eye(3, dtype=np.float32), (2, 1, 1))
     rotations[1, 0, 1] = 0.5
     data = _bonn(rotations=rotations)
-    from tvbtf.interop import bonn_to_content
+    from tvbtf.package.interop import bonn_to_content
 
     with pytest.raises(TvbtfError, match="--ignore-rotations"):
         bonn_to_content(parse_bonn(data, "r.btf"), "r.btf", "r")

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from tvbtf.footage import Holder
-from tvbtf.holder import HolderScene, HolderTemplate
+from tvbtf.acquisition.footage import Holder
+from tvbtf.acquisition.holder import HolderScene, HolderTemplate
 
 
 def test_albedo_grid_paints_what_albedo_gives_point_by_point():
@@ -46,8 +46,8 @@ def test_frame_tiles_are_bare_frame():
 def _rendered_holder(R, t_m, K, dist, gain=(900.0, 1000.0, 700.0), seed=0):
     """The holder as a camera records it: albedo integrated over each raw pixel (the simulator's
     integrate_pixels), one gain per Bayer channel, shot noise of a few hundred electrons."""
-    from tvbtf.geometry import intersect_plane, pixel_rays
-    from tvbtf.simulate import integrate_pixels, pixel_corner_grid
+    from tvbtf.acquisition.geometry import intersect_plane, pixel_rays
+    from tvbtf.simulation.simulate import integrate_pixels, pixel_corner_grid
 
     w, h = 320, 240
     scene = HolderScene(Holder())
@@ -69,8 +69,8 @@ def test_marker_fit_finds_the_markers_in_the_raw_mosaic():
     grazing (70 degree) view."""
     import cv2
 
-    from tvbtf.geometry import look_at, project
-    from tvbtf.holder import MarkerModel, holder_homography
+    from tvbtf.acquisition.geometry import look_at, project
+    from tvbtf.acquisition.holder import MarkerModel, holder_homography
 
     holder = Holder()
     K = np.array([[1526.0, 0, 161.3], [0, 1526.0, 118.2], [0, 0, 1]])

@@ -1,12 +1,12 @@
-"""The simulator's reflectance models against physical bounds (tvbtf.materials)."""
+"""The simulator's reflectance models against physical bounds (tvbtf.simulation.materials)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from tvbtf.directions import dome_subset
-from tvbtf.materials import Lobe, SurfaceState, make_material, reflectance
+from tvbtf.common.directions import dome_subset
+from tvbtf.simulation.materials import Lobe, SurfaceState, make_material, reflectance
 
 
 def _flake_plate(tilt_deg: float, turn_deg: float, size: int = 4) -> SurfaceState:

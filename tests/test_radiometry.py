@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tvbtf.calibrate import (Calibration, CameraCalibration, load_calibration, separable_factors,
+from tvbtf.acquisition.calibrate import (Calibration, CameraCalibration, load_calibration, separable_factors,
                              separable_residual)
 from tvbtf.format.errors import TvbtfError
 

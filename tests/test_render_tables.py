@@ -4,11 +4,11 @@ very atlas the Blender extension uploads, against the reference decoder."""
 import numpy as np
 import pytest
 
-from tvbtf.decode import Decoder
-from tvbtf.directions import dome_subset, spherical_to_vectors
+from tvbtf.package.decode import Decoder
+from tvbtf.common.directions import dome_subset, spherical_to_vectors
 from tvbtf.format.interp import SphericalInterpolator
 from tvbtf.format.render_tables import atlas_decode, build_atlas, cell_id_map, interpolation_cells, shader_weights
-from tvbtf.package import open_package
+from tvbtf.package.io import open_package
 
 
 @pytest.mark.parametrize("dome", ["tiny", "full"])
@@ -137,11 +137,11 @@ def test_atlas_directory_row_holds_the_layout(which, request):
 
 def test_world_albedo_of_a_lambertian_is_its_albedo():
     """The world-light term: a Lambertian of albedo a must give a at every texel and age."""
-    from tvbtf.directions import dome_subset
+    from tvbtf.common.directions import dome_subset
     from tvbtf.format.render_tables import atlas_albedo
-    from tvbtf.materials import make_material
-    from tvbtf.package import ChannelFactors  # noqa: F401  (content type used by synth)
-    from tvbtf.synth import synth_content
+    from tvbtf.simulation.materials import make_material
+    from tvbtf.package.io import ChannelFactors  # noqa: F401  (content type used by synth)
+    from tvbtf.simulation.synth import synth_content
 
     d = dome_subset("small")
     content = synth_content(make_material("lambert", 4, albedo=0.35, ages=(0.0,)), (0.0,), d, d, 2)

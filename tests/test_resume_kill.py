@@ -32,7 +32,7 @@ OPTIONS = ["--resolution", "8", "--components", "4", "--workers", "2"]
 def small_footage(tmp_path_factory) -> Path:
     """The 13-direction dome, two aging steps, two exposure levels, 8 x 8 texels: a whole
     `process` in about a minute (12 process runs in all)."""
-    from tvbtf.simulate import SimConfig, simulate
+    from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("killsim") / "footage"
     simulate(out, SimConfig(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=0))

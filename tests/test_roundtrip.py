@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tvbtf.directions import dome_subset
+from tvbtf.common.directions import dome_subset
 from tvbtf.format.bonn import BonnBTF, BonnChannel, parse_bonn, read_bonn, write_bonn
 from tvbtf.format.errors import PackageError
-from tvbtf.interop import bonn_to_content, export_btf, import_btf, package_to_bonn
-from tvbtf.package import copy_package, open_package, write_package
-from tvbtf.synth import random_content
+from tvbtf.package.interop import bonn_to_content, export_btf, import_btf, package_to_bonn
+from tvbtf.package.io import copy_package, open_package, write_package
+from tvbtf.simulation.synth import random_content
 
 
 def _files(path: Path) -> dict[str, bytes]:

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from tvbtf.footage import Sensor, demosaic, load_footage, read_raw, write_raw
-from tvbtf.geometry import camera_centre, intersect_plane, pixel_rays, project
-from tvbtf.simulate import ADC_NOISE_DN, ELECTRONS_WHITE, FULL_WELL, READ_NOISE_E, SimConfig, load_ground_truth, simulate
+from tvbtf.acquisition.footage import Sensor, demosaic, load_footage, read_raw, write_raw
+from tvbtf.acquisition.geometry import camera_centre, intersect_plane, pixel_rays, project
+from tvbtf.simulation.simulate import ADC_NOISE_DN, ELECTRONS_WHITE, FULL_WELL, READ_NOISE_E, SimConfig, load_ground_truth, simulate
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +107,7 @@ def test_shot_equals_ground_truth_within_noise(fg, step, light, cam):
     """Every raw pixel that sees the sample, predicted from the ground-truth BTF through the true
     calibration (its texel position, bilinear, flash falloff, gains, exposure), differs from the
     simulated value by the sensor noise alone: unbiased, with the noise's spread."""
-    from tvbtf.materials import _sample_periodic
+    from tvbtf.simulation.materials import _sample_periodic
 
     f, gt = fg
     world, col, row, inside = _sample_coordinates(f, gt, step, cam)
@@ -153,7 +153,7 @@ def test_shot_equals_ground_truth_within_noise(fg, step, light, cam):
 def test_holder_pixels_equal_their_albedo_model_within_noise(fg, step, light, cam):
     """Frame, markers and reflectance targets: albedo * cos(theta_light) * falloff, through the true
     calibration, away from edges (where a pixel straddles two albedos)."""
-    from tvbtf.simulate import HolderScene
+    from tvbtf.simulation.simulate import HolderScene
 
     f, gt = fg
     ct = gt.truth.cameras[cam]
@@ -195,7 +195,7 @@ def test_holder_pixels_equal_their_albedo_model_within_noise(fg, step, light, ca
 
 
 def test_markers_are_found_by_opencv_where_visible(fg):
-    from tvbtf.detect import aruco_detector, detect_markers
+    from tvbtf.acquisition.detect import aruco_detector, detect_markers
 
     f, gt = fg
     detector = aruco_detector(f.holder.marker_dictionary)
@@ -223,7 +223,7 @@ def test_markers_are_found_by_opencv_where_visible(fg):
 
 
 def test_led_grid_is_found_in_every_calibration_shot(fg):
-    from tvbtf.detect import detect_led_grid, facing_board_hint
+    from tvbtf.acquisition.detect import detect_led_grid, facing_board_hint
 
     f, gt = fg
     led = f.led_target
@@ -284,7 +284,7 @@ def test_pixels_integrate_sharp_edges_over_their_area():
     """A pixel reads the share of its area on each side of an edge, wherever the edge lies in it:
     a disc's centroid (an LED) and an edge aligned with the pixel rows (a marker seen square on)
     land where they are, not on the sample grid (2 x 2 point samples moved them by up to 0.25 px)."""
-    from tvbtf.simulate import integrate_pixels, pixel_corner_grid
+    from tvbtf.simulation.simulate import integrate_pixels, pixel_corner_grid
 
     w = h = 24
     corners = pixel_corner_grid(w, h)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from tvbtf.format.errors import PackageError
-from tvbtf.images import write_rgba
-from tvbtf.package import open_package
+from tvbtf.common.images import write_rgba
+from tvbtf.package.io import open_package
 
 
 def _clone(src: Path, tmp_path: Path) -> Path:
@@ -196,7 +196,7 @@ def _rewrite_exr(pkg: Path, rel: str, image: np.ndarray) -> None:
 
 
 def test_nan_in_factor_image(random_package, tmp_path):
-    from tvbtf.images import read_rgba
+    from tvbtf.common.images import read_rgba
 
     pkg = _clone(random_package, tmp_path)
     rel = "step000/G_angular.exr"

@@ -1,4 +1,4 @@
-"""Per-texel time warping (tvbtf.warp) and `tvbtf eval --holdout`, against analytic fronts and
+"""Per-texel time warping (tvbtf.compression.warp) and `tvbtf eval --holdout`, against analytic fronts and
 the simulated rust."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from tvbtf.warp import estimate_interval, otsu_threshold
+from tvbtf.compression.warp import estimate_interval, otsu_threshold
 
 
 def _disc_steps(radius_a: float, radius_b: float, size: int = 48):
@@ -56,7 +56,7 @@ def test_a_change_over_nearly_the_whole_plate_is_found():
     no two clear groups (Otsu's separation about 0.70) and the least-changed tenth is no noise
     floor, but the change is solid regions, so Otsu's split stands (the demo's rust 10 -> 70 min
     once found 8 % of its texels changing)."""
-    from tvbtf.materials import tileable_noise
+    from tvbtf.simulation.materials import tileable_noise
 
     rng = np.random.default_rng(0)
     size = 48
@@ -83,10 +83,10 @@ def test_otsu_separates_two_groups():
 def _synth_package(tmp_path_factory, name: str):
     """A package of the material straight from the simulator (tiny dome, 48 texels, exact PCA
     at 24 components): the ground truth's own steps, without capture noise."""
-    from tvbtf.directions import dome_subset
-    from tvbtf.materials import make_material, material_ages
-    from tvbtf.package import write_package
-    from tvbtf.synth import synth_content
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.simulation.materials import make_material, material_ages
+    from tvbtf.package.io import write_package
+    from tvbtf.simulation.synth import synth_content
 
     d = dome_subset("tiny")
     content = synth_content(make_material(name, 48, seed=0), material_ages(name), d, d, components=24)
@@ -146,8 +146,8 @@ def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):
 
 
 def test_package_stores_the_maps_and_older_packages_still_read(rust_synth, random_zip):
-    from tvbtf.package import open_package
-    from tvbtf.warp import estimate_warps
+    from tvbtf.package.io import open_package
+    from tvbtf.compression.warp import estimate_warps
 
     with open_package(rust_synth) as pkg:
         assert pkg.manifest.format_version == 2 and len(pkg.manifest.time_warp) == 3
@@ -173,10 +173,10 @@ def test_a_version_1_manifest_cannot_carry_maps(rust_synth, tmp_path):
 
 
 def test_warped_decoding_is_exact_at_measured_ages_and_follows_the_maps(rust_synth):
-    from tvbtf.decode import Decoder
+    from tvbtf.package.decode import Decoder
     from tvbtf.format.interp import texel_centres_uv
-    from tvbtf.package import open_package
-    from tvbtf.warp import ramp_weight
+    from tvbtf.package.io import open_package
+    from tvbtf.compression.warp import ramp_weight
 
     with open_package(rust_synth) as pkg:
         linear, warped = Decoder(pkg), Decoder(pkg, mode="warped", sharpness=2.0)
@@ -214,9 +214,9 @@ def test_unmeasured_columns_are_kept_in_version_3_and_left_out_of_the_warp(rust_
 
     from tvbtf.format.errors import PackageError
     from tvbtf.format.schema import parse_manifest
-    from tvbtf.holdout import holdout
-    from tvbtf.package import PackageContent, open_package, write_package
-    from tvbtf.warp import estimate_warps, sample_columns
+    from tvbtf.quality.holdout import holdout
+    from tvbtf.package.io import PackageContent, open_package, write_package
+    from tvbtf.compression.warp import estimate_warps, sample_columns
 
     def load():
         with open_package(rust_synth) as pkg:

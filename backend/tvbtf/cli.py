@@ -26,7 +26,7 @@ EXIT_INTERNAL = 3
 
 
 def _angles(text: str, option: str) -> np.ndarray:
-    from .directions import spherical_to_vectors
+    from .common.directions import spherical_to_vectors
 
     try:
         theta, phi = (float(x) for x in text.split(","))
@@ -52,7 +52,7 @@ def info(
 
     Validates the whole package (manifest, checksums, every factor image) on the way.
     """
-    from .package import open_package
+    from .package.io import open_package
 
     with open_package(package) as pkg:
         pkg.check_all()
@@ -119,9 +119,9 @@ def decode(
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Decode the package's W x H image for one view, light and age (reference decoder)."""
-    from .decode import Decoder
-    from .images import write_image
-    from .package import open_package
+    from .package.decode import Decoder
+    from .common.images import write_image
+    from .package.io import open_package
 
     v, l = _angles(view, "--view"), _angles(light, "--light")
     if not np.isfinite(age):
@@ -143,8 +143,8 @@ def export_btf(
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Write one time step as a Bonn UBO2014 DFMF .btf (see docs/bonn-btf.md)."""
-    from .interop import export_btf as run
-    from .package import open_package
+    from .package.interop import export_btf as run
+    from .package.io import open_package
 
     with open_package(package) as pkg:
         run(pkg, step, out, half=not float32, overwrite=overwrite)
@@ -165,7 +165,7 @@ def import_btf(
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Convert a Bonn UBO2014 DFMF .btf into a one-step TV-BTF package."""
-    from .interop import import_btf as run
+    from .package.interop import import_btf as run
 
     if not np.isfinite(age):
         raise TvbtfError("--age", f"{age} is not finite")
@@ -181,7 +181,7 @@ def convert(
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Copy a package between folder and .tvbtf zip forms (validated, byte for byte)."""
-    from .package import copy_package
+    from .package.io import copy_package
 
     copy_package(package, out, overwrite=overwrite)
     _console().print(f"wrote {out}")
@@ -209,10 +209,10 @@ def synth(
     """
     from rich.progress import Progress
 
-    from .directions import DOME_SUBSETS, dome_subset
-    from .materials import MATERIALS, make_material, material_ages
-    from .package import write_package
-    from .synth import synth_content
+    from .common.directions import DOME_SUBSETS, dome_subset
+    from .simulation.materials import MATERIALS, make_material, material_ages
+    from .package.io import write_package
+    from .simulation.synth import synth_content
 
     if material not in MATERIALS:
         raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
@@ -261,10 +261,10 @@ def simulate(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from .directions import DOME_SUBSETS
-    from .footage import RAW_FORMATS
-    from .materials import MATERIALS
-    from .simulate import SimConfig, simulate as run
+    from .common.directions import DOME_SUBSETS
+    from .acquisition.footage import RAW_FORMATS
+    from .simulation.materials import MATERIALS
+    from .simulation.simulate import SimConfig, simulate as run
 
     if material not in MATERIALS:
         raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
@@ -313,15 +313,19 @@ def calibrate(
     """Calibrate the dome: intrinsics (Zhang, zoom carry), extrinsics (holder markers), radiometry (targets)."""
     from rich.progress import Progress
 
-    from .calibrate import calibrate as run, calibration_summary
-    from .footage import load_footage
+    from .acquisition.calibrate import calibrate as run, calibration_summary
+    from .acquisition.footage import load_footage
 
     n = len(load_footage(footage).cameras)
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("calibrating cameras", total=2 * n)
         cal = run(footage, out, workers=workers, skip_bad=skip_bad, progress=lambda k: progress.advance(task, k),
                   per_pair=per_pair_factors)
-    summary = calibration_summary(cal, footage)
+    summary = calibration_summary(cal)
+    if (footage / "ground_truth" / "truth.json").is_file() and summary["calibrated"]:
+        from .quality.evaluate import calibration_vs_truth
+
+        summary["vs_ground_truth"] = calibration_vs_truth(cal, footage)
     if as_json:
         print(json.dumps(summary, indent=1))
     else:
@@ -338,13 +342,13 @@ def register(
     as_json: bool = typer.Option(False, "--json", help="Print the transforms (and errors against ground truth)."),
 ):
     """Align every aging step's sample to step 0 (the sample moves in the holder between steps)."""
-    from .rectify import register_steps
+    from .acquisition.rectify import register_steps
 
     doc = register_steps(footage, calibration, resolution, out)
     summary = {"steps": doc["steps"]}
     truth = footage / "ground_truth" / "truth.json"
     if truth.is_file():
-        from .evaluate import registration_error_texels
+        from .quality.evaluate import registration_error_texels
 
         summary["registration_err_px_max"] = registration_error_texels(footage, doc["steps"], resolution)
     if as_json:
@@ -371,7 +375,7 @@ def rectify(
     """Rectify every shot: HDR merge, marker-located warp to the sample frame, reflectance units."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from .rectify import rectify as run
+    from .acquisition.rectify import rectify as run
 
     columns = (TextColumn("rectifying"), BarColumn(), MofNCompleteColumn(), TextColumn("camera tasks"),
                TimeRemainingColumn())
@@ -383,7 +387,7 @@ def rectify(
     summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
                "shots_skipped": index["shots"]["skipped"], "shots_failed": 0}
     if (footage / "ground_truth" / "truth.json").is_file():
-        from .evaluate import rectified_vs_truth
+        from .quality.evaluate import rectified_vs_truth
 
         summary["vs_ground_truth"] = rectified_vs_truth(out, footage)
     if as_json:
@@ -402,8 +406,8 @@ def montage(
 ):
     """Pictures for a quick look: raw footage across aging steps (faded left to right) and, with
     --rectified, a contact sheet per step (OUT-step<k>.png; rows views, columns lights)."""
-    from .footage import load_footage
-    from .montage import aging_strip, contact_sheet, write_png
+    from .acquisition.footage import load_footage
+    from .quality.montage import aging_strip, contact_sheet, write_png
 
     f = load_footage(footage)
     if camera >= len(f.cameras):
@@ -442,7 +446,7 @@ def assemble(
     """Build the (texels x views*lights) matrix of every step and channel, reading each image once."""
     from rich.progress import Progress
 
-    from .assemble import assemble as run
+    from .compression.assemble import assemble as run
 
     budget = _memory(memory_budget, "--memory-budget")
     with Progress(console=_console(), transient=True) as progress:
@@ -468,8 +472,8 @@ def compress(
     as_json: bool = typer.Option(False, "--json", help="Print the compression report as JSON."),
 ):
     """Mean-centred PCA per step and channel, streamed from disk, into a TV-BTF package."""
-    from .compress import compress_matrices
-    from .pca import METHODS
+    from .compression.compress import compress_matrices
+    from .compression.pca import METHODS
 
     if method not in METHODS or method == "svd_lowrank":
         raise TvbtfError("--method", f"{method!r} is not one of auto, gram, subspace, empca")
@@ -550,10 +554,10 @@ def evaluate(
     """Quality of a package against a reference: PSNR and relative RMSE per step and channel,
     error as a function of c, compression ratios. With --holdout: how well linear and
     time-warped interpolation predict a measured step (PSNR, SSIM, state accuracy)."""
-    from .evaluate import evaluate_package
+    from .quality.evaluate import evaluate_package
 
     if holdout is not None:
-        from .holdout import holdout as run_holdout
+        from .quality.holdout import holdout as run_holdout
 
         report = run_holdout(package, holdout, sharpness)
         if as_json:
@@ -611,8 +615,8 @@ def render(
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
     """Render a package headless (bpy module, the extension's own code) at several ages."""
-    from .blender_render import blender_output_to_stderr, render_package
-    from .package import open_package
+    from .render.blender_render import blender_output_to_stderr, render_package
+    from .package.io import open_package
 
     manifest = open_package(package).manifest  # validated before Blender starts
     try:
@@ -659,7 +663,7 @@ def fidelity(
     (lambert_rel_err) and a flat sample vs the reference decoder (decoder_rel_rmse)."""
     import tempfile
 
-    from .blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
+    from .render.blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
 
     if engine not in ENGINES:
         raise TvbtfError("--engine", f"{engine!r} is not one of {', '.join(ENGINES)}")

@@ -19,7 +19,7 @@ import json
 import os
 from pathlib import Path
 
-from .atomic import remove_partials, write_text_atomic
+from .common.atomic import remove_partials, write_text_atomic
 from .format.errors import TvbtfError
 
 STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
@@ -75,14 +75,14 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
             material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
             scheduler=None, budget_scope: str = "buffers") -> dict:
     """Run every stage not yet done; returns the compression report with the stage timings.
-    memory_budget bounds assemble and compress (scope: tvbtf.memory; the CLI's is "process")."""
+    memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process")."""
     import time
 
-    from .assemble import MATRICES_NAME, assemble
-    from .calibrate import calibrate
-    from .compress import compress_matrices
-    from .footage import load_footage
-    from .rectify import RECTIFIED_NAME, rectify, register_steps
+    from .compression.assemble import MATRICES_NAME, assemble
+    from .acquisition.calibrate import calibrate
+    from .compression.compress import compress_matrices
+    from .acquisition.footage import load_footage
+    from .acquisition.rectify import RECTIFIED_NAME, rectify, register_steps
 
     out = Path(out)
     footage = load_footage(footage_dir)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import bpy
 
-from tvbtf.blender_render import _render, build_scene, reset_blender
+from tvbtf.render.blender_render import _render, build_scene, reset_blender
 
 good, bad, work = sys.argv[-3:]
 work = Path(work)

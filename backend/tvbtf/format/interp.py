@@ -6,7 +6,7 @@ outside the measured cap is first moved to the nearest point of the cap's bounda
 Temporal: linear between the neighbouring steps, clamped outside the measured ages.
 
 Pure numpy, shared verbatim with the Blender extension, which bakes the same weights
-into its lookup tables; the reference decoder (tvbtf.decode) combines them.
+into its lookup tables; the reference decoder (tvbtf.package.decode) combines them.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """What a renderer needs to evaluate a package like the reference decoder, as texture data.
 
 Pure numpy, shared verbatim with the Blender extension (which bakes these into one float
-image, the atlas) and checked against tvbtf.decode by tests that replay the shader's
+image, the atlas) and checked against tvbtf.package.decode by tests that replay the shader's
 arithmetic on the atlas itself (tests/test_render_tables.py).
 
 Angular interpolation in a shader: the decoder's spherical barycentric weights are linear in
@@ -383,7 +383,7 @@ def atlas_decode(image: np.ndarray, layout: dict, uv: np.ndarray, view: np.ndarr
 
     uv (N, 2) (wrapping), unit view / light (N, 3) in the tangent frame, age (N,), the
     interpolation between steps `linear` or `warped` (with its sharpness). The node group and
-    the OSL shader compute exactly this; tests hold it to tvbtf.decode."""
+    the OSL shader compute exactly this; tests hold it to tvbtf.package.decode."""
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     n = len(uv)
     def unit(d):

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .format.interp import ramp_weight
+from ..format.interp import ramp_weight
 
 EDGE_TEXELS = 1.5  # how many texels an aging edge is blurred over (texel footprint)
 # A front's or nucleus's ramp spans at least this share of the interval: when it passes a texel

@@ -2,7 +2,7 @@
 
 Step K (not the first or last) is left out; its neighbours K-1 and K+1 predict it at its own
 age, once fading every texel at the same pace (linear) and once with the per-texel time warp
-that `tvbtf.warp` estimates from those two neighbours alone. Each prediction is compared
+that `tvbtf.compression.warp` estimates from those two neighbours alone. Each prediction is compared
 with the measured step K:
 - psnr_db and ssim on frontal views: the view nearest the normal under up to eight lights
   spread over the dome (PSNR over all of them, peak = the brightest measured value; SSIM on
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .format.errors import TvbtfError
-from .warp import blend, estimate_interval, measured_columns, sample_columns, step_values
+from ..format.errors import TvbtfError
+from ..compression.warp import blend, estimate_interval, measured_columns, sample_columns, step_values
 
 FRONTAL_LIGHTS = 8
 
@@ -43,9 +43,9 @@ class _Steps:
     def __init__(self, source: Path, seed: int = 0):
         self.source = Path(source)
         if (self.source / "ground_truth" / "truth.json").is_file():
-            from .directions import spherical_to_vectors
-            from .footage import load_footage
-            from .simulate import load_ground_truth
+            from ..common.directions import spherical_to_vectors
+            from ..acquisition.footage import load_footage
+            from ..simulation.simulate import load_ground_truth
 
             self.truth = load_ground_truth(self.source)
             self.package = None
@@ -58,7 +58,7 @@ class _Steps:
             self.lights /= np.linalg.norm(self.lights, axis=1, keepdims=True)
             self.unmeasured = ()  # the ground truth is known everywhere
         else:
-            from .package import open_package
+            from ..package.io import open_package
 
             self.package = open_package(self.source)
             m = self.package.manifest

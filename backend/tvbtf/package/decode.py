@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .format.interp import SphericalInterpolator, bilinear_taps, temporal_weights
-from .package import ChannelFactors, Package
+from ..format.interp import SphericalInterpolator, bilinear_taps, temporal_weights
+from .io import ChannelFactors, Package
 
 _CHUNK = 65536
 MODES = ("linear", "warped")
@@ -24,7 +24,7 @@ class Decoder:
 
     def __init__(self, package: Package, components: int | None = None, mode: str = "linear",
                  sharpness: float = 1.0):
-        from .format.errors import TvbtfError
+        from ..format.errors import TvbtfError
 
         self.package = package
         m = package.manifest
@@ -94,7 +94,7 @@ class Decoder:
 
     def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
         """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""
-        from .format.interp import ramp_weight
+        from ..format.interp import ramp_weight
 
         out = np.array(t, dtype=np.float64)
         for interval in np.unique(i0[i1 > i0]):
@@ -112,7 +112,7 @@ class Decoder:
         image = np.zeros((m.height, m.width, len(m.channels)), dtype=np.float64)
         later = np.full((m.height, m.width), t[0])
         if self.mode == "warped" and i1[0] > i0[0]:
-            from .format.interp import ramp_weight
+            from ..format.interp import ramp_weight
 
             maps = self.package.time_warp(int(i0[0]))
             later = ramp_weight(t[0], maps[..., 0], maps[..., 1], maps[..., 2], self.sharpness)

@@ -28,18 +28,18 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from . import __version__
-from .atomic import atomic_file, fsync_tree, write_text_atomic
-from .directions import dome_subset
-from .footage import (
+from .. import __version__
+from ..common.atomic import atomic_file, fsync_tree, write_text_atomic
+from ..common.directions import dome_subset
+from ..acquisition.footage import (
     FOOTAGE_NAME, CalibrationShot, Camera, Exposure, Flash, Footage, Holder, LedTarget, Sensor, Step, write_raw,
 )
-from .format.errors import TvbtfError
-from .geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel_rays, project, rotation_about, \
+from ..format.errors import TvbtfError
+from ..acquisition.geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel_rays, project, rotation_about, \
     small_rotation
-from .holder import HolderScene
+from ..acquisition.holder import HolderScene
 from .materials import make_material, material_ages, reflectance, shadow_map
-from .parallel import run_tasks, worker_count
+from ..common.parallel import run_tasks, worker_count
 
 TRUTH_DIR = "ground_truth"
 PROGRESS_DIR = ".simulation"

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .format.schema import DirectionSet, TimeStep
+from ..format.schema import DirectionSet, TimeStep
 from .materials import Material, reflectance, shadow_map
-from .package import ChannelFactors, PackageContent
+from ..package.io import ChannelFactors, PackageContent
 
 
 def material_btf(material: Material, age: float, views: DirectionSet, lights: DirectionSet) -> np.ndarray:
@@ -28,8 +28,8 @@ def material_btf(material: Material, age: float, views: DirectionSet, lights: Di
 def synth_content(material: Material, ages, views: DirectionSet, lights: DirectionSet, components: int,
                   progress=None) -> PackageContent:
     """PackageContent of `material` at `ages`, exact rank-`components` PCA per step and channel."""
-    from .compress import factorize_dense
-    from .warp import estimate_warps
+    from ..compression.compress import factorize_dense
+    from ..compression.warp import estimate_warps
 
     factors = []
     for age in ages:
@@ -50,7 +50,7 @@ def random_content(width=12, height=10, dome="tiny", steps=(0.0, 10.0, 40.0), co
                    time_warp=False):
     """Package content with random orthonormal factors: every entry matters, nothing is smooth.
     time_warp: random time-warp maps as well (onsets, widths from abrupt to linear, changed flags)."""
-    from .directions import dome_subset
+    from ..common.directions import dome_subset
 
     rng = np.random.default_rng(seed)
     d = dome_subset(dome)

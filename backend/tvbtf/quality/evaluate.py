@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .footage import load_footage
-from .geometry import project
-from .images import read_rgba
+from ..acquisition.footage import load_footage
+from ..acquisition.geometry import project
+from ..common.images import read_rgba
 
 
 def _rotation(deg: float) -> np.ndarray:
@@ -29,8 +29,8 @@ def _rotation(deg: float) -> np.ndarray:
 
 def registration_error_texels(footage_dir, steps: list[dict], resolution: int) -> float:
     """Max over steps and texel centres of |estimated - true| sample position, in texels."""
-    from .rectify import texel_holder_points
-    from .simulate import load_ground_truth
+    from ..acquisition.rectify import texel_holder_points
+    from ..simulation.simulate import load_ground_truth
 
     footage = load_footage(footage_dir)
     t = load_ground_truth(footage_dir).truth
@@ -46,7 +46,7 @@ def registration_error_texels(footage_dir, steps: list[dict], resolution: int) -
 
 def marker_errors_px(footage_dir, index: dict) -> list[float]:
     """Per (step, camera): max distance of the located marker corners from their true position."""
-    from .simulate import load_ground_truth
+    from ..simulation.simulate import load_ground_truth
 
     footage = load_footage(footage_dir)
     gt = load_ground_truth(footage_dir)
@@ -91,8 +91,8 @@ def image_errors(estimate: np.ndarray, valid: np.ndarray, truth: np.ndarray) -> 
 
 def rectified_vs_truth(rectified_dir, footage_dir, max_images: int = 4000, seed: int = 0) -> dict:
     """The rectify summary's `vs_ground_truth` figures (images sampled evenly if there are many)."""
-    from .rectify import image_name, load_rectified
-    from .simulate import load_ground_truth
+    from ..acquisition.rectify import image_name, load_rectified
+    from ..simulation.simulate import load_ground_truth
 
     index = load_rectified(rectified_dir)
     gt = load_ground_truth(footage_dir)
@@ -140,9 +140,9 @@ def rectified_vs_truth(rectified_dir, footage_dir, max_images: int = 4000, seed:
 def calibration_from_truth(footage_dir) -> "Calibration":
     """The calibration the simulator's ground truth implies (for error budgets): true intrinsics,
     poses relative to the holder at step 0, flash positions and radiometric factors."""
-    from .calibrate import Calibration, CameraCalibration
-    from .geometry import camera_centre
-    from .simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
+    from ..acquisition.calibrate import Calibration, CameraCalibration
+    from ..acquisition.geometry import camera_centre
+    from ..simulation.simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
 
     footage = load_footage(footage_dir)
     gt = load_ground_truth(footage_dir)
@@ -165,11 +165,62 @@ def calibration_from_truth(footage_dir) -> "Calibration":
 # ----------------------------------------------------------------------------- packages
 
 
+def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
+    """Calibration against the simulator's truth.
+
+    radiometric_rel_err_*: what the factors promise, a Lambertian of albedo a on the sample
+    reading a, checked: factor x cos x falloff from the calibrated flash position against the
+    true flash's output x cos x falloff, over a 5 x 5 grid of the sample window, per camera,
+    flash and channel. radiometric_factor_rel_err_*: the bare factor against the true gain x
+    output; it also carries the flash's distance error (2 x the focal length's), which the
+    falloff term takes back on the sample."""
+    from ..acquisition.calibrate import shading_function
+    from ..acquisition.geometry import camera_centre
+    from ..simulation.simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
+
+    footage = load_footage(footage_dir)
+    gt = load_ground_truth(footage_dir)
+    t = gt.truth
+    geo = gt.geometry(0)
+    f_err, pp_err, rot_err, pos_err, rad_err, read_err = [], [], [], [], [], []
+    dn_per_e = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
+    # true flash positions in the dome frame (the holder's at step 0)
+    true_flash = (np.asarray(t.flash_position_m) - np.asarray(geo.holder_t)) @ np.asarray(geo.holder_R)
+    half = np.asarray(footage.holder.sample_mm) / 2
+    gx, gy = np.meshgrid(np.linspace(-half[0], half[0], 5), np.linspace(-half[1], half[1], 5))
+    eye = np.eye(3), np.zeros(3)
+    shade = np.array([[shading_function(p, *eye, cal.reference_distance_m)(gx.ravel(), gy.ravel())
+                       for p in positions] for positions in (cal.flash_positions_m, true_flash)])
+    for c in cal.cameras:
+        if c.refused:
+            continue
+        ct = t.cameras[c.id]
+        K, Kt = np.array(c.K), np.array(ct.K)
+        f_err.append(abs(K[0, 0] / Kt[0, 0] - 1))
+        pp_err.append(float(np.abs(K[:2, 2] - Kt[:2, 2]).max()))
+        # true pose relative to the holder at step 0
+        Rt = np.array(ct.R) @ geo.holder_R
+        tt = np.array(ct.R) @ geo.holder_t + np.array(ct.t)
+        R = np.array(c.R)
+        rot_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1)))))
+        pos_err.append(float(np.linalg.norm(camera_centre(R, c.t_m) - camera_centre(Rt, tt)) * 1000))
+        true_f = (ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
+                  * np.array(t.flash_power)[:, None] * dn_per_e)
+        rad_err.extend(np.abs(cal.radiometric[c.id] / true_f - 1).ravel().tolist())
+        ratio = (cal.radiometric[c.id][:, None, :] * shade[0][:, :, None]) / (true_f[:, None, :] * shade[1][:, :, None])
+        read_err.extend(np.abs(ratio - 1).max(axis=1).ravel().tolist())
+    return {"focal_rel_err_max": max(f_err), "principal_point_err_px_max": max(pp_err),
+            "rotation_err_deg_max": max(rot_err), "position_err_mm_max": max(pos_err),
+            "radiometric_rel_err_max": max(read_err), "radiometric_rel_err_median": float(np.median(read_err)),
+            "radiometric_factor_rel_err_max": max(rad_err),
+            "radiometric_factor_rel_err_median": float(np.median(rad_err))}
+
+
 def _reference(reference_dir):
     """A callable (step, view) -> ((L, R, R, 3) values, (L, R, R) validity) over all lights, the
     kind of reference, and the footage folder (for the raw byte count)."""
-    from .rectify import RECTIFIED_NAME, image_name, load_rectified
-    from .simulate import load_ground_truth
+    from ..acquisition.rectify import RECTIFIED_NAME, image_name, load_rectified
+    from ..simulation.simulate import load_ground_truth
 
     ref = Path(reference_dir)
     if (ref / "ground_truth" / "truth.json").is_file():
@@ -188,7 +239,7 @@ def _reference(reference_dir):
             imgs = np.stack(imgs)
             return imgs[..., :3], imgs[..., 3]
         return get, "rectified", Path(index["footage"]) if index.get("footage") else None
-    from .format.errors import TvbtfError
+    from ..format.errors import TvbtfError
     raise TvbtfError(ref, "is neither simulated footage with ground_truth/ nor a rectified dataset")
 
 
@@ -204,14 +255,14 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
     error as a function of c, and compression ratios. `unclipped_in`: a rectified dataset of
     the same footage; only the texels it did not find clipped at every exposure level count
     (ground truth then says how well what the capture could measure was kept)."""
-    from .package import open_package
+    from ..package.io import open_package
 
     get, kind, footage_dir = _reference(reference_dir)
     if unclipped_in is not None:
         get_truth = get
         get_capture, capture_kind, _ = _reference(unclipped_in)
         if capture_kind != "rectified":
-            from .format.errors import TvbtfError
+            from ..format.errors import TvbtfError
             raise TvbtfError(unclipped_in, "is not a rectified dataset (the --unclipped-in mask comes from one)")
 
         def get(step, view):

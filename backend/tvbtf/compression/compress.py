@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .package import ChannelFactors
+from ..package.io import ChannelFactors
 
 
 def fix_signs(spatial: np.ndarray, angular: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,22 +62,22 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
                       memory_budget: int | None = None, budget_scope: str = "buffers") -> dict:
     """Compress assembled matrices (tvbtf assemble) into a package; returns the report.
 
-    Per step and RGB channel: mean over texels per column, PCA by `method` (tvbtf.pca), the
+    Per step and RGB channel: mean over texels per column, PCA by `method` (tvbtf.compression.pca), the
     factors written as a package at `out`. The report gives per step and channel the method,
     passes over the data, seconds and the relative error ||M - M_c|| / ||M||, computed exactly
     from the singular values and the column energies folded in during assembly.
 
     memory_budget, when given, sets the row blocks instead of `block_rows`: in the "buffers"
     scope it is the memory for one block, in the "process" scope (the CLI's) the whole
-    process's peak, results and the method's factors included (tvbtf.memory)."""
+    process's peak, results and the method's factors included (tvbtf.compression.memory)."""
     import time
     from pathlib import Path
 
     from .assemble import load_matrices
-    from .directions import direction_set
-    from .format.errors import TvbtfError
-    from .format.schema import TimeStep
-    from .package import PackageContent, write_package
+    from ..common.directions import direction_set
+    from ..format.errors import TvbtfError
+    from ..format.schema import TimeStep
+    from ..package.io import PackageContent, write_package
     from .pca import RowBlocks, relative_error, run_pca, set_threads
     from .warp import estimate_warps
 
@@ -100,7 +100,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
-    from .parallel import dask_client
+    from ..common.parallel import dask_client
 
     client = dask_client(scheduler)
     for s, names in enumerate(doc["matrices"]):
@@ -150,7 +150,7 @@ def check_matrix(path, rows: int, cols: int) -> None:
     with a chunk file of the wrong size (a torn write: assembly stores chunks uncompressed)."""
     import zarr
 
-    from .format.errors import TvbtfError
+    from ..format.errors import TvbtfError
 
     if not (path / "zarr.json").is_file():
         raise TvbtfError(path, "is missing (or not a zarr array): rerun `tvbtf assemble`")

@@ -17,12 +17,12 @@ from typing import Sequence
 
 import numpy as np
 
-from . import __version__
-from .atomic import atomic_dir, atomic_file, check_destination, os_error
-from .images import read_rgba, write_rgba
-from .format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
-from .format.errors import PackageError, TvbtfError
-from .format.schema import (
+from .. import __version__
+from ..common.atomic import atomic_dir, atomic_file, check_destination, os_error
+from ..common.images import read_rgba, write_rgba
+from ..format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
+from ..format.errors import PackageError, TvbtfError
+from ..format.schema import (
     MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
     component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
     unpack_components, warp_map_problem,
@@ -72,7 +72,7 @@ class PackageContent:
     factors: Sequence[Sequence[ChannelFactors]]  # [step][channel]
     channels: Sequence[str] = ("R", "G", "B")
     material_description: str = ""
-    # per interval between steps, (H, W, 3) onset, width, changed (tvbtf.warp); None: linear only
+    # per interval between steps, (H, W, 3) onset, width, changed (tvbtf.compression.warp); None: linear only
     time_warp: Sequence[np.ndarray] | None = None
     # flat columns clipped at every exposure for part of the sample (kept with the time warp)
     unmeasured_columns: Sequence[int] = ()

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 
 ROOT = Path(__file__).resolve().parents[2]
 ENGINES = ("cycles", "osl", "eevee")
@@ -245,7 +245,7 @@ def _render(scene, path: str) -> tuple[np.ndarray, float]:
 def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
     """Tone-mapped PNG of a linear render (written atomically); returns the exposure used, so
     images meant for comparison can share it."""
-    from .montage import tone_map, write_png
+    from ..quality.montage import tone_map, write_png
 
     if exposure is None:
         exposure = 1.0 / max(float(np.percentile(image, 99.5)), 1e-9)
@@ -263,7 +263,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     """Render `package` at each age, with each interpolation between measured ages ("linear",
     "warped"); writes frame EXRs and PNGs (one exposure for all), contact_sheet.png (a row per
     interpolation) and render.json into outdir. Returns the report."""
-    from .package import open_package
+    from ..package.io import open_package
 
     if not interpolations or any(m not in ("linear", "warped") for m in interpolations):
         raise TvbtfError("--interpolation", f"{interpolations!r}: each must be linear or warped")
@@ -373,10 +373,10 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
     """A package made from a Lambertian of `albedo` and a Diffuse BSDF of that albedo, same
     point light and camera (and, with `world` > 0, a uniform white world of that strength):
     relative RMSE of the BTF render against the Diffuse one."""
-    from .directions import dome_subset
-    from .materials import make_material
-    from .package import write_package
-    from .synth import synth_content
+    from ..common.directions import dome_subset
+    from ..simulation.materials import make_material
+    from ..package.io import write_package
+    from ..simulation.synth import synth_content
 
     bpy = _bpy()
     pkg_path = workdir / "lambert.tvbtf"
@@ -434,11 +434,11 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     """A flat sample seen by an orthographic camera under a sun, each pixel compared with the
     reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
 
-    from .decode import Decoder
-    from .directions import dome_subset, spherical_to_vectors
-    from .materials import make_material
-    from .package import open_package, write_package
-    from .synth import synth_content
+    from ..package.decode import Decoder
+    from ..common.directions import dome_subset, spherical_to_vectors
+    from ..simulation.materials import make_material
+    from ..package.io import open_package, write_package
+    from ..simulation.synth import synth_content
 
     bpy = _bpy()
     pkg_path = workdir / "rust.tvbtf"

@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import resource
 
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 
 SCOPES = ("process", "buffers")
 # kept free under a process budget for what no stage counts exactly: allocator slack,

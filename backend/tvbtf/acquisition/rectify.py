@@ -29,17 +29,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import __version__
-from .atomic import atomic_file, read_dataset_index, write_text_atomic
+from .. import __version__
+from ..common.atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
     CALIBRATION_NAME, Calibration, distort_pixels, exposure_regions, load_calibration, locate_holder, read_bracket,
     target_mask,
 )
 from .footage import Footage, load_footage
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 from .hdr import measure_exposure_factors, merge_bracket
 from .holder import holder_homography
-from .parallel import run_tasks, worker_count
+from ..common.parallel import run_tasks, worker_count
 
 RECTIFIED_NAME = "rectified.json"
 REGISTRATION_NAME = "registration.json"
@@ -362,7 +362,7 @@ def _task(task: tuple) -> dict:
     reg = _STATE["registration"][step] if _STATE["registration"] else None
     points = texel_holder_points(f, _STATE["resolution"], reg, supersample=TEXEL_SUPERSAMPLE)
     record.update(ecc=sc.rho, marker_corners_px=sc.marker_corners_px().tolist(), factors={})
-    from .images import write_rgba
+    from ..common.images import write_rgba
 
     for light in range(len(f.flashes)):
         try:
@@ -453,7 +453,7 @@ def _check_shots_present(footage: Footage) -> None:
 
 
 def _index(footage: Footage, resolution: int, registration, records: list[dict]) -> dict:
-    from .directions import spherical_to_vectors
+    from ..common.directions import spherical_to_vectors
 
     views = np.array([c.direction_deg for c in footage.cameras])
     lights = []

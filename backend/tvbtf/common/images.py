@@ -12,8 +12,8 @@ import numpy as np
 import OpenEXR
 
 from .atomic import atomic_file
-from .format.errors import TvbtfError
-from .format.schema import clip
+from ..format.errors import TvbtfError
+from ..format.schema import clip
 
 _RGBA = ("R", "G", "B", "A")
 

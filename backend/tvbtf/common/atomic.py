@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 
 
 def fsync_dir(path: Path) -> None:

@@ -21,12 +21,12 @@ from queue import Full, Queue
 
 import numpy as np
 
-from . import __version__
-from .atomic import atomic_file, fsync_dir, read_dataset_index, write_text_atomic
-from .format.errors import TvbtfError
-from .images import read_rgba
+from .. import __version__
+from ..common.atomic import atomic_file, fsync_dir, read_dataset_index, write_text_atomic
+from ..format.errors import TvbtfError
+from ..common.images import read_rgba
 from .memory import buffer_bytes
-from .rectify import image_name, load_rectified
+from ..acquisition.rectify import image_name, load_rectified
 
 MATRICES_NAME = "matrices.json"
 PROGRESS_DIR = ".assemble"
@@ -125,7 +125,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
     """Build the matrices of every step and channel into `out` (resumable); returns matrices.json.
 
     memory_budget: in the "buffers" scope, 60 % of it holds the block of images; in the
-    "process" scope (the CLI's), it bounds the whole process (tvbtf.memory)."""
+    "process" scope (the CLI's), it bounds the whole process (tvbtf.compression.memory)."""
     import zarr
 
     index = load_rectified(rectified_dir)

@@ -30,15 +30,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import __version__
-from .atomic import atomic_file
+from .. import __version__
+from ..common.atomic import atomic_file
 from .detect import detect_led_grid, facing_board_hint
 from .footage import Footage, load_footage, read_raw
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 from .geometry import camera_centre, distort_pixels, undistort_pixels
 from .hdr import demosaic_float, measure_exposure_factors, merge_bracket
 from .holder import MarkerModel, align_holder, holder_homography, pose_from_homography
-from .parallel import run_tasks, worker_count
+from ..common.parallel import run_tasks, worker_count
 
 CALIBRATION_NAME = "calibration.json"
 MAX_RMS_PX = 0.5
@@ -453,8 +453,9 @@ def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = No
     return cal
 
 
-def calibration_summary(cal: Calibration, footage_dir: str | os.PathLike) -> dict:
-    """The figures `tvbtf calibrate --json` prints; against ground truth when the footage has it."""
+def calibration_summary(cal: Calibration) -> dict:
+    """The figures `tvbtf calibrate --json` prints (tvbtf.quality.evaluate.calibration_vs_truth adds
+    the comparison with ground truth when the footage has it)."""
     good = [c for c in cal.cameras if not c.refused]
     summary = {
         "cameras": len(cal.cameras), "calibrated": len(good),
@@ -465,56 +466,4 @@ def calibration_summary(cal: Calibration, footage_dir: str | os.PathLike) -> dic
         "radiometric_model": cal.model,
         **(separable_residual(cal.measured, cal.radiometric) if cal.measured is not None else {}),
     }
-    truth_path = Path(footage_dir) / "ground_truth" / "truth.json"
-    if truth_path.is_file() and good:
-        summary["vs_ground_truth"] = compare_with_truth(cal, footage_dir)
     return summary
-
-
-def compare_with_truth(cal: Calibration, footage_dir) -> dict:
-    """Calibration against the simulator's truth.
-
-    radiometric_rel_err_*: what the factors promise, a Lambertian of albedo a on the sample
-    reading a, checked: factor x cos x falloff from the calibrated flash position against the
-    true flash's output x cos x falloff, over a 5 x 5 grid of the sample window, per camera,
-    flash and channel. radiometric_factor_rel_err_*: the bare factor against the true gain x
-    output; it also carries the flash's distance error (2 x the focal length's), which the
-    falloff term takes back on the sample."""
-    from .simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
-
-    footage = load_footage(footage_dir)
-    gt = load_ground_truth(footage_dir)
-    t = gt.truth
-    geo = gt.geometry(0)
-    f_err, pp_err, rot_err, pos_err, rad_err, read_err = [], [], [], [], [], []
-    dn_per_e = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
-    # true flash positions in the dome frame (the holder's at step 0)
-    true_flash = (np.asarray(t.flash_position_m) - np.asarray(geo.holder_t)) @ np.asarray(geo.holder_R)
-    half = np.asarray(footage.holder.sample_mm) / 2
-    gx, gy = np.meshgrid(np.linspace(-half[0], half[0], 5), np.linspace(-half[1], half[1], 5))
-    eye = np.eye(3), np.zeros(3)
-    shade = np.array([[shading_function(p, *eye, cal.reference_distance_m)(gx.ravel(), gy.ravel())
-                       for p in positions] for positions in (cal.flash_positions_m, true_flash)])
-    for c in cal.cameras:
-        if c.refused:
-            continue
-        ct = t.cameras[c.id]
-        K, Kt = np.array(c.K), np.array(ct.K)
-        f_err.append(abs(K[0, 0] / Kt[0, 0] - 1))
-        pp_err.append(float(np.abs(K[:2, 2] - Kt[:2, 2]).max()))
-        # true pose relative to the holder at step 0
-        Rt = np.array(ct.R) @ geo.holder_R
-        tt = np.array(ct.R) @ geo.holder_t + np.array(ct.t)
-        R = np.array(c.R)
-        rot_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1)))))
-        pos_err.append(float(np.linalg.norm(camera_centre(R, c.t_m) - camera_centre(Rt, tt)) * 1000))
-        true_f = (ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
-                  * np.array(t.flash_power)[:, None] * dn_per_e)
-        rad_err.extend(np.abs(cal.radiometric[c.id] / true_f - 1).ravel().tolist())
-        ratio = (cal.radiometric[c.id][:, None, :] * shade[0][:, :, None]) / (true_f[:, None, :] * shade[1][:, :, None])
-        read_err.extend(np.abs(ratio - 1).max(axis=1).ravel().tolist())
-    return {"focal_rel_err_max": max(f_err), "principal_point_err_px_max": max(pp_err),
-            "rotation_err_deg_max": max(rot_err), "position_err_mm_max": max(pos_err),
-            "radiometric_rel_err_max": max(read_err), "radiometric_rel_err_median": float(np.median(read_err)),
-            "radiometric_factor_rel_err_max": max(rad_err),
-            "radiometric_factor_rel_err_median": float(np.median(rad_err))}

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_file
-from .directions import direction_set, spherical_to_vectors
-from .format.bonn import BonnBTF, BonnChannel, read_bonn, write_bonn
-from .format.errors import PackageError
-from .format.schema import TimeStep
-from .package import ChannelFactors, Package, PackageContent, write_package
+from ..common.atomic import atomic_file
+from ..common.directions import direction_set, spherical_to_vectors
+from ..format.bonn import BonnBTF, BonnChannel, read_bonn, write_bonn
+from ..format.errors import PackageError
+from ..format.schema import TimeStep
+from .io import ChannelFactors, Package, PackageContent, write_package
 
 HALF_MAX = 65504.0
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from .format.schema import DirectionSet, triangulation_problem
+from ..format.schema import DirectionSet, triangulation_problem
 
 # (polar angle in degrees, number of azimuths, azimuth of the first one in degrees):
 # the UBO2014 dome (Bonn), 151 directions, used for views and lights alike.

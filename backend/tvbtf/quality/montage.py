@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibrate import read_bracket
-from .footage import load_footage
-from .hdr import merge_bracket
-from .images import linear_to_srgb8, read_rgba
+from ..acquisition.calibrate import read_bracket
+from ..acquisition.footage import load_footage
+from ..acquisition.hdr import merge_bracket
+from ..common.images import linear_to_srgb8, read_rgba
 
 
 def tone_map(image: np.ndarray, white: float | None = None) -> np.ndarray:
@@ -40,7 +40,7 @@ def aging_strip(footage_dir, camera: int, light: int) -> np.ndarray:
 
 def contact_sheet(rectified_dir, step: int, max_side: int = 4096) -> np.ndarray:
     """All rectified images of one step in a grid (rows: views, columns: lights), tone-mapped together."""
-    from .rectify import image_name, load_rectified
+    from ..acquisition.rectify import image_name, load_rectified
 
     index = load_rectified(rectified_dir)
     n_v, n_l = len(index["views"]), len(index["lights"])
@@ -64,7 +64,7 @@ def contact_sheet(rectified_dir, step: int, max_side: int = 4096) -> np.ndarray:
 def write_png(path: str | os.PathLike, rgb8: np.ndarray, overwrite: bool = True) -> None:
     import cv2
 
-    from .atomic import atomic_file
+    from ..common.atomic import atomic_file
 
     ok, data = cv2.imencode(".png", rgb8[:, :, ::-1])
     with atomic_file(path, overwrite=overwrite) as tmp:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .format.errors import TvbtfError
+from ..format.errors import TvbtfError
 
 FOOTAGE_NAME = "footage.json"
 FOOTAGE_FORMAT = "tvbtf-footage"
@@ -113,7 +113,7 @@ class Holder:
     def frame_tiles_mm(self, tile_mm: float = 6.0, margin_mm: float = 1.5) -> list[tuple[float, float, float, float]]:
         """(x0, y0, x1, y1) squares of bare frame on a grid of `tile_mm`, at least `margin_mm`
         from the window, the markers, the targets and the frame's edge: uniform regions besides
-        the targets, on which the exposure levels of a shot are compared (tvbtf.hdr)."""
+        the targets, on which the exposure levels of a shot are compared (tvbtf.acquisition.hdr)."""
         e, window = self.extent_mm / 2 - margin_mm, self.window_mm[0] / 2
         n = int(self.extent_mm // tile_mm)
         start = -n * tile_mm / 2
@@ -230,7 +230,7 @@ class Footage:
         return d
 
     def save(self, folder: str | os.PathLike) -> None:
-        from .atomic import atomic_file
+        from ..common.atomic import atomic_file
 
         text = json.dumps(self.to_dict(), indent=1, allow_nan=False) + "\n"
         load_footage_dict(json.loads(text), Path(folder) / FOOTAGE_NAME)  # never write what we cannot read
