@@ -22,7 +22,7 @@ import numpy as np
 
 from ..format.errors import TvbtfError
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]  # the repository (backend/tvbtf/render/ -> ../../..)
 ENGINES = ("cycles", "osl", "eevee")
 SCENES = ("sphere", "plane", "shaderball")
 _EXT_MODULE = "tvbtf_local"
