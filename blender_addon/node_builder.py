@@ -381,7 +381,9 @@ def build_group(name: str, image, layout: dict, light_slots: list):
         g.link(debug[probe], emission.inputs["Color"])
         total = emission.outputs[0]
     g.link(total, gout.inputs["Emission"])
-    per_light = 2 * sum(p["tvbtf_lookups"] for ps in parts for p in ps) + 5
-    tree["tvbtf_lookups"] = g.lookups + per_light * len(light_slots)  # texture lookups per shading point
+    # texture lookups per shading point: this tree's own (the view's and each light's cell
+    # weights among them) plus the channel parts instanced per light and step
+    per_light = 2 * sum(p["tvbtf_lookups"] for ps in parts for p in ps)
+    tree["tvbtf_lookups"] = g.lookups + per_light * len(light_slots)
     tree["tvbtf_lights"] = len(light_slots)
     return tree

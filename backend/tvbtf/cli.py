@@ -34,6 +34,9 @@ def _angles(text: str, option: str) -> np.ndarray:
         raise TvbtfError(option, f"{text!r} is not THETA,PHI in degrees (e.g. 30,90)") from None
     if not (np.isfinite(theta) and np.isfinite(phi)):
         raise TvbtfError(option, f"{text!r} is not finite")
+    if not 0.0 <= theta <= 90.0:
+        # a BTF holds the upper hemisphere only; the decoder would clamp to the lowest ring
+        raise TvbtfError(option, f"polar angle {theta:g} is outside 0 to 90 degrees (the sample's upper hemisphere)")
     return spherical_to_vectors(theta, phi)[0]
 
 
@@ -236,21 +239,21 @@ def simulate(
     material: str = typer.Option("rust", help="Material: rust (4 steps: 0/10/40/70 min) or carpaint (5 steps), "
                                               "or lambert / ggx (no aging)."),
     dome: str = typer.Option("tiny", help="Dome: full (151 cameras and flashes), small (52), tiny (25) or micro (13, for quick checks)."),
-    steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps [default: the material's own]."),
+    steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps (default: the material's own)."),
     resolution: int = typer.Option(32, min=4, max=1024, help="Texels per side of the sample's ground truth."),
     exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot (ISO and flash power double each)."),
     raw: str = typer.Option("dng", help="Raw file type: dng (Bayer RGGB, 16-bit), png, tiff (16-bit mosaic) or exr."),
     seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
-    image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT [default: max(320, 6R) x 3/4 of it]."),
+    image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT (default: max(320, 6R) x 3/4 of it)."),
     holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
     holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),
-    sample_shift: float = typer.Option(0.0, min=0.0, help="Sample shift inside the holder after aging, mm (a harder "
-                                                         "case: only image registration between steps undoes it)."),
-    sample_rotation: float = typer.Option(0.0, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
+    sample_shift: float = typer.Option(0.3, min=0.0, help="Sample shift inside the holder after aging, mm (standard "
+                                                         "deviation; only image registration between steps undoes it)."),
+    sample_rotation: float = typer.Option(0.3, min=0.0, help="Sample rotation inside the holder after aging, degrees."),
     poses: int = typer.Option(10, min=3, max=50, help="LED-target poses per camera and zoom step."),
     zoom_steps: str = typer.Option("0.25,1", help="Calibration zoom steps as focal multipliers, ending at the "
                                                   "measurement zoom 1 (a wide step pins down the principal point)."),
-    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
     overwrite: bool = typer.Option(False, help="Replace finished footage in OUT."),
 ):
     """Simulate dome footage of an aging material, with ground truth (see docs/footage-format.md).
@@ -303,8 +306,8 @@ def simulate(
 @app.command()
 def calibrate(
     footage: Path = typer.Argument(..., help="Footage folder (docs/footage-format.md)."),
-    out: Optional[Path] = typer.Option(None, help="Where to write calibration.json [default: FOOTAGE/calibration.json]."),
-    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    out: Optional[Path] = typer.Option(None, help="Where to write calibration.json (default: FOOTAGE/calibration.json)."),
+    workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
     skip_bad: bool = typer.Option(False, help="Record cameras that cannot be calibrated instead of stopping."),
     per_pair_factors: bool = typer.Option(False, help="Keep each (camera, flash) radiometric factor as its shot's "
                                           "targets give it, instead of fitting camera gain x flash output."),
@@ -337,8 +340,8 @@ def calibrate(
 def register(
     footage: Path = typer.Argument(..., help="Footage folder, calibrated."),
     resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side (the registration works at twice this)."),
-    calibration: Optional[Path] = typer.Option(None, help="calibration.json [default: FOOTAGE/calibration.json]."),
-    out: Optional[Path] = typer.Option(None, help="Where to write registration.json [default: FOOTAGE/]."),
+    calibration: Optional[Path] = typer.Option(None, help="calibration.json (default: FOOTAGE/calibration.json)."),
+    out: Optional[Path] = typer.Option(None, help="Where to write registration.json (default: FOOTAGE/)."),
     as_json: bool = typer.Option(False, "--json", help="Print the transforms (and errors against ground truth)."),
 ):
     """Align every aging step's sample to step 0 (the sample moves in the holder between steps)."""
@@ -364,10 +367,10 @@ def rectify(
     footage: Path = typer.Argument(..., help="Footage folder, calibrated (and registered)."),
     out: Path = typer.Argument(..., help="Output rectified dataset folder (an unfinished one is resumed)."),
     resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side of the rectified sample."),
-    calibration: Optional[Path] = typer.Option(None, help="calibration.json [default: FOOTAGE/calibration.json]."),
-    registration: Optional[Path] = typer.Option(None, help="registration.json [default: FOOTAGE/registration.json]."),
+    calibration: Optional[Path] = typer.Option(None, help="calibration.json (default: FOOTAGE/calibration.json)."),
+    registration: Optional[Path] = typer.Option(None, help="registration.json (default: FOOTAGE/registration.json)."),
     no_register: bool = typer.Option(False, help="Rectify in the holder frame, without cross-step registration."),
-    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots in the index instead of stopping."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786)."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
@@ -385,7 +388,7 @@ def rectify(
                     progress=lambda done, total: progress.update(task, completed=done, total=total),
                     scheduler=scheduler)
     summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
-               "shots_skipped": index["shots"]["skipped"], "shots_failed": 0}
+               "shots_skipped": index["shots"]["skipped"]}
     if (footage / "ground_truth" / "truth.json").is_file():
         from .quality.evaluate import rectified_vs_truth
 
@@ -401,7 +404,7 @@ def montage(
     footage: Path = typer.Argument(..., help="Footage folder."),
     out: Path = typer.Argument(..., help="Output PNG of one camera and flash across the aging steps."),
     camera: int = typer.Option(0, min=0, help="Camera (view) index."),
-    light: Optional[int] = typer.Option(None, min=0, help="Flash index [default: the camera's own]."),
+    light: Optional[int] = typer.Option(None, min=0, help="Flash index (default: the camera's own)."),
     rectified: Optional[Path] = typer.Option(None, help="Also write contact sheets of this rectified dataset."),
 ):
     """Pictures for a quick look: raw footage across aging steps (faded left to right) and, with
@@ -415,6 +418,14 @@ def montage(
     light = f.cameras[camera].flash if light is None else light
     if light >= len(f.flashes):
         raise TvbtfError("--light", f"{light} is not a flash of this footage (0 to {len(f.flashes) - 1})")
+    if rectified:
+        from .acquisition.rectify import load_rectified
+
+        index = load_rectified(rectified)
+        if len(index["time"]["steps"]) != len(f.steps) or len(index["views"]) != len(f.cameras):
+            raise TvbtfError("--rectified", f"{rectified} holds {len(index['time']['steps'])} aging steps of "
+                                            f"{len(index['views'])} views, {footage} {len(f.steps)} of "
+                                            f"{len(f.cameras)}: it is not this footage's rectified dataset")
     write_png(out, aging_strip(footage, camera, light))
     written = [out]
     if rectified:
@@ -464,7 +475,7 @@ def compress(
     method: str = typer.Option("auto", help="auto, gram (exact), subspace (randomized, 3 passes), empca."),
     passes: int = typer.Option(3, min=2, max=50, help="Passes over the data for subspace / empca."),
     device: str = typer.Option("cpu", help="cpu or cuda."),
-    material: Optional[str] = typer.Option(None, help="Material name [default: the folder's name]."),
+    material: Optional[str] = typer.Option(None, help="Material name (default: the folder's name)."),
     compare_decorrelated: bool = typer.Option(False, help="Also report the error of a YCoCg compression."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address for the row-block passes."),
     memory_budget: str = typer.Option("2G", help="Peak memory of this process, e.g. 512M, 4G (sets the row blocks)."),
@@ -498,14 +509,14 @@ def process(
     out: Path = typer.Argument(..., help="Output package: a .tvbtf zip, or a folder."),
     components: int = typer.Option(16, min=1, max=1024, help="PCA components per step and channel."),
     resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side of the sample."),
-    work: Optional[Path] = typer.Option(None, help="Work folder of the stages [default: OUT.work]."),
-    workers: int = typer.Option(0, min=0, help="Worker processes [default 0: all cores]."),
+    work: Optional[Path] = typer.Option(None, help="Work folder of the stages (default: OUT.work)."),
+    workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
     memory_budget: str = typer.Option("2G", help="Peak memory of assemble and compress, e.g. 512M, 4G."),
     method: str = typer.Option("auto", help="PCA method: auto, gram, subspace, empca."),
     device: str = typer.Option("cpu", help="cpu or cuda for the PCA."),
     no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
-    material: Optional[str] = typer.Option(None, help="Material name [default: the footage folder's name]."),
+    material: Optional[str] = typer.Option(None, help="Material name (default: the footage folder's name)."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (rectify and PCA)."),
     overwrite: bool = typer.Option(False, help="Replace an existing package."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
@@ -660,7 +671,8 @@ def fidelity(
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ):
     """Self-check of the renderer on this install: a Lambertian package vs a Diffuse BSDF
-    (lambert_rel_err) and a flat sample vs the reference decoder (decoder_rel_rmse)."""
+    (lambert_rel_err), a flat sample vs the reference decoder (decoder_rel_rmse) and, with
+    OSL, that sample in the shadow of a box (shadow_rel_rmse)."""
     import tempfile
 
     from .render.blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
@@ -673,13 +685,41 @@ def fidelity(
     if as_json:
         print(json.dumps(report, indent=1))
     else:
+        shadow = (f", with a box's shadow {100 * report['shadow_rel_rmse']:.3f} %" if "shadow_rel_rmse" in report
+                  else "")
         _console().print(f"{engine}: Lambertian vs Diffuse BSDF {100 * report['lambert_rel_err']:.2f} %, "
-                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case); renders in {folder}")
+                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case){shadow}; "
+                         f"renders in {folder}")
+
+
+def reflowed(doc: str | None) -> str | None:
+    """A docstring with each paragraph's lines joined, so rich wraps the help to the terminal
+    (typer keeps single line breaks after the first paragraph, which printed ragged lines).
+    Indented lines and list items keep their own line."""
+    import inspect
+
+    if not doc:
+        return doc
+    paragraphs = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        lines = para.splitlines()
+        out = [lines[0]]
+        for line in lines[1:]:
+            if line.startswith((" ", "- ", "* ")):
+                out.append("\n" + line)
+            else:
+                out.append(" " + line.strip())
+        paragraphs.append("".join(out))
+    return "\n\n".join(paragraphs)
 
 
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors.")):
     pass
+
+
+for _command in app.registered_commands:
+    _command.help = reflowed(_command.help or _command.callback.__doc__)
 
 
 def main(argv: list[str] | None = None) -> int:

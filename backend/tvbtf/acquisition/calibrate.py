@@ -127,6 +127,17 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
                        d["radiometric"].get("model", "per-pair"))
 
 
+def load_calibration_of(footage: Footage, path: str | os.PathLike) -> Calibration:
+    """load_calibration, refusing a calibration of another dome (other camera or flash counts),
+    which would otherwise fail later as markers that cannot be located."""
+    cal = load_calibration(path)
+    if len(cal.cameras) != len(footage.cameras) or len(cal.flash_positions_m) != len(footage.flashes):
+        raise TvbtfError(path, f"calibrates {len(cal.cameras)} cameras and {len(cal.flash_positions_m)} flashes, "
+                               f"the footage {footage.root} has {len(footage.cameras)} and {len(footage.flashes)}: "
+                               f"it is another dome's calibration")
+    return cal
+
+
 # ----------------------------------------------------------------------------- intrinsics
 
 

@@ -32,8 +32,8 @@ import numpy as np
 from .. import __version__
 from ..common.atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
-    CALIBRATION_NAME, Calibration, distort_pixels, exposure_regions, load_calibration, locate_holder, read_bracket,
-    target_mask,
+    CALIBRATION_NAME, Calibration, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
+    read_bracket, target_mask,
 )
 from .footage import Footage, load_footage
 from ..format.errors import TvbtfError
@@ -273,7 +273,7 @@ def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolu
     Neighbouring steps look most alike, so each step is aligned to the one before and the
     transforms are chained back to step 0."""
     footage = load_footage(footage_dir)
-    calibration = load_calibration(calibration_path or footage.root / CALIBRATION_NAME)
+    calibration = load_calibration_of(footage, calibration_path or footage.root / CALIBRATION_NAME)
     size = footage.holder.sample_mm[0]
     views = [frontal_views(footage, calibration, 0, resolution)]
     n = views[0].shape[1]
@@ -395,7 +395,7 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     footage = load_footage(footage_dir)
     out = Path(out)
     calibration_path = Path(calibration_path or footage.root / CALIBRATION_NAME)
-    load_calibration(calibration_path)  # fail early with its own message
+    load_calibration_of(footage, calibration_path)  # fail early with its own message
     registration = None
     if register:
         registration = load_registration(Path(registration_path or footage.root / REGISTRATION_NAME), len(footage.steps))

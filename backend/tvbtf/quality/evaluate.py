@@ -20,6 +20,7 @@ import numpy as np
 from ..acquisition.footage import load_footage
 from ..acquisition.geometry import project
 from ..common.images import read_rgba
+from ..format.errors import TvbtfError
 
 
 def _rotation(deg: float) -> np.ndarray:
@@ -72,6 +73,36 @@ def texel_area_average(texel_values: np.ndarray) -> np.ndarray:
     for dy, wy in zip((-1, 0, 1), w):
         for dx, wx in zip((-1, 0, 1), w):
             out += wy * wx * np.roll(texel_values, (dy, dx), axis=(0, 1))
+    return out.astype(np.float32)
+
+
+def area_average_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) weights: the mean over each of n_out equal cells of [0, 1) of the periodic
+    piecewise-linear function through n_in values at the centres (i + 0.5) / n_in. With
+    n_out == n_in each row is [1/8, 3/4, 1/8] about its texel (texel_area_average)."""
+    h = 1.0 / n_in
+    centres = (np.arange(n_in) + 0.5) * h
+
+    def hat_integral(t):  # integral of the unit hat max(0, 1 - |x| / h) from -inf to t, over h
+        t = np.clip(t, -h, h)
+        return np.where(t < 0, (t + h) ** 2, 2 * h * h - (h - t) ** 2) / (2 * h * h)
+
+    lo = np.arange(n_out)[:, None] / n_out
+    hi = lo + 1.0 / n_out
+    w = np.zeros((n_out, n_in))
+    for shift in (-1.0, 0.0, 1.0):  # the material tiles: the hats wrap around
+        c = centres[None, :] + shift
+        w += hat_integral(hi - c) - hat_integral(lo - c)
+    return w * h * n_out
+
+
+def texel_area_average_at(texel_values: np.ndarray, height: int, width: int) -> np.ndarray:
+    """texel_area_average on another texel grid over the same sample: (R, R, ...) centre values
+    of the bilinear appearance -> (height, width, ...) area averages (a package processed at
+    another resolution than the simulation's)."""
+    wy = area_average_weights(texel_values.shape[0], height)
+    wx = area_average_weights(texel_values.shape[1], width)
+    out = np.einsum("yi,ij...,xj->yx...", wy, np.asarray(texel_values, np.float64), wx)
     return out.astype(np.float32)
 
 
@@ -216,22 +247,39 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
             "radiometric_factor_rel_err_median": float(np.median(rad_err))}
 
 
-def _reference(reference_dir):
-    """A callable (step, view) -> ((L, R, R, 3) values, (L, R, R) validity) over all lights, the
-    kind of reference, and the footage folder (for the raw byte count)."""
+def _reference(reference_dir, manifest, option: str = "--reference"):
+    """A callable (step, view) -> ((L, H, W, 3) values, (L, H, W) validity) over all lights at
+    the package's texel grid, the kind of reference, and the footage folder (for the raw byte
+    count). A reference of other steps or directions than the package's is refused; ground truth
+    at another resolution is area-averaged onto the package's texels, a rectified dataset at
+    another resolution is refused (its texels are measurements, not a model to resample)."""
     from ..acquisition.rectify import RECTIFIED_NAME, image_name, load_rectified
     from ..simulation.simulate import load_ground_truth
 
     ref = Path(reference_dir)
+    W, H = manifest.width, manifest.height
+    shape = len(manifest.steps), len(manifest.views), len(manifest.lights)
     if (ref / "ground_truth" / "truth.json").is_file():
         gt = load_ground_truth(ref)
+        _check_reference(option, ref, (len(gt.btf), *gt.btf[0].shape[:2]), shape)
+        R = gt.btf[0].shape[2:4]
+        if tuple(R) == (H, W):
+            resample = texel_area_average
+        else:
+            def resample(values):
+                return texel_area_average_at(values, H, W)
 
         def get(step, view):
-            imgs = np.stack([texel_area_average(np.asarray(gt.btf[step][view, l])) for l in range(gt.btf[step].shape[1])])
+            imgs = np.stack([resample(np.asarray(gt.btf[step][view, l])) for l in range(gt.btf[step].shape[1])])
             return imgs, np.ones(imgs.shape[:3], np.float32)
         return get, "ground truth", ref
     if (ref / RECTIFIED_NAME).is_file():
         index = load_rectified(ref)
+        _check_reference(option, ref, (len(index["time"]["steps"]), len(index["views"]), len(index["lights"])), shape)
+        rw, rh = index["resolution"]
+        if (rw, rh) != (W, H):
+            raise TvbtfError(option, f"{ref} is rectified at {rw} x {rh} texels, the package at {W} x {H}: "
+                                     f"compare with a rectified dataset of the package's resolution")
 
         def get(step, view):
             imgs = [read_rgba((ref / image_name(step, view, l)).read_bytes(), str(ref / image_name(step, view, l)))
@@ -239,8 +287,14 @@ def _reference(reference_dir):
             imgs = np.stack(imgs)
             return imgs[..., :3], imgs[..., 3]
         return get, "rectified", Path(index["footage"]) if index.get("footage") else None
-    from ..format.errors import TvbtfError
     raise TvbtfError(ref, "is neither simulated footage with ground_truth/ nor a rectified dataset")
+
+
+def _check_reference(option: str, ref: Path, have: tuple, want: tuple) -> None:
+    """A reference must hold the package's aging steps, views and lights, in that order."""
+    for what, a, b in zip(("aging steps", "views", "lights"), have, want):
+        if a != b:
+            raise TvbtfError(option, f"{ref} has {a} {what}, the package {b}: it is not the package's footage")
 
 
 def raw_footage_bytes(footage_dir) -> int:
@@ -257,19 +311,18 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
     (ground truth then says how well what the capture could measure was kept)."""
     from ..package.io import open_package
 
-    get, kind, footage_dir = _reference(reference_dir)
-    if unclipped_in is not None:
-        get_truth = get
-        get_capture, capture_kind, _ = _reference(unclipped_in)
-        if capture_kind != "rectified":
-            from ..format.errors import TvbtfError
-            raise TvbtfError(unclipped_in, "is not a rectified dataset (the --unclipped-in mask comes from one)")
-
-        def get(step, view):
-            values, valid = get_truth(step, view)
-            return values, valid * (get_capture(step, view)[1] > 0.5)
     with open_package(package_path) as pkg:
         m = pkg.manifest
+        get, kind, footage_dir = _reference(reference_dir, m)
+        if unclipped_in is not None:
+            get_truth = get
+            get_capture, capture_kind, _ = _reference(unclipped_in, m, "--unclipped-in")
+            if capture_kind != "rectified":
+                raise TvbtfError(unclipped_in, "is not a rectified dataset (the --unclipped-in mask comes from one)")
+
+            def get(step, view, get_truth=get_truth, get_capture=get_capture):
+                values, valid = get_truth(step, view)
+                return values, valid * (get_capture(step, view)[1] > 0.5)
         n_steps, n_v, n_l = len(m.steps), len(m.views), len(m.lights)
         cmax = m.max_components()
         cs = sorted({c for c in (error_components or [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024]) if c <= cmax} | {cmax})

@@ -11,6 +11,7 @@ from ..acquisition.calibrate import read_bracket
 from ..acquisition.footage import load_footage
 from ..acquisition.hdr import merge_bracket
 from ..common.images import linear_to_srgb8, read_rgba
+from ..format.errors import TvbtfError
 
 
 def tone_map(image: np.ndarray, white: float | None = None) -> np.ndarray:
@@ -43,6 +44,8 @@ def contact_sheet(rectified_dir, step: int, max_side: int = 4096) -> np.ndarray:
     from ..acquisition.rectify import image_name, load_rectified
 
     index = load_rectified(rectified_dir)
+    if not 0 <= step < len(index["time"]["steps"]):
+        raise TvbtfError(rectified_dir, f"has no aging step {step} (it holds {len(index['time']['steps'])})")
     n_v, n_l = len(index["views"]), len(index["lights"])
     r = index["resolution"][0]
     tile = max(4, min(r, max_side // max(n_v, n_l)))

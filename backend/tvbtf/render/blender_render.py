@@ -430,14 +430,13 @@ DECODER_CASES = (  # (view theta, phi), (light theta, phi), age, interpolation: 
 WARPED_SHARPNESS = 2.0  # the warped cases also exercise the sharpness control
 
 
-def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
-    """A flat sample seen by an orthographic camera under a sun, each pixel compared with the
-    reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
-
-    from ..package.decode import Decoder
-    from ..common.directions import dome_subset, spherical_to_vectors
+def _flat_sample_rig(workdir: Path, engine: str, resolution: int, components: int):
+    """The decoder checks' scene: the rust model's package on a 2 x 2 plane at the origin (uv
+    = (x + 1) / 2), a sun and an orthographic camera; returns (scene, sun, camera, material,
+    package path)."""
+    from ..common.directions import dome_subset
     from ..simulation.materials import make_material
-    from ..package.io import open_package, write_package
+    from ..package.io import write_package
     from ..simulation.synth import synth_content
 
     bpy = _bpy()
@@ -461,6 +460,34 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     scene.camera = cam
     mat = import_package(pkg_path, components, 1, engine)
     _assign(plane, mat)
+    return scene, sun, cam, mat, pkg_path
+
+
+def _pixel_rays(cam, v, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's orthographic ray (parallel, along -v): its origin on the camera plane and
+    where it meets the sample plane z = 0, both (res, res, 3)."""
+    M = np.array(cam.matrix_world)
+    right, up, origin = M[:3, 0], M[:3, 1], M[:3, 3]
+    s = (np.arange(resolution) + 0.5) / resolution - 0.5
+    X, Y = np.meshgrid(s, -s)
+    P = origin + (X[..., None] * right + Y[..., None] * up) * cam.data.ortho_scale
+    return P, P - (P[..., 2] / v[2])[..., None] * v
+
+
+def _sample_mask(uv: np.ndarray) -> np.ndarray:
+    return _erode((uv > 0.01).all(-1) & (uv < 0.99).all(-1), 2)
+
+
+def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
+    """A flat sample seen by an orthographic camera under a sun, each pixel compared with the
+    reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
+
+    from ..package.decode import Decoder
+    from ..common.directions import spherical_to_vectors
+    from ..package.io import open_package
+
+    bpy = _bpy()
+    scene, sun, cam, mat, pkg_path = _flat_sample_rig(workdir, engine, resolution, components)
     from bl_ext.tvbtf_local.tvbtf.material import set_interpolation
 
     package = open_package(pkg_path)
@@ -481,15 +508,9 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
         mat["tvbtf_age"] = float(age)
         bpy.ops.tvbtf.update_lights()
         got, _ = _render(scene, str(workdir / f"decoder_{engine}_case{k}.exr"))
-        # where each pixel's ray meets the plane (orthographic: parallel rays along -v)
-        M = np.array(cam.matrix_world)
-        right, up, origin = M[:3, 0], M[:3, 1], M[:3, 3]
-        s = (np.arange(resolution) + 0.5) / resolution - 0.5
-        X, Y = np.meshgrid(s, -s)
-        P = origin + (X[..., None] * right + Y[..., None] * up) * cam.data.ortho_scale
-        hit = P - (P[..., 2] / v[2])[..., None] * v
+        _, hit = _pixel_rays(cam, v, resolution)
         uv = (hit[..., :2] + 1.0) / 2.0
-        inside = _erode((uv > 0.01).all(-1) & (uv < 0.99).all(-1), 2)
+        inside = _sample_mask(uv)
         want = np.zeros_like(got)
         want[inside] = dec.decode(uv[inside], v, l_dir, shown) * sun.data.energy / np.pi
         exposure = _png(workdir / f"decoder_{engine}_case{k}_decoder.png", want)
@@ -502,6 +523,63 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
             case["warped_vs_linear_rel"] = float(np.linalg.norm(want[inside] - other) / max(np.linalg.norm(other), 1e-20))
         cases.append(case)
     return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
+
+
+def _box_hit(origins: np.ndarray, direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether rays origin + s * direction (s > 0) pass through the axis-aligned box [lo, hi]
+    (slab test; direction has no zero component here)."""
+    t0 = (lo - origins) / direction
+    t1 = (hi - origins) / direction
+    near = np.minimum(t0, t1).max(axis=-1)
+    far = np.maximum(t0, t1).min(axis=-1)
+    return (far > np.maximum(near, 0.0))
+
+
+SHADOW_CASE = ((8.0, 20.0), (40.0, 30.0), 20.0)  # view, light (theta, phi in degrees), age
+BOX = ((0.25, 0.2, 0.45), 0.4)  # centre, edge (Blender units; the sample spans -1..1): the shadow falls inside
+
+
+def shadow_check(workdir: Path, engine: str, resolution: int = 96, components: int = 8) -> dict:
+    """The decoder check with a box floating over the sample, between it and the sun: the OSL
+    shader's trace() must put the sample in the box's shadow where a ray toward the sun meets
+    the box (computed here by a slab test), and match the decoder elsewhere. Pixels within
+    2 of a shadow or box edge are left out (a sharp edge splits them)."""
+    from ..package.decode import Decoder
+    from ..common.directions import spherical_to_vectors
+    from ..package.io import open_package
+
+    bpy = _bpy()
+    scene, sun, cam, mat, pkg_path = _flat_sample_rig(workdir, engine, resolution, components)
+    (view, light, age), (centre, edge) = SHADOW_CASE, BOX
+    bpy.ops.mesh.primitive_cube_add(size=edge, location=centre)
+    v, l_dir = spherical_to_vectors(*view)[0], spherical_to_vectors(*light)[0]
+    _aim(cam, v, 5.0)
+    _aim(sun, l_dir, 5.0, track="Z")
+    mat["tvbtf_age"] = float(age)
+    bpy.ops.tvbtf.update_lights()
+    got, _ = _render(scene, str(workdir / f"shadow_{engine}.exr"))
+    origins, hit = _pixel_rays(cam, v, resolution)
+    uv = (hit[..., :2] + 1.0) / 2.0
+    lo, hi = np.asarray(centre) - edge / 2, np.asarray(centre) + edge / 2
+    box_seen = _box_hit(origins, -v, lo, hi)  # the camera sees the box, not the sample
+    shadowed = _box_hit(hit + 1e-6 * l_dir, l_dir, lo, hi)
+    sample = _sample_mask(uv) & _erode(~box_seen, 2)
+    lit, dark = sample & _erode(~shadowed, 2), sample & _erode(shadowed, 2)
+    dec = Decoder(open_package(pkg_path), components)
+    want = np.zeros_like(got)
+    want[lit] = dec.decode(uv[lit], v, l_dir, float(age)) * sun.data.energy / np.pi
+    exposure = _png(workdir / f"shadow_{engine}_decoder.png", want)
+    _png(workdir / f"shadow_{engine}_render.png", got, exposure)
+    compared = lit | dark
+    norm = max(np.linalg.norm(want[compared]), 1e-20)
+    rel = float(np.linalg.norm(got[compared] - want[compared]) / norm)
+    # what a shader without shadows would score: the check's power to see them
+    unshadowed = dec.decode(uv[dark], v, l_dir, float(age)) * sun.data.energy / np.pi
+    lit_mean = float(got[lit].mean()) if lit.any() else 0.0
+    return {"shadow_rel_rmse": rel, "shadowless_rel_rmse": float(np.linalg.norm(unshadowed) / norm),
+            "lit_pixels": int(lit.sum()), "shadowed_pixels": int(dark.sum()),
+            # what a shadowed pixel still shows, against a lit one's mean (no world light: 0)
+            "shadowed_over_lit": float(got[dark].mean() / lit_mean) if dark.any() and lit_mean > 0 else None}
 
 
 def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
@@ -539,6 +617,10 @@ def fidelity(engine: str, workdir: Path) -> dict:
     dec = decoder_check(workdir, engine)
     report = {"engine": engine, "lambert_rel_err": max(lam["lambert_rel_err"], lam_world["lambert_rel_err"]),
               "decoder_rel_rmse": dec["decoder_rel_rmse"], "lambert": lam, "lambert_world": lam_world,
-              "decoder": dec, "seconds": time.perf_counter() - t0, "images": str(workdir)}
+              "decoder": dec}
+    if engine == "osl":  # only the OSL shader traces shadow rays; the node path has none
+        report["shadow"] = shadow_check(workdir, engine)
+        report["shadow_rel_rmse"] = report["shadow"]["shadow_rel_rmse"]
+    report.update(seconds=time.perf_counter() - t0, images=str(workdir))
     (workdir / f"fidelity_{engine}.json").write_text(json.dumps(report, indent=1))
     return report

@@ -67,8 +67,10 @@ class SimConfig:
     image_height: int | None = None
     holder_shift_mm: float = 0.5
     holder_rotation_deg: float = 0.5
-    sample_shift_mm: float = 0.0  # the sample moving inside its holder: a harder case, opt in
-    sample_rotation_deg: float = 0.0
+    # the sample settling inside its holder after aging (handling, drying): only registration
+    # between steps undoes it; 0.3 mm / 0.3 degrees is what a sample loose in its window moves
+    sample_shift_mm: float = 0.3
+    sample_rotation_deg: float = 0.3
     calibration_poses: int = 10
     zoom_steps: tuple[float, ...] = (0.25, 1.0)
     noise_free: bool = False  # for error budgets only: no shot, read or ADC noise
