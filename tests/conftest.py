@@ -71,11 +71,13 @@ def tvbtf_cli():
 
 @pytest.fixture(scope="session")
 def sim_footage(tmp_path_factory) -> Path:
-    """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws."""
+    """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws; the
+    sample stays where it is in its holder (the registration must not invent motion)."""
     from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("sim") / "footage"
-    simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0))
+    simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0,
+                            sample_shift_mm=0.0, sample_rotation_deg=0.0))
     return out
 
 

@@ -16,6 +16,13 @@ from tvbtf.common.images import read_rgba
 from tvbtf.acquisition.rectify import image_name, load_rectified, rectify, register_steps
 
 
+# Bounds from the spread over seeds: the fixture's configuration (tiny dome, 16 texels, one
+# step) calibrated with seeds 0-3 and 6 (seeds 4, 5 and 7 refuse cameras: issue 18), and the
+# fixture itself (seed 0, 3 steps); each bound is the worst value plus the spread (worst - best).
+#   focal 0.20-0.31 %, principal point 0.71-0.86 px, rotation 0.026-0.048 deg,
+#   camera position 1.36-2.03 mm, Lambertian on the sample 0.28-0.47 %, bare factors 0.60-0.86 %
+
+
 def test_geometric_calibration_meets_its_accuracy(processed_footage):
     footage, _ = processed_footage
     cal = load_calibration(footage / "calibration.json")
@@ -25,13 +32,14 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
     g = calibration_vs_truth(cal, footage)
     assert g["focal_rel_err_max"] < 0.005
     assert g["principal_point_err_px_max"] < 1.0
-    assert g["rotation_err_deg_max"] < 0.3
+    assert g["rotation_err_deg_max"] < 0.07
+    assert g["position_err_mm_max"] < 2.7
 
 
 def test_radiometric_calibration(processed_footage):
     """What the factors promise, a Lambertian of albedo a on the sample reading a, within 1 % for
-    every camera, flash and channel (measured 0.44 % on seed 0; 1.6 % with per-pair factors),
-    and the bare factors within 1 % too (measured 0.86 %). A bare factor also carries its
+    every camera, flash and channel (0.28-0.47 % over the seeds above; 1.6 % with per-pair
+    factors), and the bare factors within 1.2 % (0.60-0.86 %). A bare factor also carries its
     flash's distance error, twice the focal length's (0.2 % at worst), which the falloff takes
     back on the sample."""
     footage, _ = processed_footage
@@ -41,8 +49,7 @@ def test_radiometric_calibration(processed_footage):
     assert s["radiometric_model"] == "separable"
     assert g["radiometric_rel_err_max"] < 0.01, g
     assert g["radiometric_rel_err_median"] < 0.003, g
-    assert g["radiometric_factor_rel_err_max"] < 0.01, g  # measured 0.0086 (0.024 per pair, before
-    # the simulator integrated LED discs and marker edges over the pixel: 0.011)
+    assert g["radiometric_factor_rel_err_max"] < 0.012, g  # 0.60-0.86 % over the seeds above
     # the separable model describes the simulated dome: the measured factors scatter about it by noise
     assert s["measured_vs_factors_rel_rms"] < 0.005, s
 
@@ -81,17 +88,27 @@ def test_registration_recovers_a_sample_that_moved_in_its_holder(moving_sample_f
 
 def test_registration_does_not_invent_motion(processed_footage):
     """Rust re-textures the plate between steps; where the images no longer correlate the
-    registration keeps the markers' alignment (the sample did not move in its holder)."""
+    registration keeps the markers' alignment (the sample did not move in its holder). Image
+    alignment may move a step by up to 2 mm, so a bound on the error alone would not see it
+    used wrongly: the record must say it was not used, and the transform must be the identity."""
     footage, _ = processed_footage
     doc = json.loads((footage / "registration.json").read_text())
     from tvbtf.quality.evaluate import registration_error_texels
+    for s in doc["steps"][1:]:
+        assert not s["image_alignment_used"], s
+        assert s["angle_deg"] == 0.0 and s["shift_mm"] == [0.0, 0.0], s
     assert registration_error_texels(footage, doc["steps"], 16) < 0.25
 
 
 def test_cli_json_summaries(processed_footage, tvbtf_cli):
     footage, _ = processed_footage
-    out = json.loads(tvbtf_cli("register", footage, "--resolution", "16", "--json", check=True).stdout)
-    assert "registration_err_px_max" in out and len(out["steps"]) == 3
+    out = json.loads(tvbtf_cli("register", footage, "--resolution", "16", "--json", "--out", footage / "registration-again.json",
+                               check=True).stdout)
+    recorded = json.loads((footage / "registration.json").read_text())
+    # the same transforms as the fixture's registration, and an error against the truth that
+    # the markers alone give (the sample did not move): under a quarter texel
+    assert len(out["steps"]) == 3 and out["steps"] == recorded["steps"]
+    assert 0.0 <= out["registration_err_px_max"] < 0.25, out
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -145,6 +145,8 @@ def test_bonn_truncated(random_zip, tmp_path):
     (["decode", "PKG", "--view", "north", "--light", "0,0", "--age", "0", "--out", "OUT.exr"], "--view"),
     (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "nan", "--out", "OUT.exr"], "age"),
     (["decode", "PKG", "--view", "0,0", "--light", "0,0", "--age", "0", "--out", "FILE/x.exr"], "afile: is not a folder"),
+    (["decode", "PKG", "--view", "95,0", "--light", "0,0", "--age", "0", "--out", "OUT.exr"], "polar angle 95 is outside"),
+    (["decode", "PKG", "--view", "0,0", "--light", "-10,0", "--age", "0", "--out", "OUT.exr"], "--light: polar angle -10"),
     (["export-btf", "PKG", "OUT.btf", "--step", "7"], "step"),
     (["compress", "MISSING", "OUT"], "missing"),
     (["assemble", "MISSING", "OUT", "--memory-budget", "1G"], "missing"),
@@ -340,3 +342,62 @@ def test_unwritable_output_folder(random_zip, tmp_path):
 
 def test_memory_budget_that_is_not_a_size(tmp_path):
     assert_refused(run("assemble", tmp_path, tmp_path / "o", "--memory-budget", "lots"), "--memory-budget", "lots")
+
+
+# ----------------------------------------------------------------------------- inputs that do not belong together
+
+
+@pytest.fixture(scope="module")
+def rust_packages(tmp_path_factory) -> dict:
+    """Packages straight from the rust model: the footage's 3 steps at 8 texels, the model's own
+    4 steps, and 3 steps on the small dome's 52 directions (the footage has the tiny dome's 25)."""
+    out = tmp_path_factory.mktemp("mismatch")
+    made = {}
+    for name, args in {"steps3": ["--steps", "3", "--dome", "tiny"], "steps4": ["--dome", "tiny"],
+                       "small_dome": ["--steps", "3", "--dome", "small"]}.items():
+        path = out / f"{name}.tvbtf"
+        proc = run("synth", path, "--material", "rust", "--resolution", "8", "--components", "4", *args)
+        assert proc.returncode == 0, proc.stderr
+        made[name] = path
+    return made
+
+
+def test_eval_against_footage_of_other_steps(rust_packages, processed_footage):
+    assert_refused(run("eval", rust_packages["steps4"], "--reference", processed_footage[0]),
+                   "--reference", "has 3 aging steps, the package 4")
+
+
+def test_eval_against_footage_of_another_dome(rust_packages, processed_footage):
+    assert_refused(run("eval", rust_packages["small_dome"], "--reference", processed_footage[1]),
+                   "--reference", "has 25 views, the package 52")
+
+
+def test_eval_against_rectified_data_of_another_resolution(rust_packages, processed_footage, tmp_path):
+    footage, rect = processed_footage
+    assert_refused(run("eval", rust_packages["steps3"], "--reference", rect),
+                   "--reference", "rectified at 16 x 16 texels, the package at 8 x 8")
+    assert_refused(run("eval", rust_packages["steps3"], "--reference", footage, "--unclipped-in", rect),
+                   "--unclipped-in", "rectified at 16 x 16 texels, the package at 8 x 8")
+
+
+def test_montage_of_another_footages_rectified_data(rectified, processed_footage, tmp_path):
+    index = json.loads((rectified / "rectified.json").read_text())
+    index["time"]["steps"] = index["time"]["steps"][:2]
+    (rectified / "rectified.json").write_text(json.dumps(index))
+    assert_refused(run("montage", processed_footage[0], tmp_path / "o.png", "--rectified", rectified),
+                   "--rectified", "holds 2 aging steps of 25 views", "3 of 25")
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_calibration_of_another_dome(footage, tmp_path):
+    """A calibration.json of a dome with other camera counts (here: its last camera dropped)."""
+    doc = json.loads((footage / "calibration.json").read_text())
+    doc["cameras"] = doc["cameras"][:-1]
+    doc["radiometric"] = {k: (v[:-1] if isinstance(v, list) else v) for k, v in doc["radiometric"].items()}
+    other = tmp_path / "foreign-calibration.json"
+    other.write_text(json.dumps(doc))
+    for args in (["register", footage, "--resolution", "16", "--out", tmp_path / "o.json"],
+                 ["rectify", footage, tmp_path / "o", "--resolution", "16"]):
+        assert_refused(run(*args, "--calibration", other), "foreign-calibration.json",
+                       "calibrates 24 cameras and 25 flashes", "has 25 and 25")
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("o")]

@@ -47,6 +47,17 @@ def test_fidelity_lambert_and_decoder(engine):
     warped = [c for c in report["decoder"]["cases"] if c["interpolation"] == "warped"]
     assert warped and max(c["warped_vs_linear_rel"] for c in warped) > 0.03, warped
     assert (out / f"lambert_btf_{engine}.png").exists() and (out / f"decoder_{engine}_case0_render.png").exists()
+    if engine == "osl":
+        # a box between the sample and the sun: trace() darkens exactly the texels whose ray to
+        # the sun meets it (measured 0.10 % against decoder x visibility over 290 shadowed and
+        # 5,486 lit pixels); a shader without shadows would score shadowless_rel_rmse
+        shadow = report["shadow"]
+        assert shadow["shadowed_pixels"] > 150 and shadow["lit_pixels"] > 3000, shadow
+        assert shadow["shadowless_rel_rmse"] > 0.1, shadow
+        assert shadow["shadowed_over_lit"] < 0.01, shadow
+        assert report["shadow_rel_rmse"] < 0.01, shadow
+    else:
+        assert "shadow" not in report
 
 
 @needs_bpy
@@ -99,8 +110,11 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
     r = json.loads(lines[-1][7:])
-    assert r["bad"] == ["CANCELLED"] and "broken.tvbtf" in r.get("bad_message", "broken.tvbtf")
+    # the refusal is reported (an ERROR report raises in background mode) and names the file
+    assert r["bad"] == ["CANCELLED"] and "broken.tvbtf" in r["bad_message"], r
     assert r["untouched"], r
+    # the cost figure bench_render reports is the number of image lookups the group really holds
+    assert r["lookups_recorded"] == r["lookups_counted"] > 0, r
     assert r["good"] == ["FINISHED"]
     assert r["age_ui"]["min"] == 0.0 and r["age_ui"]["max"] == 40.0 and "measured" in r["age_ui"]["description"]
     assert r["group_age_range"] == [0.0, 40.0]

@@ -23,6 +23,34 @@ def test_every_command_has_help(tvbtf_cli):
         assert "Usage" in out
 
 
+def test_help_texts_are_what_rich_prints():
+    """Docstrings reach rich as paragraphs (it wraps them to the terminal: hard-wrapped lines
+    printed ragged), and no help text holds a [tag ...] that rich's markup would swallow (the
+    '[default: ...]' notes vanished from --help)."""
+    import re
+
+    import typer.main
+
+    from tvbtf.cli import app, reflowed
+
+    doc = "First line\n    goes on.\n\n    Second\n    paragraph.\n    - an item\n        indented\n    "
+    assert reflowed(doc) == "First line goes on.\n\nSecond paragraph.\n- an item\n    indented"
+    group = typer.main.get_command(app)
+    assert len(group.commands) > 15
+    markup = re.compile(r"(?<!\\)\[[a-z#/@][^\]]*\]")
+    for name, command in group.commands.items():
+        for paragraph in (command.help or "").split("\n\n"):
+            assert all(line.startswith(("- ", "* ", " ")) for line in paragraph.splitlines()[1:]), (name, paragraph)
+        for param in command.params:
+            assert not markup.search(getattr(param, "help", None) or ""), (name, param.name, param.help)
+
+
+def test_help_shows_the_defaults_in_prose(tvbtf_cli):
+    proc = tvbtf_cli("calibrate", "--help")
+    text = " ".join(proc.stdout.replace("│", " ").split())
+    assert proc.returncode == 0 and "(default:" in text, proc.stdout
+
+
 def test_info_json_reports_the_headline_figures(tvbtf_cli, random_zip):
     out = tvbtf_cli("info", random_zip, "--json", check=True).stdout
     info = json.loads(out)

@@ -29,9 +29,14 @@ def _btf_like(rows=6000, cols=400, rank=200, seed=0):
     return M.astype(np.float32)
 
 
-@pytest.mark.parametrize("method,passes,tolerance", [("gram", 2, 1e-4), ("subspace", 3, 0.01), ("empca", 16, 0.01)])
+# EM-PCA at the CLI's default 3 passes (2 iterations): 1.011-1.047 x optimal over _btf_like
+# seeds 0-9 at c = 8 (median 1.026) and 1.020-1.035 at c = 32 (median 1.024); bound 1.06 = the
+# worst plus a third of the spread. Its trailing singular values are then up to 20 % off (the
+# last components converge slowest), so only the leading half is held to 1 %.
+@pytest.mark.parametrize("method,passes,tolerance,tail_rtol", [("gram", 2, 1e-4, 0.05), ("subspace", 3, 0.01, 0.05),
+                                                               ("empca", 16, 0.01, 0.05), ("empca", 3, 0.06, None)])
 @pytest.mark.parametrize("c", [8, 32])
-def test_pca_methods_against_the_exact_svd(method, passes, tolerance, c):
+def test_pca_methods_against_the_exact_svd(method, passes, tolerance, tail_rtol, c):
     M = _btf_like()
     mean = M.mean(axis=0)
     C = (M - mean).astype(np.float64)
@@ -46,7 +51,19 @@ def test_pca_methods_against_the_exact_svd(method, passes, tolerance, c):
     np.testing.assert_allclose(r.V.T @ r.V, np.eye(c), atol=1e-4)
     assert r.passes == passes
     np.testing.assert_allclose(r.S[: c // 2], sv[: c // 2], rtol=0.01)  # the leading ones; the last ones converge slowest
-    np.testing.assert_allclose(r.S, sv[:c], rtol=0.05)
+    if tail_rtol is not None:
+        np.testing.assert_allclose(r.S, sv[:c], rtol=tail_rtol)
+
+
+def test_the_cli_default_passes_are_what_the_pca_tests_check():
+    """The EM-PCA and subspace cases above test the passes `tvbtf compress` uses by default."""
+    import inspect
+
+    from tvbtf.cli import compress
+    from tvbtf.compression.pca import run_pca
+
+    assert inspect.signature(compress).parameters["passes"].default.default == 3
+    assert inspect.signature(run_pca).parameters["passes"].default == 3
 
 
 def test_svd_lowrank_baseline_is_what_it_claims():
@@ -137,14 +154,22 @@ def test_memory_budget_holds(tmp_path):
     assert proc.returncode == 2 and "--memory-budget: 64.0 MiB is too small" in proc.stderr, proc.stderr
     assert "give at least" in proc.stderr and not (tmp_path / "m64").exists()
 
-    # compression: torch alone takes ~270 MiB, so the budget sits a little above what it must hold
-    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "p.tvbtf", "--components", "24",
-                               "--memory-budget", "400M"])
-    assert proc.returncode == 0, proc.stderr
-    assert peak <= 1.1 * 400, peak
-    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "q.tvbtf", "--memory-budget", "200M"])
+    # compression: torch alone takes ~270 MiB, and what the process holds at the start varies by
+    # a few MiB with the machine, so the budget is set 15 % above the least one the refusal names
+    # (a fixed 400 MiB once passed by 0.1 MiB and failed by as little)
+    import re
+
+    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "q.tvbtf", "--components", "24",
+                               "--memory-budget", "200M"])
     assert proc.returncode == 2 and "--memory-budget: 200.0 MiB is too small for compressing" in proc.stderr, proc.stderr
     assert not (tmp_path / "q.tvbtf").exists()
+    least = float(re.search(r"give at least ([0-9.]+) MiB", proc.stderr).group(1))
+    assert 300 < least < 600, least
+    budget = round(1.15 * least)
+    peak, proc = _peak_rss_mb(["compress", tmp_path / "m300", tmp_path / "p.tvbtf", "--components", "24",
+                               "--memory-budget", f"{budget}M"])
+    assert proc.returncode == 0, proc.stderr
+    assert peak <= 1.1 * budget, (budget, peak)
     # the matrices are the same whatever the budget (only their chunking differs)
     import zarr
     a = zarr.open_array(str(tmp_path / "m160" / "S00_G.zarr"), mode="r")
@@ -195,16 +220,86 @@ def test_process_end_to_end(moving_sample_footage, tmp_path, tvbtf_cli):
 
 
 def test_eval_cli_json_and_plots(processed_footage, tmp_path, tvbtf_cli):
+    import zarr
+
     footage, rect = processed_footage
     mats = tmp_path / "m"
-    assemble(rect, mats)
-    tvbtf_cli("compress", mats, tmp_path / "p.tvbtf", "--components", "8", check=True)
+    doc = assemble(rect, mats)
+    tvbtf_cli("compress", mats, tmp_path / "p.tvbtf", "--components", "8", "--method", "gram", check=True)
     out = json.loads(tvbtf_cli("eval", tmp_path / "p.tvbtf", "--reference", footage, "--json", "--plots",
                                tmp_path / "plots", check=True).stdout)
     assert {"steps", "compression_ratio_hdr", "compression_ratio_raw"} <= set(out)
     assert len(out["steps"]) == 3 and {"age", "psnr_db", "rel_rmse"} <= set(out["steps"][0])
     assert set(out["steps"][0]["psnr_db"]) == {"R", "G", "B"}
-    curve = out["steps"][2]["R"]["rel_rmse_by_components"]
-    assert curve["1"] > curve["8"]  # more components, less error
+    assert out["reference_kind"] == "ground truth" and out["compression_ratio_raw"] > 100
+    # against the rectified images it was compressed from, eval's error curve is the Eckart-Young
+    # optimum of the exact PCA: sqrt(sum of the trailing squared singular values) / |M|
+    assert doc["saturated_texels"] == 0  # every texel measured: eval counts all of them
+    vs_rect = json.loads(tvbtf_cli("eval", tmp_path / "p.tvbtf", "--reference", rect, "--json", check=True).stdout)
+    for step, ch in ((0, 0), (2, 0), (2, 2)):
+        M = np.asarray(zarr.open_array(str(mats / doc["matrices"][step][ch]), mode="r")[:], np.float64)
+        sv = np.linalg.svd(M - M.mean(axis=0), compute_uv=False)
+        curve = vs_rect["steps"][step]["RGB"[ch]]["rel_rmse_by_components"]
+        assert sorted(curve, key=int) == ["1", "2", "4", "8"]
+        for c, err in curve.items():
+            optimum = np.sqrt(np.sum(sv[int(c):] ** 2)) / np.linalg.norm(M)
+            assert err == pytest.approx(optimum, rel=2e-3), (step, ch, c, err, optimum)
     for name in ("spectrum.png", "error_vs_components.png", "error_maps.png"):
         assert (tmp_path / "plots" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_compares_at_the_package_resolution(processed_footage, tmp_path, tvbtf_cli):
+    """A package at half the simulation's resolution is compared with the truth's area averages
+    over its own texels. Its input is the 16-texel rectified data averaged 2 x 2 (a rectified
+    texel is an area average, so this is what rectifying at 8 texels measures, less the noise
+    of a second rectification); it must read as close to the truth as the 16-texel package."""
+    from tvbtf.common.images import read_rgba, write_rgba
+    from tvbtf.acquisition.rectify import RECTIFIED_NAME
+
+    footage, rect = processed_footage
+    half = tmp_path / "rect8"
+    for image in rect.rglob("*.exr"):
+        px = read_rgba(image.read_bytes(), str(image))
+        out = half / image.relative_to(rect)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        blocks = px.reshape(8, 2, 8, 2, 4)
+        write_rgba(out, np.concatenate([blocks[..., :3].mean(axis=(1, 3)), blocks[..., 3:].min(axis=(1, 3))], -1))
+    index = json.loads((rect / RECTIFIED_NAME).read_text())
+    index["resolution"] = [8, 8]
+    (half / RECTIFIED_NAME).write_text(json.dumps(index))
+    reports = {}
+    for name, source in (("16", rect), ("8", half)):
+        assemble(source, tmp_path / f"m{name}")
+        tvbtf_cli("compress", tmp_path / f"m{name}", tmp_path / f"p{name}.tvbtf", "--components", "16", check=True)
+        reports[name] = json.loads(tvbtf_cli("eval", tmp_path / f"p{name}.tvbtf", "--reference", footage, "--json",
+                                             check=True).stdout)
+    for fine, coarse in zip(reports["16"]["steps"], reports["8"]["steps"]):
+        for ch in "RGB":
+            # averaging halves the noise, and 16 components hold more of 64 texels than of 256
+            assert coarse["psnr_db"][ch] > fine["psnr_db"][ch] - 1.0, (fine, coarse)
+            assert coarse["psnr_db"][ch] > 35.0, coarse
+
+
+def test_area_average_weights_resample_the_bilinear_truth():
+    """The truth's texel-area averages on another grid: the same grid gives texel_area_average,
+    a grid twice as fine averaged 2 x 2 gives it too (area averages add up), rows sum to 1, and
+    a grid 3 / 2 as fine matches a brute-force integral of the tiling bilinear function."""
+    from tvbtf.quality.evaluate import area_average_weights, texel_area_average, texel_area_average_at
+
+    rng = np.random.default_rng(1)
+    values = rng.random((6, 6, 3)).astype(np.float32)
+    np.testing.assert_allclose(texel_area_average_at(values, 6, 6), texel_area_average(values), atol=1e-6)
+    fine = texel_area_average_at(values, 12, 12)
+    np.testing.assert_allclose(fine.reshape(6, 2, 6, 2, 3).mean(axis=(1, 3)), texel_area_average(values), atol=1e-6)
+    for n_in, n_out in ((6, 9), (7, 3), (5, 5)):
+        w = area_average_weights(n_in, n_out)
+        np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+        # brute force: the periodic piecewise-linear interpolant sampled densely over each cell
+        x = (np.arange(n_out * 999) + 0.5) / (n_out * 999)
+        pos = x * n_in - 0.5
+        i0 = np.floor(pos).astype(int)
+        f = pos - i0
+        basis = np.zeros((len(x), n_in))
+        basis[np.arange(len(x)), i0 % n_in] += 1 - f
+        basis[np.arange(len(x)), (i0 + 1) % n_in] += f
+        np.testing.assert_allclose(basis.reshape(n_out, 999, n_in).mean(axis=1), w, atol=1e-5)

@@ -80,7 +80,13 @@ def test_otsu_separates_two_groups():
     assert 0.1 < t < 0.9 and separation > 0.95
 
 
-def _synth_package(tmp_path_factory, name: str):
+# The warp's widths and priors were chosen on seeds 0-2 (docs/compression.md); these tests use
+# seed 10, the first of the validation seeds, and bounds that held on every validation seed
+# measured (10-15, tables in docs/compression.md), with a margin.
+VALIDATION_SEED = 10
+
+
+def _synth_package(tmp_path_factory, name: str, seed: int = VALIDATION_SEED):
     """A package of the material straight from the simulator (tiny dome, 48 texels, exact PCA
     at 24 components): the ground truth's own steps, without capture noise."""
     from tvbtf.common.directions import dome_subset
@@ -89,8 +95,8 @@ def _synth_package(tmp_path_factory, name: str):
     from tvbtf.simulation.synth import synth_content
 
     d = dome_subset("tiny")
-    content = synth_content(make_material(name, 48, seed=0), material_ages(name), d, d, components=24)
-    return write_package(tmp_path_factory.mktemp("warp") / f"{name}.tvbtf", content)
+    content = synth_content(make_material(name, 48, seed=seed), material_ages(name), d, d, components=24)
+    return write_package(tmp_path_factory.mktemp("warp") / f"{name}{seed}.tvbtf", content)
 
 
 @pytest.fixture(scope="module")
@@ -99,20 +105,22 @@ def rust_synth(tmp_path_factory):
 
 
 def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
-    """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil
-    (measured 23.0 vs 19.9 dB, SSIM 0.87 vs 0.78, state 81 vs 38 %)."""
+    """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil.
+    Over validation seeds 10-15 warped gained 1.5-3.8 dB, SSIM 0.050-0.098 and state accuracy
+    0.24-0.54 (seed 10: 21.3 vs 19.8 dB, SSIM 0.829 vs 0.779, state 69 vs 45 %)."""
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "2", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["tau"] == pytest.approx(0.5) and report["changed_fraction"] > 0.3
     assert war["psnr_db"] > lin["psnr_db"] + 1.0
-    assert war["ssim"] > lin["ssim"] + 0.05
-    assert war["state_accuracy"] > lin["state_accuracy"] + 0.3
-    # 10 min from a clean plate and 40 min: nuclei, fast at first (measured 25.2 vs 24.1 dB,
-    # SSIM 0.932 vs 0.900; state 80 vs 84 %, linear calling every texel "not yet" at tau 0.25)
+    assert war["ssim"] > lin["ssim"] + 0.03
+    assert war["state_accuracy"] > lin["state_accuracy"] + 0.15
+    # 10 min from a clean plate and 40 min: nuclei, fast at first. Over seeds 10-15 warped
+    # gained -0.26 to +2.3 dB and 0.015-0.047 SSIM (seed 10: 27.1 vs 25.5 dB, SSIM 0.948 vs
+    # 0.917); it must never lose more than the 0.5 dB the warp's hedging allows
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "1", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["regions"]["nucleus"] >= 1
-    assert war["psnr_db"] > lin["psnr_db"] + 0.3 and war["ssim"] > lin["ssim"] + 0.02
+    assert war["psnr_db"] > lin["psnr_db"] - 0.5 and war["ssim"] > lin["ssim"]
 
 
 @pytest.fixture(scope="module")
@@ -122,19 +130,20 @@ def carpaint_synth(tmp_path_factory):
 
 def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
     """Car paint at 25, 50 and 75 washes, each predicted from its neighbours: the scratches made
-    in between appear one by one, the most weathered first (measured PSNR +2.0 / +0.3 / +4.7 dB
-    over linear, state +50 / -2 / +49 points). A guessed order would lose to linear's half-way
-    blend (an expected square error of d^2 / 2 against d^2 / 4), so winning on every hold-out
-    means the weathering order is mostly right."""
+    in between appear one by one, the most weathered first. A guessed order would lose to
+    linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4), so winning
+    on average means the weathering order is mostly right. Over validation seeds 10-15 (18
+    hold-outs) warped lost once, by 0.29 dB (seed 11, 75 washes), and its mean gain per seed
+    was 2.6-4.6 dB in PSNR and 0.28-0.50 in state accuracy (seed 10: +6.2 / +6.8 / +0.65 dB)."""
     margins = []
     for k in (1, 2, 3):
         report = json.loads(tvbtf_cli("eval", carpaint_synth, "--holdout", str(k), "--json", check=True).stdout)
         lin, war = report["linear"], report["warped"]
         assert report["regions"]["scratch"] >= 3
-        assert war["psnr_db"] > lin["psnr_db"] and war["ssim"] >= lin["ssim"]
+        assert war["psnr_db"] > lin["psnr_db"] - 0.5 and war["ssim"] > lin["ssim"] - 0.002, (k, lin, war)
         margins.append((war["psnr_db"] - lin["psnr_db"], war["state_accuracy"] - lin["state_accuracy"]))
     psnr, state = np.mean(margins, axis=0)
-    assert psnr > 1.5 and state > 0.2
+    assert psnr > 1.5 and state > 0.15, margins
 
 
 def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):
@@ -248,10 +257,13 @@ def test_unmeasured_columns_are_kept_in_version_3_and_left_out_of_the_warp(rust_
         assert pkg.manifest.format_version == 3 and pkg.manifest.unmeasured_columns == tuple(sorted(bad))
     with open_package(v2) as pkg:
         assert pkg.manifest.format_version == 2 and pkg.manifest.unmeasured_columns == ()
-    # eval --holdout on the package leaves them out as well: it finds what the clean data shows
-    truth = holdout(rust_synth, 2)["changed_fraction"]
-    assert abs(holdout(v3, 2)["changed_fraction"] - truth) < 0.01
-    assert abs(holdout(v2, 2)["changed_fraction"] - truth) > 0.05
+    # eval --holdout on the package leaves them out as well: it finds what the clean data shows;
+    # counting them turns the front into a nucleus (and more) and costs the warped prediction
+    # 4.5-6.9 dB (measured on seeds 10-13)
+    clean, with_v3, with_v2 = holdout(rust_synth, 2), holdout(v3, 2), holdout(v2, 2)
+    assert abs(with_v3["changed_fraction"] - clean["changed_fraction"]) < 0.01
+    assert with_v3["regions"] == clean["regions"] != with_v2["regions"]
+    assert with_v2["warped"]["psnr_db"] < clean["warped"]["psnr_db"] - 2.0
 
     doc = json.loads(zipfile.ZipFile(v3).read("manifest.json"))
     doc["format_version"] = 2

@@ -39,6 +39,17 @@ out["group_age_range"] = [group.node_tree.interface.items_tree["Age"].min_value,
                           group.node_tree.interface.items_tree["Age"].max_value]
 out["lights_before"] = int(group.node_tree["tvbtf_lights"])
 
+
+def image_lookups(tree) -> int:
+    """Image Texture nodes a shading point evaluates: the tree's own plus those of every group
+    node's tree, counted per instance."""
+    return sum(1 if n.bl_idname == "ShaderNodeTexImage" else image_lookups(n.node_tree)
+               if n.bl_idname == "ShaderNodeGroup" and n.node_tree else 0 for n in tree.nodes)
+
+
+out["lookups_recorded"] = int(group.node_tree["tvbtf_lookups"])
+out["lookups_counted"] = image_lookups(group.node_tree)
+
 # keyframed Age drives the node input
 mat["tvbtf_age"] = 0.0
 mat.keyframe_insert('["tvbtf_age"]', frame=1)
