@@ -17,10 +17,10 @@ from tvbtf.acquisition.rectify import image_name, load_rectified, rectify, regis
 
 
 # Bounds from the spread over seeds: the fixture's configuration (tiny dome, 16 texels, one
-# step) calibrated with seeds 0-3 and 6 (seeds 4, 5 and 7 refuse cameras: issue 18), and the
-# fixture itself (seed 0, 3 steps); each bound is the worst value plus the spread (worst - best).
-#   focal 0.20-0.31 %, principal point 0.71-0.86 px, rotation 0.026-0.048 deg,
-#   camera position 1.36-2.03 mm, Lambertian on the sample 0.28-0.47 %, bare factors 0.60-0.86 %
+# step) calibrated with seeds 0-7, and the fixture itself (seed 0, 3 steps); each bound is the
+# worst value plus the spread (worst - best), docs/calibration-format.md.
+#   focal 0.15-0.31 %, principal point 0.71-0.96 px, rotation 0.026-0.072 deg,
+#   camera position 0.92-2.03 mm, Lambertian on the sample 0.28-0.47 %, bare factors 0.49-0.86 %
 
 
 def test_geometric_calibration_meets_its_accuracy(processed_footage):
@@ -31,15 +31,15 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
     assert s["reprojection_rms_px_mean"] < 0.3
     g = calibration_vs_truth(cal, footage)
     assert g["focal_rel_err_max"] < 0.005
-    assert g["principal_point_err_px_max"] < 1.0
-    assert g["rotation_err_deg_max"] < 0.07
-    assert g["position_err_mm_max"] < 2.7
+    assert g["principal_point_err_px_max"] < 1.2
+    assert g["rotation_err_deg_max"] < 0.12
+    assert g["position_err_mm_max"] < 3.1
 
 
 def test_radiometric_calibration(processed_footage):
     """What the factors promise, a Lambertian of albedo a on the sample reading a, within 1 % for
     every camera, flash and channel (0.28-0.47 % over the seeds above; 1.6 % with per-pair
-    factors), and the bare factors within 1.2 % (0.60-0.86 %). A bare factor also carries its
+    factors), and the bare factors within 1.25 % (0.49-0.86 %). A bare factor also carries its
     flash's distance error, twice the focal length's (0.2 % at worst), which the falloff takes
     back on the sample."""
     footage, _ = processed_footage
@@ -49,7 +49,7 @@ def test_radiometric_calibration(processed_footage):
     assert s["radiometric_model"] == "separable"
     assert g["radiometric_rel_err_max"] < 0.01, g
     assert g["radiometric_rel_err_median"] < 0.003, g
-    assert g["radiometric_factor_rel_err_max"] < 0.012, g  # 0.60-0.86 % over the seeds above
+    assert g["radiometric_factor_rel_err_max"] < 0.0125, g  # 0.49-0.86 % over the seeds above
     # the separable model describes the simulated dome: the measured factors scatter about it by noise
     assert s["measured_vs_factors_rel_rms"] < 0.005, s
 

@@ -93,3 +93,53 @@ def test_marker_fit_finds_the_markers_in_the_raw_mosaic():
                                      np.zeros(3), K, dist)
         err = np.linalg.norm(found.reshape(-1, 2) - truth_px, axis=1).max()
         assert err < 0.05, (theta, err)
+
+
+def test_markers_are_found_wherever_the_holder_lies():
+    """ArUco finds the holder where the prediction is off by the holder's own size, and ECC
+    from there lands on the marker corners; a translation search alone cannot reach it (beyond
+    its radius, and rolled). A view too grazing to read the markers returns None, and there the
+    translation search takes a prediction 40 px off to within ECC's reach."""
+    import cv2
+
+    from tvbtf.acquisition.geometry import look_at
+    from tvbtf.acquisition.holder import align_holder, detect_markers, holder_homography, translation_search
+
+    holder = Holder()
+    K = np.array([[1526.0, 0, 161.3], [0, 1526.0, 118.2], [0, 0, 1]])
+    corners_mm = np.concatenate([holder.marker_corners_mm(m) for m in holder.markers])
+
+    def corner_error(H, H_true):
+        a = cv2.perspectiveTransform(corners_mm.reshape(-1, 1, 2), H).reshape(-1, 2)
+        b = cv2.perspectiveTransform(corners_mm.reshape(-1, 1, 2), H_true).reshape(-1, 2)
+        return float(np.linalg.norm(a - b, axis=1).max())
+
+    for theta, roll in ((0.0, 0.0), (35.0, 0.5)):
+        a = np.radians(theta)
+        pos = 0.65 * np.array([np.sin(a) * np.cos(0.7), np.sin(a) * np.sin(0.7), np.cos(a)])
+        R = look_at(pos)
+        t = -R @ pos
+        mosaic = _rendered_holder(R, t, K, np.zeros(5))
+        image = (mosaic / 866.7).astype(np.float32)  # the raw mosaic as a grey image: gains differ by 30 % at most
+        H_true = holder_homography(K, R, t)
+        c, s = np.cos(roll), np.sin(roll)
+        # the prediction: the holder moved by its own width (92 mm, ~190 px here) in the image
+        # (at 35 degrees also rolled by 29 degrees), or moved by 40 px only
+        for H_off in (np.array([[c, -s, 190.0], [s, c, 20.0], [0, 0, 1]]), np.array([[1, 0, 40.0], [0, 1, -25], [0, 0, 1.0]])):
+            H_guess = H_off @ H_true
+            H = detect_markers(image, holder)
+            assert H is not None and corner_error(H, H_true) < 2.5, theta
+            H, rho = align_holder(image, H_guess, holder)
+            assert rho > 0.95 and corner_error(H, H_true) < 0.3, (theta, rho, corner_error(H, H_true))
+        far = np.array([[c, -s, 190.0], [s, c, 20.0], [0, 0, 1]]) @ H_true
+        assert corner_error(translation_search(image, far, holder), H_true) > 20
+    pos = 0.65 * np.array([np.sin(np.radians(78.0)), 0.0, np.cos(np.radians(78.0))])
+    R = look_at(pos)
+    image = (_rendered_holder(R, -R @ pos, K, np.zeros(5)) / 866.7).astype(np.float32)
+    assert detect_markers(image, holder) is None
+    H_true = holder_homography(K, R, -R @ pos)
+    for shift in ((40.0, -25.0), (-30.0, 35.0)):
+        guess = np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]]) @ H_true
+        assert corner_error(translation_search(image, guess, holder), H_true) < 4.0, shift
+        H, rho = align_holder(image, guess, holder)
+        assert rho > 0.9 and corner_error(H, H_true) < 0.3, (shift, rho, corner_error(H, H_true))

@@ -109,7 +109,7 @@ _TEMPLATES: dict = {}
 
 
 def _unit_template(holder: Holder) -> HolderTemplate:
-    """The 1 mm/px template that the coarse search and the highlight cap use, built once per
+    """The 1 mm/px template that the translation search and the highlight cap use, built once per
     holder and process (rendering it costs more than the search itself)."""
     key = repr(holder)  # a dataclass: its repr lists every field
     if key not in _TEMPLATES:
@@ -148,35 +148,68 @@ def template_scale(H: np.ndarray) -> float:
     return float(min(0.5, max(0.1, min(dx, dy) * 0.7)))
 
 
-def coarse_shift(image: np.ndarray, H: np.ndarray, holder: Holder, rounds: int = 2) -> np.ndarray:
-    """Correct a predicted homography by an image-space translation found by phase correlation of
-    the rendered holder against the image. Nominal poses can be off by tens of pixels (more at
-    grazing views, in holder millimetres), beyond ECC's basin of convergence."""
+def translation_search(image: np.ndarray, H: np.ndarray, holder: Holder, radius: float = 0.25) -> np.ndarray:
+    """Correct a predicted homography by the image-space translation, within `radius` x the
+    image's smaller side, that best matches the rendered holder to the image (masked normalised
+    cross-correlation, every integer shift tried; the sample window and a margin around it are
+    left out, their content unknown and often far brighter). Nominal poses can be off by tens
+    of pixels, beyond ECC's basin of convergence. A phase correlation did this before; its peak
+    fell below its acceptance threshold on some views 20 px off (the 75 degree camera of seed
+    7), where this search's best shift leaves ECC within 2-4 px of the holder."""
     h, w = image.shape
     template = _unit_template(holder)
-    T = template.to_holder()
-    img = image.astype(np.float32)
-    frame = np.float32(holder.frame_albedo)
-    for _ in range(rounds):
-        A = H @ T
-        rendered = cv2.warpPerspective(template.image, A, (w, h), flags=cv2.INTER_LINEAR)
-        # The sample window's content is unknown (and often far brighter than the holder): paint a
-        # generous region around its predicted place with the frame's level in both images, so
-        # that neither the sample nor a shared mask edge decides the shift.
-        window = cv2.warpPerspective((1 - template.mask).astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
-        window = cv2.dilate(window, np.ones((13, 13), np.uint8)) > 0
-        # Both images scaled so their bright end (white marker cells, light targets) matches.
-        level_a = max(float(np.percentile(rendered[~window], 99)), 1e-12)
-        level_b = max(float(np.percentile(img[~window], 99)), 1e-12)
-        a = cv2.GaussianBlur(np.where(window, frame / level_a, rendered / level_a), (5, 5), 0)
-        b = cv2.GaussianBlur(np.where(window, frame / level_a, np.clip(img / level_b, 0, 1.5)), (5, 5), 0)
-        (dx, dy), response = cv2.phaseCorrelate(a, b)
-        if response < 0.03 or np.hypot(dx, dy) > 0.25 * min(w, h):
-            break
-        H = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ H
-        if np.hypot(dx, dy) < 0.5:
-            break
-    return H
+    A = H @ template.to_holder()
+    rendered = cv2.warpPerspective(template.image, A, (w, h), flags=cv2.INTER_LINEAR)
+    inside = cv2.warpPerspective(np.ones(template.image.shape, np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
+    window = cv2.warpPerspective((1 - template.mask).astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
+    mask = (inside > 0) & ~(cv2.dilate(window, np.ones((13, 13), np.uint8)) > 0)
+    if mask.sum() < 100:
+        return H  # the prediction puts (almost) none of the holder in view
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    r = int(radius * min(w, h))
+    padded = cv2.copyMakeBorder(image.astype(np.float32), r, r, r, r, cv2.BORDER_CONSTANT, value=0)
+    score = cv2.matchTemplate(padded[y0:y1 + 2 * r, x0:x1 + 2 * r], rendered[y0:y1, x0:x1].astype(np.float32),
+                              cv2.TM_CCORR_NORMED, mask=mask[y0:y1, x0:x1].astype(np.float32))
+    score = np.nan_to_num(score, nan=-1.0)
+    dy, dx = np.unravel_index(int(np.argmax(score)), score.shape)
+    return np.array([[1, 0, dx - r], [0, 1, dy - r], [0, 0, 1.0]]) @ H
+
+
+# corners of a sound detection lie on one homography within this: thresholding puts the
+# detector's corners up to ~2 px off the true ones (measured, seed 4), a misread marker tens of px
+MARKER_FIT_PX = 3.0
+
+
+def detect_markers(image: np.ndarray, holder: Holder, min_markers: int = 3) -> np.ndarray | None:
+    """The homography holder mm -> image pixels from the holder's ArUco markers as OpenCV's
+    detector finds them in `image` (undistorted, linear), wherever the holder lies: None where
+    fewer than `min_markers` of the holder's own markers are read (small or grazing views), or
+    where their corners do not fit one homography. The coarse step of align_holder: a
+    prediction off by the holder's size is no longer beyond reach."""
+    level = float(np.percentile(image, 99.5))
+    if not np.isfinite(level) or level <= 0:
+        return None
+    # the detector thresholds 8-bit images; a gamma lifts the black cells out of the noise floor
+    img8 = (255 * np.clip(image / level, 0, 1) ** (1 / 2.2)).astype(np.uint8)
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, holder.marker_dictionary))
+    parameters = cv2.aruco.DetectorParameters()
+    parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    corners, ids, _ = cv2.aruco.ArucoDetector(dictionary, parameters).detectMarkers(img8)
+    if ids is None:
+        return None
+    known = {m.id: m for m in holder.markers}
+    found = [(known[int(i)], c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners) if int(i) in known]
+    if len({m.id for m, _ in found}) < min_markers or len(found) != len({m.id for m, _ in found}):
+        return None  # too few, or one id read twice (a false detection)
+    src = np.concatenate([holder.marker_corners_mm(m) for m, _ in found])  # in ArUco's corner order
+    dst = np.concatenate([c for _, c in found]).astype(np.float64)
+    H, _ = cv2.findHomography(src, dst, 0)
+    if H is None:
+        return None
+    p = np.c_[src, np.ones(len(src))] @ H.T
+    residual = np.linalg.norm(p[:, :2] / p[:, 2:] - dst, axis=1)
+    return H / H[2, 2] if residual.max() <= MARKER_FIT_PX else None
 
 
 def clip_sample_highlights(image: np.ndarray, H: np.ndarray, holder: Holder) -> np.ndarray:
@@ -202,12 +235,20 @@ def align_holder(image: np.ndarray, H_init: np.ndarray, holder: Holder, shading=
     the expected irradiance pattern over the holder (divided out before matching).
     Returns the refined homography and ECC's correlation coefficient (0 if it failed).
 
+    The start is the homography of the ArUco markers where three or more are read (detect_markers),
+    else `H_init` moved by the best image-space translation (translation_search). With only a
+    phase correlation from the prediction, seeds 4, 5 and 7 of the tiny dome refused cameras
+    that saw the whole holder (its peak below threshold some 20 px off, or no rotation).
+
     `iterations` caps the coarse and the fine pass. The fine pass rarely meets its tolerance:
     image noise keeps the correlation moving by more than 1e-7, and from iteration 30 to 100 the
     marker corners move by at most 0.016 px (the demo's rust, 12 cameras and steps) while the
     alignment takes 3 x longer."""
-    image = clip_sample_highlights(image, H_init, holder)
-    H_init = coarse_shift(image, H_init, holder)
+    detected = detect_markers(image, holder)
+    if detected is not None:
+        H_init = detected
+    else:  # markers too small or oblique to read: a translation from where the prediction puts it
+        H_init = translation_search(clip_sample_highlights(image, H_init, holder), H_init, holder)
     image = clip_sample_highlights(image, H_init, holder)
     template = HolderTemplate(holder, template_scale(H_init))
     T = template.to_holder()
