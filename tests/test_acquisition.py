@@ -200,3 +200,29 @@ def test_camera_without_led_target_is_refused(footage_copy):
     assert "camera 2" in str(info.value) and "LED target was found in 0 of" in str(info.value)
     cal = calibrate(footage_copy, footage_copy / "cal3.json", skip_bad=True)
     assert cal.cameras[2].refused and not cal.cameras[3].refused
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,cameras", [(4, (0, 2)), (7, (19,))])
+def test_cameras_that_see_the_holder_are_placed(seed, cameras, tmp_path):
+    """Domes on which cameras with the whole holder in view were refused (issue 18): seed 4's
+    cameras 0 (straight down, 24 px from where its nominal pose puts the holder) and 2, now
+    found from their ArUco markers; seed 7's 75-degree camera 19, whose markers are too oblique
+    to read, found by the translation search. The same footage at 8 texels and 2 exposures
+    reproduces the refusals of the code before (checked), at a third of the simulation's cost."""
+    from tvbtf.acquisition.calibrate import calibrate_extrinsics, calibrate_intrinsics
+    from tvbtf.acquisition.footage import load_footage
+    from tvbtf.quality.evaluate import calibration_from_truth
+    from tvbtf.simulation.simulate import SimConfig, simulate
+
+    out = tmp_path / "footage"
+    simulate(out, SimConfig(material="rust", dome="tiny", steps=1, resolution=8, exposures=2, seed=seed))
+    footage = load_footage(out)
+    truth = calibration_from_truth(out)
+    for cam in cameras:
+        intrinsics = calibrate_intrinsics(footage, cam)
+        pose = calibrate_extrinsics(footage, cam, np.array(intrinsics["K"]), np.array(intrinsics["dist"]))
+        assert pose["holder_ecc"] >= 0.9, (seed, cam, pose["holder_ecc"])
+        R, R_true = np.array(pose["R"]), np.array(truth.cameras[cam].R)
+        angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_true) - 1) / 2, -1, 1)))
+        assert angle < 0.12, (seed, cam, angle)  # the bound every calibrated camera meets above
