@@ -383,6 +383,7 @@ def test_eval_against_rectified_data_of_another_resolution(rust_packages, proces
 def test_montage_of_another_footages_rectified_data(rectified, processed_footage, tmp_path):
     index = json.loads((rectified / "rectified.json").read_text())
     index["time"]["steps"] = index["time"]["steps"][:2]
+    (rectified / "rectified.json").unlink()  # a hard link to the fixture's: replace, never edit in place
     (rectified / "rectified.json").write_text(json.dumps(index))
     assert_refused(run("montage", processed_footage[0], tmp_path / "o.png", "--rectified", rectified),
                    "--rectified", "holds 2 aging steps of 25 views", "3 of 25")
