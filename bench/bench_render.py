@@ -91,7 +91,7 @@ def main() -> None:
                 results["cycles"].append({
                     "path": engine, "components": comps, "lights": lights, "import_s": import_s,
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
-                    "lookups_per_point": int(bpy.data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])})
+                    "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])})
         if args.eevee:
             for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
                 scene, sphere = setup("eevee", 1)
@@ -104,7 +104,7 @@ def main() -> None:
                 _assign(sphere, mat)
                 btf = timed(scene)
                 results["eevee"].append({"components": comps, "principled_s": base, "first_s": btf[0], "second_s": btf[1],
-                                         "lookups_per_point": int(bpy.data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])})
+                                         "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])})
     if args.json:
         print(json.dumps(results, indent=1))
     else:

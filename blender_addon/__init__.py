@@ -9,9 +9,9 @@ import sys
 
 import bpy
 
-from . import operators, ui
+from . import operators, sync, ui
 
-_MODULES = (operators, ui)
+_MODULES = (operators, ui, sync)
 
 
 def _enable_osl_queries():

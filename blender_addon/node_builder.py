@@ -107,10 +107,34 @@ class Graph:
 
 
 def _new_tree(name: str):
-    old = bpy.data.node_groups.get(name)
-    if old is not None:
-        bpy.data.node_groups.remove(old)
+    """A new shader node tree; Blender makes the name unique. Never replaces a tree by name:
+    another material's group may carry it."""
     return bpy.data.node_groups.new(name, "ShaderNodeTree")
+
+
+def parts_of(group) -> list | None:
+    """The per-channel part trees a group instances ([channel][chunk]), from its pointers."""
+    parts = group.get("tvbtf_parts")
+    if parts is None:
+        return None
+    out = [[] for _ in range(3)]
+    for key in sorted(parts.keys(), key=lambda k: (int(k.split(":")[0]), int(k.split(":")[1]))):
+        ch, _ = map(int, key.split(":"))
+        tree = parts[key]
+        if tree is None:
+            return None
+        out[ch].append(tree)
+    return out
+
+
+def remove_group(group, keep=None):
+    """Delete a group and the part trees it owns (except those in `keep`)."""
+    kept = {t for ps in (keep or []) for t in ps}
+    for ps in parts_of(group) or []:
+        for tree in ps:
+            if tree not in kept and tree.name in bpy.data.node_groups:
+                bpy.data.node_groups.remove(tree)
+    bpy.data.node_groups.remove(group)
 
 
 BLOCKS_PER_CLOSURE = 2  # 8 terms per closure: what Cycles' SVM stack holds with room to spare
@@ -241,16 +265,26 @@ def _add_shader(g: Graph, a, b):
     return n.outputs[0]
 
 
-def build_group(name: str, image, layout: dict, light_slots: list):
-    """Create (or replace) the node group (and its per-channel groups); returns it.
+def build_group(name: str, image, layout: dict, light_slots: list, parts: list | None = None):
+    """Create a new node group (and its per-channel groups, unless `parts` from an earlier
+    group of the same atlas are given); returns it.
 
     light_slots: light_rig.LightSlot objects (a position and an intensity Empty per light)."""
     n_blocks = layout["blocks"]
     chunks = [range(b, min(b + BLOCKS_PER_CLOSURE, n_blocks)) for b in range(0, n_blocks, BLOCKS_PER_CLOSURE)]
-    parts = [[channel_group(f"{name} {'RGB'[ch]}{k + 1}", image, layout, ch, chunk) for k, chunk in enumerate(chunks)]
-             for ch in range(3)]
+    if parts is None:
+        parts = [[channel_group(f"{name} {'RGB'[ch]}{k + 1}", image, layout, ch, chunk)
+                  for k, chunk in enumerate(chunks)] for ch in range(3)]
     tree = _new_tree(name)
+    tree["tvbtf_atlas"] = image
+    tree["tvbtf_parts"] = {f"{ch}:{k}": part for ch in range(3) for k, part in enumerate(parts[ch])}
     iface = tree.interface
+    s_vec = iface.new_socket("Vector", in_out="INPUT", socket_type="NodeSocketVector")
+    s_vec.hide_value = True
+    s_vec.description = "Texture coordinates (the material feeds its UV map; 1 x 1 is one sample tile)"
+    s_tan = iface.new_socket("Tangent", in_out="INPUT", socket_type="NodeSocketVector")
+    s_tan.hide_value = True
+    s_tan.description = "Tangent along the texture's u direction (the material feeds its UV map's tangent)"
     ages = layout["ages"]
     s_age = iface.new_socket("Age", in_out="INPUT", socket_type="NodeSocketFloat")
     s_age.default_value = ages[0]
@@ -290,14 +324,13 @@ def build_group(name: str, image, layout: dict, light_slots: list):
 
     # frame: shading normal, UV tangent made orthonormal, bitangent; the view direction
     geo = g.node("ShaderNodeNewGeometry")
-    tangent = g.node("ShaderNodeTangent", direction_type="UV_MAP")
     N = geo.outputs["Normal"]
-    T0 = tangent.outputs["Tangent"]
+    T0 = gin.outputs["Tangent"]
     along = g.dot(T0, N)
     T = g.normalize(g.vmath("SUBTRACT", T0, g.vmath("MULTIPLY", N, g.combine(along, along, along))))
     B = g.vmath("CROSS_PRODUCT", N, T)
     view, _ = _to_tangent(g, geo.outputs["Incoming"], T, B, N)
-    u, v, _ = g.separate(g.node("ShaderNodeTexCoord").outputs["UV"])
+    u, v, _ = g.separate(gin.outputs["Vector"])
     u, v = g.math("FRACT", u), g.math("FRACT", v)
 
     # the two aging steps around Age and the weight of the later one

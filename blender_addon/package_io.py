@@ -104,28 +104,53 @@ class LoadedPackage:
             shutil.rmtree(self._tmp, ignore_errors=True)
 
 
-def atlas_image(pkg: LoadedPackage, name: str, components: int, save_dir: str | None):
-    """The package's atlas as a float, Non-Color Blender image.
+def write_atomic(path: str, data: bytes):
+    """Write bytes under a temporary name, then rename: a reader never sees half a file."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
-    Written by our own float32 EXR writer (ids and weights need full float; Blender's image
-    saving may pick half floats) next to the .blend (save_dir, path stored relative) or, for
-    an unsaved file, into the extension's user folder. Not packed: the OSL shader reads the
-    file itself."""
+
+def atlas_pixels(pkg: LoadedPackage, components: int):
+    """(pixels (H, W, 4) float32, row 0 at the bottom; layout) of the package's atlas, the
+    layout with "mean_albedo": the first step's average albedo (the Solid-view colour)."""
     components = max(1, min(components, pkg.manifest.max_components()))
     pixels, layout = build_atlas(pkg.manifest, pkg.factors, components, load_warp=pkg.time_warp)
-    folder = save_dir or bpy.utils.extension_path_user(__package__, path="atlases", create=True)
+    W, H = layout["resolution"]
+    x, y = layout["albedo"]
+    block = pixels[y + 1:y + 1 + H, x + 1:x + 1 + W, :3]
+    layout["mean_albedo"] = [float(np.clip(v, 0.0, 1.0)) for v in block.mean(axis=(0, 1))]
+    return pixels, layout
+
+
+def atlas_image(pixels: np.ndarray, name: str, save_dir: str | None = None):
+    """The atlas as a float, Non-Color Blender image, packed into the .blend so the file
+    renders anywhere, with or without the extension.
+
+    Written by our own float32 EXR writer (ids and weights need full float; Blender's image
+    saving may pick half floats), loaded and packed; the file itself is temporary unless
+    save_dir is given (kept there for inspection)."""
+    folder = save_dir or tempfile.mkdtemp(prefix="tvbtf-atlas-")
     os.makedirs(folder, exist_ok=True)
-    digest = hashlib.sha256(pixels.tobytes()).hexdigest()[:10]  # re-imports never overwrite an atlas in use
+    digest = hashlib.sha256(pixels.tobytes()).hexdigest()[:10]
     path = os.path.join(folder, f"{bpy.path.clean_name(name)}-{digest}.exr")
     write_rgba_float(path, pixels[::-1])  # the atlas is bottom-up, EXR files top-down
-    img = bpy.data.images.load(path, check_existing=False)
-    img.name = name
-    img.colorspace_settings.name = "Non-Color"
-    img.alpha_mode = "CHANNEL_PACKED"
-    img.use_half_precision = False  # GPU textures default to half floats: ids, weights and PCA terms need float32
-    if bpy.data.filepath:
-        try:
-            img.filepath = bpy.path.relpath(path)
-        except ValueError:  # another drive than the .blend: keep the absolute path
-            pass
-    return img, layout
+    try:
+        img = bpy.data.images.load(path, check_existing=False)
+        img.name = name
+        img.colorspace_settings.name = "Non-Color"
+        img.alpha_mode = "CHANNEL_PACKED"
+        img.use_half_precision = False  # GPU textures default to half floats: ids, weights and PCA terms need float32
+        img.pack()
+        # where Image > Unpack would put it: next to the .blend
+        img.filepath_raw = f"//textures/{os.path.basename(path)}"
+    finally:
+        if save_dir is None:
+            shutil.rmtree(folder, ignore_errors=True)
+    return img

@@ -124,4 +124,4 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     assert r["kept_after_update"] == ["LINEAR", 3.0, 0.75]
     assert r["interpolation_after_reload"] == "WARPED"
     assert r["reload_mean"] > 0 and r["reload_max_abs_diff"] < 1e-5
-    assert r["update_missing_atlas"] == ["FINISHED"]
+    assert r["update_missing_atlas"] == ["FINISHED"] and "atlas image" in r["missing_atlas_problem"], r

@@ -84,8 +84,7 @@ group.inputs["Strength"].default_value = 1.0
 first, _ = _render(scene, str(work / "before_save.exr"))
 blend = work / "scene.blend"
 bpy.ops.wm.save_as_mainfile(filepath=str(blend))
-atlas = bpy.data.images[mat["tvbtf_atlas"]]
-out["atlas_path"] = atlas.filepath
+out["atlas_path"] = mat["tvbtf_atlas"].filepath
 bpy.ops.wm.open_mainfile(filepath=str(blend))
 scene = bpy.context.scene
 second, _ = _render(scene, str(work / "after_reload.exr"))
@@ -93,10 +92,9 @@ out["reload_max_abs_diff"] = float(abs(first - second).max())
 out["reload_mean"] = float(first.mean())
 out["interpolation_after_reload"] = bpy.data.materials[out["material"]].tvbtf_interpolation
 
-# a missing atlas file: Update Lights warns and carries on, nothing crashes
+# a missing atlas (the image deleted by hand): Update Lights warns and carries on, nothing crashes
 mat = bpy.data.materials[out["material"]]
-atlas = bpy.data.images[mat["tvbtf_atlas"]]
-os.remove(bpy.path.abspath(atlas.filepath))
-atlas.buffers_free()
+bpy.data.images.remove(mat["tvbtf_atlas"])
 out["update_missing_atlas"] = sorted(bpy.ops.tvbtf.update_lights())
+out["missing_atlas_problem"] = mat.get("tvbtf_problem", "")
 print("RESULT " + json.dumps(out))

@@ -149,9 +149,9 @@ def _assign(obj, mat):
     else:
         obj.data.materials.append(mat)
     if "tvbtf_group" in mat:  # the add-on's light linking follows the material's users
-        from bl_ext.tvbtf_local.tvbtf.material import link_receivers
+        from bl_ext.tvbtf_local.tvbtf.sync import sync_scene
 
-        link_receivers(_bpy().context.scene)
+        sync_scene(_bpy().context.scene)
 
 
 def _direction(theta_deg: float, phi_deg: float):
@@ -323,7 +323,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
               "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
               "interpolations": list(interpolations), "sharpness": sharpness,
               "import_s": import_s, "render_s": times, "exposure": exposure, "world": world,
-              "lookups_per_point": int(_bpy().data.node_groups[mat["tvbtf_group"]]["tvbtf_lookups"])}
+              "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
     return report
 
