@@ -158,7 +158,8 @@ def seeds() -> dict[str, tuple[bytes, ...]]:
                 out["exr"].append(zf.read(sorted(n for n in zf.namelist() if n.endswith("spatial.exr"))[0]))
         members = _unzip(out["zip"][0])
         out["zip"].append(_rezip([Member(m.name, m.data, zipfile.ZIP_DEFLATED) for m in members]))
-        write_rgba_float(os.path.join(tmp, "plain.exr"), np.arange(48, dtype=np.float32).reshape(4, 3, 4))
+        write_rgba_float(os.path.join(tmp, "plain.exr"), np.arange(48, dtype=np.float32).reshape(4, 3, 4),
+                         compression="none")
         out["exr"].append(Path(tmp, "plain.exr").read_bytes())
     # smooth 8 x 8 images, so that every codec really compresses (tiny noise is stored raw)
     y, x = np.mgrid[0:8, 0:8]

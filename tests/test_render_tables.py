@@ -158,3 +158,57 @@ def test_world_albedo_of_a_lambertian_is_its_albedo():
     image, layout = build_atlas(M, load, components=2)
     got = atlas_albedo(image, layout, np.random.default_rng(0).random((50, 2)), 0.0)
     np.testing.assert_allclose(got, 0.35, rtol=1e-4)
+
+
+def test_an_auto_width_atlas_is_smaller_and_decodes_like_a_2048_one(warped_package):
+    """width=None (the default) packs the same blocks into the narrowest-area atlas: fewer
+    texels than the old fixed 2048, and the shaders' arithmetic on it gives the same values."""
+    from tvbtf.format.render_tables import AUTO_WIDTH_STEP, read_directory
+
+    pkg = open_package(warped_package)
+    def load(s, ch):
+        f = pkg.factors(s, ch)
+        return f.mean, f.singular_values, f.spatial, f.angular
+    fixed, fixed_layout = build_atlas(pkg.manifest, load, components=5, width=2048, load_warp=pkg.time_warp)
+    auto, layout = build_atlas(pkg.manifest, load, components=5, load_warp=pkg.time_warp)
+    assert fixed.shape[1] == 2048 and fixed_layout["size"] == [2048, fixed.shape[0]]
+    assert layout["size"] == [auto.shape[1], auto.shape[0]] and auto.shape[1] % AUTO_WIDTH_STEP == 0
+    assert auto.shape[0] * auto.shape[1] < 0.6 * fixed.shape[0] * fixed.shape[1], (auto.shape, fixed.shape)
+    assert read_directory(auto)["band_height"] == layout["band_height"]
+    uv, views, lights, ages = _queries(pkg.manifest, 3000, 8)
+    for mode in ("linear", "warped"):
+        want = atlas_decode(fixed, fixed_layout, uv, views, lights, ages, mode, 2.0)
+        got = atlas_decode(auto, layout, uv, views, lights, ages, mode, 2.0)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)  # only the texel offsets differ
+    nonzero = lambda img: np.sort(img[:-1][img[:-1] != 0])  # the blocks' texels, without the directory row
+    np.testing.assert_array_equal(nonzero(auto), nonzero(fixed))  # the same texels, less padding
+    narrow, narrow_layout = build_atlas(pkg.manifest, load, components=5, width=700, load_warp=pkg.time_warp)
+    assert narrow.shape[1] == 700
+    np.testing.assert_allclose(atlas_decode(narrow, narrow_layout, uv, views, lights, ages),
+                               atlas_decode(fixed, fixed_layout, uv, views, lights, ages), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="does not fit"):
+        build_atlas(pkg.manifest, load, components=5, width=300)  # the 512-texel id maps
+
+
+def test_packing_keeps_blocks_inside_the_width_and_apart():
+    from tvbtf.format.render_tables import choose_width, shelf_pack
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        shapes = [tuple(int(v) for v in rng.integers(1, 80, 2)) for _ in range(rng.integers(1, 30))]
+        width = int(rng.integers(max(w for _, w in shapes), 300))
+        origins, height = shelf_pack(shapes, width)
+        assert height % 4 == 0 and height >= 4
+        cover = np.zeros((height, width), int)
+        for (h, w), (x, y) in zip(shapes, origins):
+            assert x + w <= width and y + h <= height
+            cover[y:y + h, x:x + w] += 1
+        assert cover.max() == 1
+    shapes = [(34, 34), (9, 9)] * 6 + [(34, 34), (34, 34)]
+    shared = [(20, 4), (512, 512), (20, 4), (512, 512)]
+    best = choose_width(shapes, shared, steps=3, directory_length=30)
+    assert best % 4 == 0 and best >= 512
+    from tvbtf.format.render_tables import atlas_height
+    area = best * atlas_height(shapes, shared, 3, best)
+    assert all(w * atlas_height(shapes, shared, 3, w) >= area for w in range(512, 4097, 4))
+    assert choose_width([(4, 5000)], [], 1, 10) == 5000  # wider than AUTO_WIDTH_MAX: the narrowest possible

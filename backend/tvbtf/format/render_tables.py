@@ -109,38 +109,50 @@ def shader_weights(rows: np.ndarray, verts: np.ndarray, id_map: np.ndarray, dire
 # ----------------------------------------------------------------------------- the atlas
 
 
-class Atlas:
-    """Rectangles in one float RGBA image; `place` returns the rectangle's origin (x, y) in
-    texels, counted from the bottom-left (Blender's pixel order)."""
+AUTO_WIDTH_MAX = 4096  # width=None tries widths up to this (or the narrowest possible, if wider)
+AUTO_WIDTH_STEP = 4  # ... in steps of this many texels (every candidate a multiple of it)
+MAX_TEXTURE_SIDE = 16384  # what GPUs commonly take: an auto width avoids a taller atlas where it can
 
-    def __init__(self, width: int = 4096):
-        self.width = width
-        self.items: list[tuple[str, int, int, np.ndarray]] = []
-        self._x = 0
-        self._y = 0
-        self._row_h = 0
 
-    def place(self, name: str, block: np.ndarray) -> tuple[int, int]:
-        """block: (h, w, 4) float32 with row 0 at the BOTTOM."""
-        h, w = block.shape[:2]
-        if w > self.width:
-            raise ValueError(f"{name}: {w} texels wider than the atlas")
-        if self._x + w > self.width:
-            self._x, self._y, self._row_h = 0, self._y + self._row_h, 0
-        pos = (self._x, self._y)
-        self.items.append((name, *pos, block))
-        self._x += w
-        self._row_h = max(self._row_h, h)
-        return pos
+def shelf_pack(shapes, width: int):
+    """Rectangles (h, w) placed in order, left to right in rows (shelves) of `width` texels, a
+    new row above the tallest of the current one when the next does not fit: (origins (x, y)
+    from the bottom-left, height used rounded up to a multiple of 4, at least 4)."""
+    x = y = row_h = 0
+    origins = []
+    for h, w in shapes:
+        if w > width:
+            raise ValueError(f"a block {w} texels wide does not fit an atlas {width} wide")
+        if x + w > width:
+            x, y, row_h = 0, y + row_h, 0
+        origins.append((x, y))
+        x += w
+        row_h = max(row_h, h)
+    height = y + row_h
+    height += (-height) % 4
+    return origins, max(height, 4)
 
-    def image(self) -> np.ndarray:
-        """(H, W, 4) float32, row 0 at the bottom."""
-        height = self._y + self._row_h
-        height += (-height) % 4
-        img = np.zeros((max(height, 4), self.width, 4), np.float32)
-        for _, x, y, block in self.items:
-            img[y:y + block.shape[0], x:x + block.shape[1]] = block
-        return img
+
+def atlas_height(band_shapes, shared_shapes, steps: int, width: int) -> int:
+    """Rows of an atlas `width` texels wide: the bands, the shared blocks, 4 rows with the directory."""
+    return shelf_pack(band_shapes, width)[1] * steps + shelf_pack(shared_shapes, width)[1] + 4
+
+
+def choose_width(band_shapes, shared_shapes, steps: int, directory_length: int) -> int:
+    """The width that packs the atlas in the fewest texels: every multiple of AUTO_WIDTH_STEP
+    from the narrowest possible (the widest block, the directory row) up to AUTO_WIDTH_MAX.
+    Among equals, the squarer atlas, then the narrower; a candidate whose longer side would
+    pass MAX_TEXTURE_SIDE loses to any that does not."""
+    step = AUTO_WIDTH_STEP
+    narrowest = max([w for _, w in list(band_shapes) + list(shared_shapes)] + [directory_length, 1])
+    lo = -(-narrowest // step) * step
+    best = None
+    for width in range(lo, max(lo, AUTO_WIDTH_MAX) + 1, step):
+        height = atlas_height(band_shapes, shared_shapes, steps, width)
+        key = (max(width, height) > MAX_TEXTURE_SIDE, width * height, max(width, height) / min(width, height), width)
+        if best is None or key < best[0]:
+            best = (key, width)
+    return best[1]
 
 
 def flip_rows(stack_image: np.ndarray) -> np.ndarray:
@@ -148,7 +160,7 @@ def flip_rows(stack_image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(stack_image[::-1])
 
 
-def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_map_size: int = ID_MAP_SIZE,
+def build_atlas(manifest, load_factors, components: int, width: int | None = None, id_map_size: int = ID_MAP_SIZE,
                 load_warp=None):
     """Pack what the shader needs into one atlas image.
 
@@ -156,7 +168,10 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     angular (V, L, c)) as stored in the package; `components` is how many the real-time path
     uses (at most the package's); load_warp(interval) -> (H, W, 3) onset, width, changed of the
     interval between steps `interval` and `interval + 1` (format version 2), or None for a
-    package without time-warp maps. Returns (image (H, W, 4) row 0 at the bottom, layout).
+    package without time-warp maps. `width`: the atlas's width in texels, or None (the
+    default) for the one that packs it in the fewest texels (choose_width). Returns (image
+    (H, W, 4) row 0 at the bottom, layout); layout["size"] is [width, height]: readers take
+    the atlas's size from there (or from the image), never from a constant.
 
     Every aging step gets a band of the same shape, stacked bottom-up (band s at
     y = s * band_height), so a shader picks a step by an offset it computes from the age.
@@ -179,23 +194,24 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
     The top row is the directory (layout_directory): the layout as numbers, so a generic
     shader (the OSL one) reads everything it needs from the image itself.
+    Blocks go in that order into rows (shelf_pack): a band's blocks per channel and block,
+    spatial then angular, then albedo and warp; the shared ones cells then ids, views first.
     """
     m = manifest
     H, W = m.height, m.width
     V, L = len(m.views), len(m.lights)
     terms = components + 1
     blocks = (terms + 3) // 4
+    steps = len(m.steps)
     layout = {"components": components, "terms": terms, "blocks": blocks, "resolution": [W, H],
-              "views": V, "lights": L, "id_map_size": id_map_size, "steps": len(m.steps),
+              "views": V, "lights": L, "id_map_size": id_map_size, "steps": steps,
               "ages": [float(st.age) for st in m.steps], "channels": 3, "time_warp": False}
     # diffuse albedo for the world light: the value averaged over all views and lights,
     # divided by the average cosine of the lights (a Lambertian of albedo a gives a exactly)
     mean_cos = float(np.mean(np.clip(m.lights.vectors[:, 2], 0.0, None)))
-    bands = []
-    band_layout = None
-    for s in range(len(m.steps)):
-        band = Atlas(width)
-        entries = {"spatial": [], "angular": []}
+    band_items = []  # per step: [(key, block)], key = ("spatial", ch, b) / ("angular", ch, b) / ("albedo",) / ("warp",)
+    for s in range(steps):
+        items = []
         albedo = np.ones((H, W, 4), np.float32)
         for ch in range(3):
             mean, sv, spatial, angular = load_factors(s, ch)
@@ -207,49 +223,59 @@ def build_atlas(manifest, load_factors, components: int, width: int = 2048, id_m
             an[:, :, 0] = mean
             an[:, :, 1:1 + c] = angular[:, :, :c]
             albedo[:, :, ch] = np.maximum(sp @ (an.mean(axis=(0, 1)) / mean_cos), 0.0)
-            sp_b, an_b = [], []
             for b in range(blocks):
                 tex = flip_rows(sp[:, :, 4 * b:4 * b + 4])
-                sp_b.append(band.place(f"spatial {s} {ch} {b}", np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))
-                an_b.append(band.place(f"angular {s} {ch} {b}", an[:, :, 4 * b:4 * b + 4]))
-            entries["spatial"].append(sp_b)
-            entries["angular"].append(an_b)
-        entries["albedo"] = band.place(f"albedo {s}", np.pad(flip_rows(albedo), ((1, 1), (1, 1), (0, 0)), mode="wrap"))
-        maps = load_warp(s) if load_warp is not None and s < len(m.steps) - 1 else None
+                items.append((("spatial", ch, b), np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))
+                items.append((("angular", ch, b), an[:, :, 4 * b:4 * b + 4]))
+        items.append((("albedo",), np.pad(flip_rows(albedo), ((1, 1), (1, 1), (0, 0)), mode="wrap")))
+        maps = load_warp(s) if load_warp is not None and s < steps - 1 else None
         warp = np.empty((H, W, 4), np.float32)
         warp[...] = IDENTITY_WARP
         if maps is not None:
             warp[:, :, :3] = maps
             layout["time_warp"] = True
-        entries["warp"] = band.place(f"warp {s}", np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap"))
-        if band_layout is None:
-            band_layout = entries
-        elif entries != band_layout:
-            raise ValueError("every step must have the same layout")
-        bands.append(band.image())
-    band_h = max(b.shape[0] for b in bands)
-    layout.update(band_layout)
-    layout["band_height"] = band_h
-    shared = Atlas(width)
+        items.append((("warp",), np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap")))
+        band_items.append(items)
+    band_shapes = [blk.shape[:2] for _, blk in band_items[0]]
+    if any([blk.shape[:2] for _, blk in items] != band_shapes for items in band_items):
+        raise ValueError("every step must have the same layout")
+    shared_items = []
     for key, dset in (("views", m.views), ("lights", m.lights)):
         rows, verts = interpolation_cells(dset.vectors, dset.triangles)
         table = np.zeros((len(rows), 4, 4), np.float32)
         table[:, :3, :3] = rows
         table[:, 3, :3] = verts
-        x, y = shared.place(f"cells {key}", table)
-        layout[f"cells_{key}"] = (x, y + band_h * len(bands))
+        shared_items.append((f"cells_{key}", table))
         ids = cell_id_map(dset.vectors, dset.triangles, id_map_size)
-        x, y = shared.place(f"ids {key}", np.repeat(ids[:, :, None], 4, axis=2))
-        layout[f"ids_{key}"] = (x, y + band_h * len(bands))
-    shared_img = shared.image()
+        shared_items.append((f"ids_{key}", np.repeat(ids[:, :, None], 4, axis=2)))
+    shared_shapes = [blk.shape[:2] for _, blk in shared_items]
+    directory_length = 5 + 3 * blocks + steps + 2  # layout_directory's rows
+    if width is None:
+        width = choose_width(band_shapes, shared_shapes, steps, directory_length)
+    elif directory_length > width:
+        raise ValueError(f"{steps} steps and {blocks} blocks do not fit the atlas directory")
+    band_origins, band_h = shelf_pack(band_shapes, width)
+    shared_origins, shared_h = shelf_pack(shared_shapes, width)
+    entries = {"spatial": [[None] * blocks for _ in range(3)], "angular": [[None] * blocks for _ in range(3)]}
+    for (key, _), pos in zip(band_items[0], band_origins):
+        if len(key) == 3:
+            entries[key[0]][key[1]][key[2]] = pos
+        else:
+            entries[key[0]] = pos
+    layout.update(entries)
+    layout["band_height"] = band_h
+    shared_y = band_h * steps
+    for (key, _), (x, y) in zip(shared_items, shared_origins):
+        layout[key] = (x, y + shared_y)
     directory = layout_directory(layout)
-    if len(directory) > width:
-        raise ValueError(f"{len(m.steps)} steps and {blocks} blocks do not fit the atlas directory")
-    rows = band_h * len(bands) + shared_img.shape[0]
+    assert len(directory) == directory_length
+    rows = shared_y + shared_h
     image = np.zeros((rows + 4, width, 4), np.float32)
-    for s, b in enumerate(bands):
-        image[s * band_h:s * band_h + b.shape[0]] = b
-    image[band_h * len(bands):rows] = shared_img
+    for s, items in enumerate(band_items):
+        for (_, blk), (x, y) in zip(items, band_origins):
+            image[s * band_h + y:s * band_h + y + blk.shape[0], x:x + blk.shape[1]] = blk
+    for (_, blk), (x, y) in zip(shared_items, shared_origins):
+        image[shared_y + y:shared_y + y + blk.shape[0], x:x + blk.shape[1]] = blk
     image[-1, :len(directory)] = directory
     layout["size"] = [image.shape[1], image.shape[0]]
     return image, layout
