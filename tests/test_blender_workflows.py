@@ -63,7 +63,7 @@ def test_2_9_atlas_is_packed_compact_and_leaves_no_files(workflows):
     # fitted width and ZIP compression: 12 x 10 texels of random factors, 5 components;
     # the atlas was 20.6 MB for a 243 KB package before (width 2048, uncompressed float32)
     assert r["atlas_size"][0] < 2048
-    assert r["atlas_bytes"] < 3 * r["package_bytes"], r
+    assert r["atlas_bytes"] < 2 * r["package_bytes"], r  # measured 1.37x here, 1.03-1.45x on synth packages
 
 
 @needs_bpy
@@ -114,6 +114,7 @@ def test_8_mapping_vector_real_world_size_and_meshes_without_uvs(workflows):
 @needs_bpy
 def test_10_everyday_ux(workflows):
     r, _ = workflows
+    assert r["drop_invoke"] == ["FINISHED"] and r["drop_imported"] == 1, r
     assert r["multi_import"] == [["FINISHED"], 2]
     assert np.allclose(r["diffuse_color"][:3], r["mean_albedo"]) and r["diffuse_color"][:3] != [0.8, 0.8, 0.8]
     assert r["is_asset"] and r["preview_size"] == [128, 128] and r["preview_lit_share"] > 0.5

@@ -211,7 +211,13 @@ def scenarios(pkg, pkg_same_name):
     import_pkg(pkg)
     print("NO-UV-IMPORT-END", flush=True)
 
-    # ---- 10: several files at once, progress, Solid colour, asset, measured step
+    # ---- 10: a drop (invoke with the file set) goes to the options, not the file browser
+    # (headless, the options popup executes at once; the file browser would wait, modal)
+    scene, sphere = fresh()
+    before = tvbtf_mats()
+    out["drop_invoke"] = sorted(bpy.ops.tvbtf.import_package("INVOKE_DEFAULT", filepath=str(pkg)))
+    out["drop_imported"] = len(tvbtf_mats()) - len(before)
+    # several files at once, progress, Solid colour, asset, measured step
     scene, sphere = fresh()
     folder = WORK / "drop"
     folder.mkdir(exist_ok=True)
