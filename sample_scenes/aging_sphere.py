@@ -1,6 +1,6 @@
 """Build the demo scene for a package: a shader ball (sphere on a pedestal) under a key and a
 fill light, Age keyframed from the first to the last measured age over 120 frames, saved as
-a .blend next to its textures.
+a .blend (the atlas packed inside: the file travels alone).
 
 With the Blender application (the TV-BTF extension installed):
     blender -b -P sample_scenes/aging_sphere.py -- PACKAGE OUT.blend [--engine cycles|osl|eevee]
@@ -42,9 +42,7 @@ def main():
         reset_blender(args.engine, 32, (512, 512))
     from tvbtf_scene import build  # noqa: E402  (sample_scenes/tvbtf_scene.py, no add-on imports)
 
-    # save first so that the atlas is written next to the .blend, with a relative path
     os.makedirs(os.path.dirname(blend), exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=blend)
     build(args.package, args.engine, args.components)
     bpy.ops.wm.save_as_mainfile(filepath=blend)
     print(f"saved {blend}")
