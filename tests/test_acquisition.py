@@ -151,19 +151,73 @@ def test_truncated_dng_is_named_and_skip_bad_records_it(footage_copy, tmp_path):
     assert (tmp_path / "r2" / image_name(0, 5, 8)).exists()
 
 
-def test_holder_that_cannot_be_found(footage_copy, tmp_path):
-    from tvbtf.acquisition.footage import load_footage, write_raw
+def _black_bracket(f, step, light, cam):
+    from tvbtf.acquisition.footage import write_raw
 
-    from tvbtf.acquisition.calibrate import locating_flash
-
-    f = load_footage(footage_copy)
-    for e in range(len(f.exposures)):  # the bracket the holder is located in
-        path = f.shot_path(0, locating_flash(f), 4, e)
+    for e in range(len(f.exposures)):
+        path = f.shot_path(step, light, cam, e)
         os.unlink(path)
         write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16), f.sensor, "dng")
+
+
+def test_a_camera_that_cannot_be_placed_is_refused_alone_and_interpolated(processed_footage, footage_copy, tmp_path):
+    """Issue 18, item 2: camera 4's holder shot at step 1 is black, so the holder cannot be
+    located there. The dataset goes on without the camera: rectify records it (with its
+    reason and step), assemble fills its views with the barycentric blend of the neighbouring
+    cameras' images and lists them as unmeasured."""
+    from tvbtf.acquisition.calibrate import locating_flash
+    from tvbtf.acquisition.footage import load_footage
+    from tvbtf.compression.assemble import assemble
+
+    f = load_footage(footage_copy)
+    _black_bracket(f, 1, locating_flash(f), 4)
+    index = rectify(footage_copy, tmp_path / "r", resolution=16, workers=2)
+    refused = index["refused_cameras"]
+    assert [(r["camera"], r["steps"]) for r in refused] == [(4, [1])], refused
+    assert "markers could not be located" in refused[0]["reason"] and "C004" in refused[0]["reason"]
+    assert index["shots"]["skipped"] == 0  # not shot-level problems
+    doc = assemble(tmp_path / "r", tmp_path / "m")
+    n_l = len(doc["lights"])
+    assert doc["refused_cameras"] == refused
+    assert set(range(4 * n_l, 5 * n_l)) <= set(doc["unmeasured_columns"])
+    blend = doc["interpolated_views"]["4"]
+    assert list(doc["interpolated_views"]) == ["4"] and abs(sum(w for _, w in blend) - 1) < 1e-9
+    assert 4 not in [v for v, _ in blend] and all(w > 0 for _, w in blend)
+    # the interpolated columns are exactly that blend of the neighbours' own images (float32
+    # rounding), and the other cameras' columns are their own images
+    import zarr
+
+    matrix = zarr.open_array(str(tmp_path / "m" / "S00_R.zarr"), mode="r")
+
+    def image(root, view, light):
+        return read_rgba((root / image_name(0, view, light)).read_bytes(), "x")[:, :, 0].ravel()
+
+    _, good = processed_footage
+    sq_err = sq_ref = 0.0
+    for light in range(n_l):
+        got = matrix[:, 4 * n_l + light]
+        want = sum(w * image(tmp_path / "r", v, light) for v, w in blend)
+        assert np.allclose(got, want, rtol=1e-6, atol=1e-7), light
+        assert np.array_equal(matrix[:, 5 * n_l + light], image(tmp_path / "r", 5, light))
+        real = image(good, 4, light)  # what camera 4 saw (the intact footage's rectification)
+        sq_err += float(((got - real) ** 2).sum())
+        sq_ref += float((real ** 2).sum())
+    # the cost of a refused camera on this sparse dome (docs/rectified-format.md): its views
+    # are only as good as interpolation between cameras 22 degrees apart
+    print(f"camera 4 interpolated: relative RMSE {np.sqrt(sq_err / sq_ref):.3f} against its own images")
+
+
+def test_too_many_refused_cameras_stop_the_dataset(footage_copy, tmp_path):
+    cal = load_calibration(footage_copy / "calibration.json")
+    for cam in (3, 7, 11):  # 3 of 25 cameras: more than 10 %
+        cal.cameras[cam].refused = f"camera {cam}: a test refusal"
+    os.unlink(footage_copy / "calibration.json")
+    cal.save(footage_copy / "calibration.json")
     with pytest.raises(TvbtfError) as info:
         rectify(footage_copy, tmp_path / "r", resolution=16, workers=1)
-    assert "C004" in str(info.value) and "markers could not be located" in str(info.value)
+    text = str(info.value)
+    assert "3 of 25 cameras" in text and "10 %" in text and "camera 3" in text and "camera 11" in text
+    assert not (tmp_path / "r").exists()  # refused before any work
 
 
 def test_completely_clipped_shot(footage_copy, tmp_path):
@@ -186,20 +240,33 @@ def test_rectify_needs_a_calibration(footage_copy, tmp_path):
 
 
 def test_camera_without_led_target_is_refused(footage_copy):
-    from tvbtf.acquisition.calibrate import calibrate
+    from tvbtf.acquisition.calibrate import calibrate, calibration_summary
     from tvbtf.acquisition.footage import load_footage, write_raw
 
     f = load_footage(footage_copy)
-    for shot in f.calibration:
-        if shot.camera == 2:
-            path = footage_copy / shot.file
-            os.unlink(path)
-            write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16), f.sensor, "dng")
-    with pytest.raises(TvbtfError) as info:
-        calibrate(footage_copy, footage_copy / "cal2.json")
-    assert "camera 2" in str(info.value) and "LED target was found in 0 of" in str(info.value)
-    cal = calibrate(footage_copy, footage_copy / "cal3.json", skip_bad=True)
+
+    def blacken(camera):
+        for shot in f.calibration:
+            if shot.camera == camera:
+                path = footage_copy / shot.file
+                os.unlink(path)
+                write_raw(path, np.full((f.sensor.height, f.sensor.width), f.sensor.black_level, np.uint16),
+                          f.sensor, "dng")
+
+    blacken(2)  # one camera: refused on its own, the others calibrate
+    cal = calibrate(footage_copy, footage_copy / "cal2.json")
     assert cal.cameras[2].refused and not cal.cameras[3].refused
+    assert "LED target was found in 0 of" in cal.cameras[2].refused
+    summary = calibration_summary(cal)
+    assert summary["calibrated"] == 24 and [r["camera"] for r in summary["refused"]] == [2]
+    for camera in (5, 9):  # three of 25: more than 10 %, the dataset stops and says why
+        blacken(camera)
+    with pytest.raises(TvbtfError) as info:
+        calibrate(footage_copy, footage_copy / "cal3.json")
+    assert "3 of 25 cameras could not be calibrated" in str(info.value) and "camera 9" in str(info.value)
+    assert not (footage_copy / "cal3.json").exists()
+    cal = calibrate(footage_copy, footage_copy / "cal4.json", skip_bad=True)  # --skip-bad lifts the limit
+    assert [c.id for c in cal.cameras if c.refused] == [2, 5, 9]
 
 
 @pytest.mark.slow

@@ -303,6 +303,18 @@ def simulate(
                      f"{footage.shots_per_step()} shots per step")
 
 
+def _report_refused(refused: list, cameras: int, stage: str) -> None:
+    """Say on stderr how many cameras a stage refused and why (the JSON on stdout lists them too)."""
+    if not refused:
+        return
+    err = _console()  # stderr
+    err.print(f"{stage}: {len(refused)} of {cameras} cameras refused; their views will be interpolated "
+              "from the neighbouring cameras' (docs/rectified-format.md):")
+    for r in refused:
+        steps = f" (steps {', '.join(map(str, r['steps']))})" if "steps" in r else ""
+        err.print(f"  camera {r['camera']}{steps}: {r['reason']}")
+
+
 @app.command()
 def calibrate(
     footage: Path = typer.Argument(..., help="Footage folder (docs/footage-format.md)."),
@@ -332,8 +344,11 @@ def calibrate(
     if as_json:
         print(json.dumps(summary, indent=1))
     else:
-        _console().print(f"calibrated {summary['calibrated']} of {summary['cameras']} cameras, mean reprojection "
-                         f"RMS {summary['reprojection_rms_px_mean']:.3f} px; wrote {out or footage / 'calibration.json'}")
+        rms = summary["reprojection_rms_px_mean"]
+        _console().print(f"calibrated {summary['calibrated']} of {summary['cameras']} cameras"
+                         + (f", mean reprojection RMS {rms:.3f} px" if rms is not None else "")
+                         + f"; wrote {out or footage / 'calibration.json'}")
+    _report_refused(summary["refused"], summary["cameras"], "calibration")
 
 
 @app.command()
@@ -388,7 +403,7 @@ def rectify(
                     progress=lambda done, total: progress.update(task, completed=done, total=total),
                     scheduler=scheduler)
     summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
-               "shots_skipped": index["shots"]["skipped"]}
+               "shots_skipped": index["shots"]["skipped"], "refused_cameras": index["refused_cameras"]}
     if (footage / "ground_truth" / "truth.json").is_file():
         from .quality.evaluate import rectified_vs_truth
 
@@ -397,6 +412,7 @@ def rectify(
         print(json.dumps(summary, indent=1))
     else:
         _console().print(f"rectified {summary['shots_done']} of {summary['shots_total']} shots into {out}")
+    _report_refused(index["refused_cameras"], len(index["views"]), "rectify")
 
 
 @app.command()
@@ -548,6 +564,7 @@ def process(
         print(json.dumps(report, indent=1))
     else:
         _console().print(f"wrote {out} (work in {report['work']})")
+    _report_refused(report["refused_cameras"], report["cameras"], "process")
 
 
 @app.command("eval")

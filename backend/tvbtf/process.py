@@ -145,4 +145,8 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         stage_progress("compress", "done", None)
     report["stage_seconds"] = timings
     report["work"] = str(work)
+    # cameras refused in calibration or rectify: their views are interpolated (matrices.json)
+    matrices = json.loads((mats / MATRICES_NAME).read_text())
+    report["cameras"] = len(matrices["views"])
+    report["refused_cameras"] = matrices.get("refused_cameras", [])
     return report

@@ -426,6 +426,21 @@ def _map(fn, items, workers: int, root: str, progress=None):
     return results
 
 
+MAX_REFUSED_SHARE = 0.10  # a dataset survives this share of refused cameras (their views are interpolated)
+
+
+def check_refused_share(refused: list[tuple[int, str]], cameras: int, where, what: str, no_limit: bool = False):
+    """Refuse the dataset when more than MAX_REFUSED_SHARE of its cameras are refused (each
+    one on its own is recorded, not fatal); the message names each camera and its reason."""
+    if no_limit or len(refused) <= MAX_REFUSED_SHARE * cameras:
+        return
+    listed = "; ".join(f"camera {cam}: {reason}" for cam, reason in refused[:5])
+    more = f"; and {len(refused) - 5} more" if len(refused) > 5 else ""
+    raise TvbtfError(where, f"{len(refused)} of {cameras} cameras {what}, more than the "
+                            f"{100 * MAX_REFUSED_SHARE:.0f} % a dataset may lose ({listed}{more}); "
+                            "pass --skip-bad to go on without them")
+
+
 def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = None, workers: int = 0,
               skip_bad: bool = False, progress=None, per_pair: bool = False) -> Calibration:
     """Calibrate the dome from its footage and write calibration.json (default: into the footage folder).
@@ -440,9 +455,8 @@ def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = No
     n = len(footage.cameras)
     step = (lambda: progress(1)) if progress else None
     cams = _map(_geometric_task, list(range(n)), workers, root, step)
-    refused = [c for c in cams if c.refused]
-    if refused and not skip_bad:
-        raise TvbtfError(refused[0].refused.split(": ", 1)[0], refused[0].refused.split(": ", 1)[-1])
+    check_refused_share([(c.id, c.refused) for c in cams if c.refused], n, footage.root / "footage.json",
+                        "could not be calibrated", skip_bad)
     flash_positions = np.array([f.position_m for f in footage.flashes], dtype=np.float64)
     for cam in cams:
         # a flash mounted on a camera sits where that camera's calibration puts it

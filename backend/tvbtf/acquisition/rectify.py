@@ -32,7 +32,7 @@ import numpy as np
 from .. import __version__
 from ..common.atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
-    CALIBRATION_NAME, Calibration, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
+    CALIBRATION_NAME, Calibration, check_refused_share, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
     read_bracket, target_mask,
 )
 from .footage import Footage, load_footage
@@ -355,9 +355,12 @@ def _task(task: tuple) -> dict:
     try:
         sc = StepCamera.locate(f, _STATE["calibration"], step, cam)
     except TvbtfError as e:
-        if not skip_bad:
-            raise
-        record["skipped"] = [{"light": l, "reason": str(e)} for l in range(len(f.flashes))]
+        # a camera that cannot be placed is refused on its own (its views are interpolated
+        # from the other cameras' in assemble); the run fails only past MAX_REFUSED_SHARE
+        record["refused"] = str(e)
+        done = _STATE["out"] / PROGRESS_DIR / f"S{step:02d}_C{cam:03d}.json"
+        with atomic_file(done, overwrite=True) as tmp:
+            tmp.write_text(json.dumps(record))
         return record
     reg = _STATE["registration"][step] if _STATE["registration"] else None
     points = texel_holder_points(f, _STATE["resolution"], reg, supersample=TEXEL_SUPERSAMPLE)
@@ -395,7 +398,10 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     footage = load_footage(footage_dir)
     out = Path(out)
     calibration_path = Path(calibration_path or footage.root / CALIBRATION_NAME)
-    load_calibration_of(footage, calibration_path)  # fail early with its own message
+    calibration = load_calibration_of(footage, calibration_path)
+    n_cams = len(footage.cameras)
+    check_refused_share([(c.id, c.refused) for c in calibration.cameras if c.refused], n_cams, calibration_path,
+                        "were refused in calibration", skip_bad)
     registration = None
     if register:
         registration = load_registration(Path(registration_path or footage.root / REGISTRATION_NAME), len(footage.steps))
@@ -411,7 +417,7 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     if marker.exists() and json.loads(marker.read_text()) != settings:
         raise TvbtfError(out, "holds an unfinished rectification with other settings; remove it or use the same settings")
     write_text_atomic(marker, json.dumps(settings))
-    tasks = [(s, c) for s in range(len(footage.steps)) for c in range(len(footage.cameras))]
+    tasks = [(s, c) for s in range(len(footage.steps)) for c in range(n_cams)]
     records = {}
     todo = []
     for t in tasks:
@@ -430,6 +436,8 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
             progress(len(records), len(tasks))
     index = _index(footage, resolution, registration, [records[t] for t in tasks])
     index["footage"] = str(footage.root.resolve())
+    check_refused_share([(r["camera"], r["reason"]) for r in index["refused_cameras"]], n_cams, out,
+                        "could not be used", skip_bad)
     with atomic_file(out / RECTIFIED_NAME, overwrite=True) as tmp:
         tmp.write_text(json.dumps(index, indent=1) + "\n")
     return index
@@ -461,7 +469,13 @@ def _index(footage: Footage, resolution: int, registration, records: list[dict])
         p = np.asarray(fl.position_m)
         lights.append([float(np.degrees(np.arccos(p[2] / np.linalg.norm(p)))), float(np.degrees(np.arctan2(p[1], p[0])) % 360)])
     lights = np.array(lights)
-    skipped = [{"step": r["step"], "camera": r["camera"], **s} for r in records for s in r["skipped"]]
+    refused = {}
+    for r in records:  # a camera refused at any step is left out of every step (one view set per package)
+        if r.get("refused"):
+            refused.setdefault(r["camera"], {"camera": r["camera"], "steps": [], "reason": r["refused"]})
+            refused[r["camera"]]["steps"].append(r["step"])
+    skipped = [{"step": r["step"], "camera": r["camera"], **s} for r in records for s in r["skipped"]
+               if r["camera"] not in refused]
     return {
         "format": "tvbtf-rectified", "format_version": 1, "generator": f"tvbtf {__version__} rectify",
         "resolution": [resolution, resolution], "size_mm": list(footage.holder.sample_mm),
@@ -475,6 +489,7 @@ def _index(footage: Footage, resolution: int, registration, records: list[dict])
         "shots": {"total": len(footage.steps) * len(footage.cameras) * len(footage.flashes),
                   "done": sum(r["done"] for r in records), "skipped": len(skipped)},
         "skipped": skipped,
+        "refused_cameras": [refused[c] for c in sorted(refused)],
         "step_cameras": [{k: r.get(k) for k in ("step", "camera", "ecc", "marker_corners_px")} for r in records],
         "exposure_factors": {f"{r['step']},{r['camera']}": r.get("factors", {}) for r in records},
     }

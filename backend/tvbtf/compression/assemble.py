@@ -135,6 +135,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
     texels, n_v, n_l = r * r, len(index["views"]), len(index["lights"])
     columns = n_v * n_l
     steps = len(index["time"]["steps"])
+    sources = _column_sources(index, root)
     if index["shots"]["skipped"]:
         first = index["skipped"][0]
         raise TvbtfError(root / image_name(first["step"], first["camera"], first["light"]),
@@ -191,17 +192,22 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
                 continue
             buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
             saturated = np.zeros(j1 - j0, np.int64)
-            paths = [root / image_name(s, j // n_l, j % n_l) for j in range(j0, j1)]
-            k = 0
+            # each column is its own image, or, for a refused camera's view, the barycentric
+            # blend of its neighbours' images of the same light
+            reads = [(j - j0, view, w) for j in range(j0, j1) for view, w in sources[j // n_l]]
+            paths = [root / image_name(s, view, (j0 + k) % n_l) for k, view, _ in reads]
+            buffer[...] = 0.0
             with _ImageReader(paths, root) as images:
-                for path, item in images:
+                for (k, _, w), (path, item) in zip(reads, images):
                     if item.shape != (r, r, 4):
                         raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
                     if not np.isfinite(item).all():
                         raise TvbtfError(path, "holds NaN or Inf values")
-                    buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
-                    saturated[k] = int((item[:, :, 3] < 0.5).sum())
-                    k += 1
+                    if w == 1.0:
+                        buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
+                    else:
+                        buffer[:, :, k] += np.float32(w) * item[:, :, :3].reshape(texels, 3).T
+                    saturated[k] += int((item[:, :, 3] < 0.5).sum())
             for c, ch in enumerate(CHANNELS):
                 arrays[ch][:, j0:j1] = buffer[c]
                 # the block is recorded as done only once its chunks are on disk
@@ -238,13 +244,43 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         "saturated_texels": int(saturated.sum()),
         # columns clipped at every exposure for some texel in some step: their values are not
         # measurements (the time warp is estimated without them)
-        "unmeasured_columns": np.flatnonzero(saturated.sum(axis=0) > 0).tolist(),
+        # and the views of refused cameras, interpolated from their neighbours
+        "unmeasured_columns": sorted(set(np.flatnonzero(saturated.sum(axis=0) > 0).tolist())
+                                     | {v * n_l + l for v in range(n_v) if sources[v][0][0] != v or len(sources[v]) > 1
+                                        for l in range(n_l)}),
+        "refused_cameras": index.get("refused_cameras", []),
+        "interpolated_views": {str(v): [[int(a), float(w)] for a, w in sources[v]] for v in range(n_v)
+                               if len(sources[v]) > 1 or sources[v][0][0] != v},
         "layout": "row = texel (y * W + x, row 0 at the top), column = view * L + light; float32 reflectance factor",
     }
     with atomic_file(out / MATRICES_NAME, overwrite=True) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
     return doc
+
+
+def _column_sources(index: dict, root: Path) -> list[list[tuple[int, float]]]:
+    """Per view, the (view, weight) images its columns are built from: itself, or for a camera
+    refused in rectify the spherical barycentric weights of the other cameras' directions
+    (the decoder's interpolation over their triangulation)."""
+    from ..common.directions import triangulate
+    from ..format.interp import SphericalInterpolator
+
+    views = np.asarray(index["views"], np.float64)
+    refused = sorted({int(r["camera"]) for r in index.get("refused_cameras", [])})
+    sources = [[(v, 1.0)] for v in range(len(views))]
+    if not refused:
+        return sources
+    kept = [v for v in range(len(views)) if v not in refused]
+    try:
+        interp = SphericalInterpolator(views[kept], triangulate(views[kept]))
+    except ValueError as e:
+        raise TvbtfError(root / "rectified.json", f"the {len(kept)} cameras left after refusing "
+                                                  f"{len(refused)} cannot be interpolated between: {e}") from None
+    idx, w = interp.weights(views[refused])
+    for v, vi, vw in zip(refused, idx, w):
+        sources[v] = [(kept[int(a)], float(b)) for a, b in zip(vi, vw) if b > 1e-12]
+    return sources
 
 
 def load_matrices(folder: str | os.PathLike) -> dict:
