@@ -270,7 +270,7 @@ def locate_holder(footage: Footage, levels: list[np.ndarray], K: np.ndarray, dis
     shade = shading_function(flash_pos, holder_R, holder_t, footage.dome_radius_m)
     H, rho = align_holder(und, H_guess, footage.holder, shading=shade)
     if rho < MIN_ECC:
-        raise TvbtfError(where or footage.root, f"the holder's markers could not be located (image/model correlation "
+        raise CameraUnusable(where or footage.root, f"the holder's markers could not be located (image/model correlation "
                                                 f"{rho:.2f} < {MIN_ECC}): holder out of view, or far from where "
                                                 "the calibration predicts it")
     nominal = np.array([e.nominal_factor for e in footage.exposures])
@@ -424,6 +424,12 @@ def _map(fn, items, workers: int, root: str, progress=None):
         if progress:
             progress()
     return results
+
+
+class CameraUnusable(TvbtfError):
+    """A camera that cannot be used at a step although its files are sound (its holder not
+    located, the camera not calibrated): it is refused on its own, unlike a bad file, which
+    stops the run (or, with --skip-bad, is a skipped shot)."""
 
 
 MAX_REFUSED_SHARE = 0.10  # a dataset survives this share of refused cameras (their views are interpolated)

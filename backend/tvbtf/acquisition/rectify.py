@@ -32,7 +32,7 @@ import numpy as np
 from .. import __version__
 from ..common.atomic import atomic_file, read_dataset_index, write_text_atomic
 from .calibrate import (
-    CALIBRATION_NAME, Calibration, check_refused_share, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
+    CALIBRATION_NAME, Calibration, CameraUnusable, check_refused_share, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
     read_bracket, target_mask,
 )
 from .footage import Footage, load_footage
@@ -111,7 +111,7 @@ class StepCamera:
     def locate(cls, footage: Footage, calibration: Calibration, step: int, cam: int) -> "StepCamera":
         c = calibration.cameras[cam]
         if c.refused:
-            raise TvbtfError(footage.root / CALIBRATION_NAME, f"camera {cam} was not calibrated: {c.refused}")
+            raise CameraUnusable(footage.root / CALIBRATION_NAME, f"camera {cam} was not calibrated: {c.refused}")
         K, dist, R, t = c.matrices()
         from .calibrate import locating_flash
 
@@ -355,6 +355,11 @@ def _task(task: tuple) -> dict:
     try:
         sc = StepCamera.locate(f, _STATE["calibration"], step, cam)
     except TvbtfError as e:
+        if not isinstance(e, CameraUnusable):  # a bad file: the run stops, or the shots are skipped
+            if not skip_bad:
+                raise
+            record["skipped"] = [{"light": l, "reason": str(e)} for l in range(len(f.flashes))]
+            return record
         # a camera that cannot be placed is refused on its own (its views are interpolated
         # from the other cameras' in assemble); the run fails only past MAX_REFUSED_SHARE
         record["refused"] = str(e)
