@@ -31,10 +31,10 @@ def _edit(folder: Path, edit):
 
 CASES = {
     "newer version": (lambda d: d.update(format_version=7), "format_version: footage format 7 is newer"),
-    "unknown raw": (lambda d: d.update(raw_format="cr3"), "raw_format: 'cr3' is not one of"),
+    "unknown raw": (lambda d: d.update(raw_format="jpeg"), "raw_format: 'jpeg' is not one of"),
     "odd width": (lambda d: d["sensor"].update(width=321), "sensor.width: 321 must be even"),
     "black above white": (lambda d: d["sensor"].update(black_level=20000), "sensor.white_level: black 20000"),
-    "cfa": (lambda d: d["sensor"].update(cfa="BGGR"), "sensor.cfa: 'BGGR' is not supported"),
+    "cfa": (lambda d: d["sensor"].update(cfa="RGBG"), "sensor.cfa: 'RGBG' is not supported"),
     "camera order": (lambda d: d["dome"]["cameras"][3].update(id=9), "dome.cameras[3].id: must be 3"),
     "missing flash": (lambda d: d["dome"]["cameras"][2].update(flash=99), "dome.cameras[2].flash: flash 99 does not exist"),
     "not a rotation": (lambda d: d["dome"]["cameras"][1].update(rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]),

@@ -242,7 +242,8 @@ def simulate(
     steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps (default: the material's own)."),
     resolution: int = typer.Option(32, min=4, max=1024, help="Texels per side of the sample's ground truth."),
     exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot (ISO and flash power double each)."),
-    raw: str = typer.Option("dng", help="Raw file type: dng (Bayer RGGB, 16-bit), png, tiff (16-bit mosaic) or exr."),
+    raw: str = typer.Option("dng", help="Raw file type: dng (Bayer, 16-bit), png, tiff (16-bit mosaic) or exr."),
+    cfa: str = typer.Option("RGGB", help="The sensor's Bayer pattern: RGGB, BGGR, GRBG or GBRG."),
     seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
     image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT (default: max(320, 6R) x 3/4 of it)."),
     holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
@@ -273,8 +274,10 @@ def simulate(
         raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
     if dome not in DOME_SUBSETS:
         raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
-    if raw not in RAW_FORMATS:
-        raise TvbtfError("--raw", f"{raw!r} is not one of {', '.join(RAW_FORMATS)}")
+    writable = ("dng", "png", "tiff", "exr")  # the simulator writes these; the other raws are read only
+    if raw not in writable:
+        raise TvbtfError("--raw", f"{raw!r} is not one of {', '.join(writable)} (the simulator cannot write "
+                                  f"{raw!r}{' raws' if raw in RAW_FORMATS else ''})")
     width = height = None
     if image_size:
         try:
@@ -290,6 +293,7 @@ def simulate(
     if zooms[-1] != 1.0 or any(not 0.1 <= z <= 1.0 for z in zooms) or list(zooms) != sorted(set(zooms)):
         raise TvbtfError("--zoom-steps", f"{zoom_steps!r} must increase strictly within [0.1, 1] and end at 1")
     config = SimConfig(material=material, dome=dome, steps=steps, resolution=resolution, exposures=exposures, raw=raw,
+                       cfa=cfa,
                        seed=seed, image_width=width, image_height=height, holder_shift_mm=holder_shift,
                        holder_rotation_deg=holder_rotation, sample_shift_mm=sample_shift,
                        sample_rotation_deg=sample_rotation, calibration_poses=poses, zoom_steps=zooms, workers=workers)

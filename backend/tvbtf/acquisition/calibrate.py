@@ -276,7 +276,8 @@ def locate_holder(footage: Footage, levels: list[np.ndarray], K: np.ndarray, dis
     nominal = np.array([e.nominal_factor for e in footage.exposures])
     factors = measure_exposure_factors(levels, footage.sensor, exposure_regions(footage, H, K, dist), nominal)
     merged = merge_bracket(levels, footage.sensor, factors, footage.isos())
-    H, _ = MarkerModel(merged.mosaic, merged.usable, H, K, dist, footage.holder, shading=shade).fit()
+    H, _ = MarkerModel(merged.mosaic, merged.usable, H, K, dist, footage.holder, shading=shade,
+                       pattern=footage.sensor.cfa).fit()
     return H, rho
 
 
@@ -318,7 +319,7 @@ def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.n
     merged = merge_bracket(levels, footage.sensor, factors, footage.isos())
     h, w = merged.mosaic.shape
     from .hdr import bayer_masks
-    sites = bayer_masks(h, w).astype(bool)
+    sites = bayer_masks(h, w, footage.sensor.cfa).astype(bool)
     out = np.zeros((len(masks), 3))
     for i, m in enumerate(masks):
         for c in range(3):

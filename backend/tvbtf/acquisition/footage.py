@@ -23,8 +23,13 @@ from ..format.errors import TvbtfError
 FOOTAGE_NAME = "footage.json"
 FOOTAGE_FORMAT = "tvbtf-footage"
 FOOTAGE_VERSION = 1
-RAW_FORMATS = ("dng", "png", "tiff", "exr")
-CFA_PATTERNS = ("RGGB",)
+# camera raws LibRaw (rawpy) decodes: their black and white levels and CFA pattern are in the
+# file, so footage.json may leave them out
+LIBRAW_FORMATS = ("dng", "cr2", "cr3", "nef", "nrw", "arw", "srf", "sr2", "raf", "orf", "rw2", "pef", "srw",
+                  "3fr", "iiq", "erf", "kdc", "mef", "mos", "mrw", "raw", "rwl")
+RAW_FORMATS = (*LIBRAW_FORMATS, "png", "tiff", "exr")
+FROM_METADATA = ("cfa", "black_level", "white_level", "bits")  # sensor fields a LibRaw raw can supply
+CFA_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")  # colours of the top-left 2 x 2 pixels, row by row
 ARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_6X6_50")
 MAX_IMAGE_SIDE = 16384
 MAX_CAMERAS = 4096
@@ -299,7 +304,52 @@ def load_footage(folder: str | os.PathLike) -> Footage:
         raise TvbtfError(path, f"is not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
     footage = load_footage_dict(data, path)
     footage.root = folder
+    _fill_from_metadata(footage, path)
     return footage
+
+
+def check_sensor_levels(c: "_Check", sensor: Sensor) -> None:
+    if sensor.cfa not in CFA_PATTERNS:
+        c.fail("sensor.cfa", f"{sensor.cfa!r} is not supported (supported: {', '.join(CFA_PATTERNS)})")
+    if sensor.bits not in (8, 10, 12, 14, 16):
+        c.fail("sensor.bits", f"{sensor.bits} is not a supported bit depth")
+    if not 0 <= sensor.black_level < sensor.white_level <= 2 ** sensor.bits - 1:
+        c.fail("sensor.white_level", f"black {sensor.black_level} and white {sensor.white_level} must satisfy "
+                                     f"0 <= black < white <= {2 ** sensor.bits - 1}")
+
+
+def raw_metadata(path: Path) -> dict:
+    """CFA pattern, black and white level of a camera raw, as LibRaw reads them from the file."""
+    import rawpy
+
+    try:
+        with _libraw_quiet(), rawpy.imread(os.fspath(path)) as raw:
+            pattern = raw.raw_pattern
+            desc = raw.color_desc.decode()
+            blacks = [int(b) for b in raw.black_level_per_channel]
+            white = int(raw.white_level)
+    except Exception as e:  # LibRaw raises its own error types for truncated or foreign files
+        raise TvbtfError(path, f"is not a raw LibRaw can read ({type(e).__name__}: {e})") from None
+    if pattern is None or pattern.shape != (2, 2):
+        raise TvbtfError(path, "is not a Bayer raw (no 2 x 2 colour filter pattern)")
+    cfa = "".join(desc[i] for i in pattern.ravel())  # e.g. desc RGBG, pattern [[0, 1], [3, 2]] -> RGGB
+    if len(set(blacks)) != 1:
+        raise TvbtfError(path, f"has per-channel black levels {blacks}: give sensor.black_level in footage.json")
+    bits = next((b for b in (8, 10, 12, 14, 16) if white <= 2 ** b - 1), 16)
+    return {"cfa": cfa, "black_level": blacks[0], "white_level": white, "bits": bits}
+
+
+def _fill_from_metadata(footage: "Footage", source: Path) -> None:
+    """The sensor fields footage.json left out, from the first shot's raw metadata."""
+    deferred = getattr(footage.sensor, "deferred", [])
+    if not deferred:
+        return
+    shot = footage.shot_path(0, 0, 0, 0)
+    meta = raw_metadata(shot)
+    for key in deferred:
+        setattr(footage.sensor, key, meta[key])
+    footage.sensor.deferred = []
+    check_sensor_levels(_Check(f"{source} (sensor from {shot.name})"), footage.sensor)
 
 
 def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
@@ -314,10 +364,12 @@ def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
         c.fail("raw_format", f"{raw_format!r} is not one of {', '.join(RAW_FORMATS)}")
 
     s = c.get(data, "sensor", "", dict)
-    sensor = Sensor(
-        width=c.get(s, "width", "sensor", int), height=c.get(s, "height", "sensor", int),
-        cfa=c.get(s, "cfa", "sensor", str), bits=c.get(s, "bits", "sensor", int),
-        black_level=c.get(s, "black_level", "sensor", int), white_level=c.get(s, "white_level", "sensor", int))
+    # fields a LibRaw raw carries may be left out: they are read from the first shot (load_footage)
+    deferred = [k for k in FROM_METADATA if raw_format in LIBRAW_FORMATS and isinstance(s, dict) and k not in s]
+    kinds = {"cfa": str, "bits": int, "black_level": int, "white_level": int}
+    given = {k: c.get(s, k, "sensor", kinds[k]) for k in FROM_METADATA if k not in deferred}
+    sensor = Sensor(width=c.get(s, "width", "sensor", int), height=c.get(s, "height", "sensor", int), **given)
+    sensor.deferred = deferred
     noise = [s.get(k) for k in ("dn_per_electron", "read_noise_e", "adc_noise_dn")]
     if any(v is not None for v in noise):
         if any(v is None for v in noise):
@@ -328,13 +380,8 @@ def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
     for name in ("width", "height"):
         if not 8 <= getattr(sensor, name) <= MAX_IMAGE_SIDE or getattr(sensor, name) % 2:
             c.fail(f"sensor.{name}", f"{getattr(sensor, name)} must be even and within [8, {MAX_IMAGE_SIDE}]")
-    if sensor.cfa not in CFA_PATTERNS:
-        c.fail("sensor.cfa", f"{sensor.cfa!r} is not supported (supported: {', '.join(CFA_PATTERNS)})")
-    if sensor.bits not in (8, 10, 12, 14, 16):
-        c.fail("sensor.bits", f"{sensor.bits} is not a supported bit depth")
-    if not 0 <= sensor.black_level < sensor.white_level <= 2 ** sensor.bits - 1:
-        c.fail("sensor.white_level", f"black {sensor.black_level} and white {sensor.white_level} must satisfy "
-                                     f"0 <= black < white <= {2 ** sensor.bits - 1}")
+    if not deferred:
+        check_sensor_levels(c, sensor)
 
     dome = c.get(data, "dome", "", dict)
     radius = c.positive(c.get(dome, "radius_m", "dome"), "dome.radius_m")
@@ -499,7 +546,7 @@ def _dng_bytes(mosaic: np.ndarray, sensor: Sensor) -> bytes:
     t.set(Tag.SamplesPerPixel, 1)
     t.set(Tag.BitsPerSample, 16)
     t.set(Tag.CFARepeatPatternDim, [2, 2])
-    t.set(Tag.CFAPattern, CFAPattern.RGGB)
+    t.set(Tag.CFAPattern, getattr(CFAPattern, sensor.cfa))
     t.set(Tag.BlackLevel, sensor.black_level)
     t.set(Tag.WhiteLevel, sensor.white_level)
     t.set(Tag.ColorMatrix1, [[1, 1], [0, 1], [0, 1], [0, 1], [1, 1], [0, 1], [0, 1], [0, 1], [1, 1]])
@@ -533,9 +580,10 @@ class _libraw_quiet:
 
 
 def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
-    """(H, W) float32 Bayer mosaic in digital numbers from a DNG, 16-bit PNG/TIFF or EXR shot.
+    """(H, W) float32 Bayer mosaic in digital numbers from a camera raw (DNG, CR2/CR3, NEF, ARW,
+    ...: anything LibRaw reads), a 16-bit PNG/TIFF or an EXR shot.
 
-    DNGs are decoded by LibRaw (rawpy) without any processing: the visible raw values.
+    Camera raws are decoded by LibRaw (rawpy) without any processing: the visible raw values.
     """
     path = Path(path)
     if not path.is_file():
@@ -543,7 +591,7 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
     if path.stat().st_size == 0:
         raise TvbtfError(path, "is empty (0 bytes)")
     suffix = path.suffix.lower().lstrip(".")
-    if suffix == "dng":
+    if suffix in LIBRAW_FORMATS:
         import rawpy
 
         try:
@@ -552,7 +600,7 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
                 pattern = raw.raw_pattern
                 desc = raw.color_desc.decode()
         except Exception as e:  # LibRaw raises its own error types for truncated or foreign files
-            raise TvbtfError(path, f"is not a readable DNG ({type(e).__name__}: {e})") from None
+            raise TvbtfError(path, f"is not a readable {suffix.upper()} raw ({type(e).__name__}: {e})") from None
         colors = "".join(desc[i] for i in pattern.ravel())  # e.g. desc RGBG, pattern [[0,1],[3,2]] -> RGGB
         if colors != sensor.cfa:
             raise TvbtfError(path, f"has CFA pattern {colors}, expected {sensor.cfa}")
@@ -594,10 +642,11 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
 
 
 def demosaic(mosaic: np.ndarray, sensor: Sensor) -> np.ndarray:
-    """(H, W, 3) float32 linear RGB in digital numbers above black, from an RGGB mosaic
-    (OpenCV's bilinear demosaicing; linear, so subtracting the black level after it is exact)."""
+    """(H, W, 3) float32 linear RGB in digital numbers above black, from a Bayer mosaic of the
+    sensor's CFA pattern (OpenCV's bilinear demosaicing; linear, so subtracting the black
+    level after it is exact)."""
     import cv2
 
     dn = np.clip(np.rint(mosaic), 0, 65535).astype(np.uint16)
-    rgb = cv2.cvtColor(dn, cv2.COLOR_BayerRGGB2RGB).astype(np.float32)
+    rgb = cv2.cvtColor(dn, getattr(cv2, f"COLOR_Bayer{sensor.cfa}2RGB")).astype(np.float32)
     return rgb - np.float32(sensor.black_level)

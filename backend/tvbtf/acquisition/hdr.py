@@ -21,13 +21,12 @@ NOISE_FLOOR_FRACTION = 0.01
 CLIP_MARGIN_FRACTION = 0.005
 
 
-def bayer_masks(height: int, width: int) -> np.ndarray:
-    """(3, H, W) float32 masks of the R, G, B sites of an RGGB mosaic."""
+def bayer_masks(height: int, width: int, pattern: str = "RGGB") -> np.ndarray:
+    """(3, H, W) float32 masks of the R, G, B sites of a Bayer mosaic; `pattern` names the
+    colours of the top-left 2 x 2 pixels row by row (RGGB, BGGR, GRBG, GBRG)."""
     m = np.zeros((3, height, width), np.float32)
-    m[0, 0::2, 0::2] = 1
-    m[1, 0::2, 1::2] = 1
-    m[1, 1::2, 0::2] = 1
-    m[2, 1::2, 1::2] = 1
+    for k, colour in enumerate(pattern):
+        m["RGB".index(colour), k // 2::2, k % 2::2] = 1
     return m
 
 
@@ -35,15 +34,16 @@ _KERNEL_RB = np.array([[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]], n
 _KERNEL_G = np.array([[0.0, 0.25, 0.0], [0.25, 1.0, 0.25], [0.0, 0.25, 0.0]], np.float32)
 
 
-def demosaic_float(mosaic: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear demosaicing of a float RGGB mosaic: (H, W, 3) image and (H, W, 3) validity.
+def demosaic_float(mosaic: np.ndarray, weights: np.ndarray | None = None,
+                   pattern: str = "RGGB") -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear demosaicing of a float Bayer mosaic: (H, W, 3) image and (H, W, 3) validity.
 
     `weights` (H, W) in [0, 1] marks usable raw pixels (0: clipped or missing); each output
     value is the normalised weighted average of the same-colour neighbours, and its validity
     the fraction of neighbour weight that was usable (1 where none was lost).
     """
     h, w = mosaic.shape
-    masks = bayer_masks(h, w)
+    masks = bayer_masks(h, w, pattern)
     if weights is None:
         weights = np.ones((h, w), np.float32)
     out = np.empty((h, w, 3), np.float32)
@@ -65,9 +65,10 @@ class MergedShot:
     mosaic: np.ndarray  # (H, W) float32
     usable: np.ndarray  # (H, W) float32 in {0, 1}
     factors: np.ndarray  # (E,) exposure factors used (level 0 = 1)
+    pattern: str = "RGGB"  # the sensor's CFA
 
     def demosaic(self) -> tuple[np.ndarray, np.ndarray]:
-        return demosaic_float(self.mosaic, self.usable)
+        return demosaic_float(self.mosaic, self.usable, self.pattern)
 
 
 def clip_threshold(sensor: Sensor) -> float:
@@ -134,7 +135,8 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray,
     if iso is not None and sensor.dn_per_electron is not None and usable.any():
         merged = _inverse_variance(levels, sensor, np.asarray(factors, float), np.asarray(iso, float), merged,
                                    unclipped, usable)
-    return MergedShot(merged.astype(np.float32), usable.astype(np.float32), np.asarray(factors, dtype=np.float64))
+    return MergedShot(merged.astype(np.float32), usable.astype(np.float32), np.asarray(factors, dtype=np.float64),
+                      sensor.cfa)
 
 
 def _inverse_variance(levels, sensor: Sensor, factors, iso, first, unclipped, usable) -> np.ndarray:

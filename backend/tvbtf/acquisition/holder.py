@@ -319,7 +319,7 @@ class MarkerModel:
     which pulls grazing views' markers by up to 0.3 px)."""
 
     def __init__(self, mosaic: np.ndarray, usable: np.ndarray, H: np.ndarray, K: np.ndarray, dist: np.ndarray,
-                 holder: Holder, shading=None, margin_mm: float = 1.5):
+                 holder: Holder, shading=None, margin_mm: float = 1.5, pattern: str = "RGGB"):
         from .hdr import bayer_masks
 
         self.holder = holder
@@ -330,7 +330,7 @@ class MarkerModel:
         Hinv = np.linalg.inv(H)
         # raw pixels whose centre falls within a marker (plus margin) under the starting homography,
         # looked for in the raw-pixel box around each marker's outline
-        channel_of = np.argmax(bayer_masks(2, 2).reshape(3, -1), axis=0).reshape(2, 2)
+        channel_of = np.argmax(bayer_masks(2, 2, pattern).reshape(3, -1), axis=0).reshape(2, 2)
         self.pixels, self.groups, self.markers, self.samples, self.shade, self.half = [], [], [], [], [], []
         reach = size / 2 + margin_mm
         outline = np.concatenate([np.stack([np.linspace(-1, 1, 9), np.full(9, s)], 1) for s in (-1, 1)]

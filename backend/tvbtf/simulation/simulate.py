@@ -62,6 +62,7 @@ class SimConfig:
     resolution: int = 32
     exposures: int = 4
     raw: str = "dng"
+    cfa: str = "RGGB"  # the sensor's Bayer pattern (RGGB, BGGR, GRBG, GBRG)
     seed: int = 0
     image_width: int | None = None
     image_height: int | None = None
@@ -171,7 +172,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     exposures = [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(config.exposures)]
     unit = make_material(config.material, 4).unit
     footage = Footage(
-        sensor=_sensor(width, height), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
+        sensor=_sensor(width, height, config.cfa), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
         calibration=[CalibrationShot(c, p, z, "") for c in range(len(cameras)) for z in range(len(zooms))
                      for p in range(config.calibration_poses)],
         exposures=exposures, time_unit=unit, steps=[Step(float(a), f"{a:g} {unit}") for a in ages],
@@ -183,10 +184,14 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     return footage, truth
 
 
-def _sensor(width: int, height: int) -> Sensor:
+def _sensor(width: int, height: int, cfa: str = "RGGB") -> Sensor:
     """The simulated sensor, with the noise model `expose` applies (what a photon transfer
     curve would give for a real camera)."""
-    sensor = Sensor(width, height)
+    from ..acquisition.footage import CFA_PATTERNS
+
+    if cfa not in CFA_PATTERNS:
+        raise TvbtfError("--cfa", f"{cfa!r} is not one of {', '.join(CFA_PATTERNS)}")
+    sensor = Sensor(width, height, cfa=cfa)
     sensor.dn_per_electron = (sensor.white_level - sensor.black_level) / FULL_WELL
     sensor.read_noise_e, sensor.adc_noise_dn = READ_NOISE_E, ADC_NOISE_DN
     return sensor
@@ -398,13 +403,12 @@ class CameraView:
         return ((lambert + btf * falloff[:, None]).reshape(*self.shape, 3)).astype(np.float64)
 
 
-def mosaic_rgb(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) -> (H, W) RGGB Bayer mosaic (R at even row, even column)."""
+def mosaic_rgb(rgb: np.ndarray, pattern: str = "RGGB") -> np.ndarray:
+    """(H, W, 3) -> (H, W) Bayer mosaic of `pattern` (the top-left 2 x 2 colours row by row)."""
     out = np.empty(rgb.shape[:2], dtype=rgb.dtype)
-    out[0::2, 0::2] = rgb[0::2, 0::2, 0]
-    out[0::2, 1::2] = rgb[0::2, 1::2, 1]
-    out[1::2, 0::2] = rgb[1::2, 0::2, 1]
-    out[1::2, 1::2] = rgb[1::2, 1::2, 2]
+    for k, colour in enumerate(pattern):
+        i, j = k // 2, k % 2
+        out[i::2, j::2] = rgb[i::2, j::2, "RGB".index(colour)]
     return out
 
 
@@ -472,7 +476,7 @@ class _Worker:
             flash = np.array(t.flash_position_m[light])
             rel = view.radiance(flash, images[light - chunk.start])
             rel *= np.array(t.flash_tint_rgb[light]) * t.flash_power[light] * gain
-            mosaic = mosaic_rgb(rel)
+            mosaic = mosaic_rgb(rel, f.sensor.cfa)
             for e, exp in enumerate(f.exposures):
                 rng = np.random.default_rng([cfg.seed, 23, step, light, cam, e])
                 jitter = 1.0 if e == 0 else 1.0 + rng.normal(0, t.exposure_jitter_sigma)
@@ -526,7 +530,7 @@ class _Worker:
                                        np.random.default_rng([cfg.seed, 43, cam, z, p])).reshape(h, w)
                 rng = np.random.default_rng([cfg.seed, 31, cam, z, p])
                 electrons = (lit * LED_ELECTRONS + 15.0)[:, :, None] * np.array(ct.gain_rgb)
-                dn = expose(mosaic_rgb(electrons), 100.0, f.sensor, None if cfg.noise_free else rng)
+                dn = expose(mosaic_rgb(electrons, f.sensor.cfa), 100.0, f.sensor, None if cfg.noise_free else rng)
                 path = f.root / f.calibration_name(cam, p, z)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(f".{path.name}.partial")
