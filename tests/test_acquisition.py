@@ -207,6 +207,38 @@ def test_a_camera_that_cannot_be_placed_is_refused_alone_and_interpolated(proces
     print(f"camera 4 interpolated: relative RMSE {np.sqrt(sq_err / sq_ref):.3f} against its own images")
 
 
+def test_the_clipped_share_counts_every_sample_clipped_at_every_level(footage_copy, tmp_path):
+    """rectified.json's `clipped` agrees with the images' A channel, shot by shot (issue 18,
+    item 5). A highlight is burnt into one shot (camera 0, flash 7, step 0): a patch of raw
+    pixels at the white level in every exposure."""
+    from tvbtf.acquisition.footage import load_footage, read_raw, write_raw
+
+    f = load_footage(footage_copy)
+    h, w = f.sensor.height, f.sensor.width
+    for e in range(len(f.exposures)):
+        path = f.shot_path(0, 7, 0, e)
+        mosaic = read_raw(path, f.sensor)
+        mosaic[h // 2 - 6:h // 2 + 6, w // 2 - 6:w // 2 + 6] = f.sensor.white_level
+        os.unlink(path)
+        write_raw(path, mosaic.astype(np.uint16), f.sensor, "dng")
+    rect = tmp_path / "r"
+    index = rectify(footage_copy, rect, resolution=16, workers=2)
+    r = index["resolution"][0]
+    counts = {}
+    for s in range(len(index["time"]["steps"])):
+        for v in range(len(index["views"])):
+            for l in range(len(index["lights"])):
+                alpha = read_rgba((rect / image_name(s, v, l)).read_bytes(), "x")[:, :, 3]
+                counts[(s, v, l)] = int((alpha < 0.5).sum())
+    clipped = index["clipped"]
+    assert clipped["samples"] == sum(counts.values()) > 0
+    assert clipped["share"] == pytest.approx(sum(counts.values()) / (len(counts) * r * r))
+    assert clipped["shots_with_clipping"] == sum(1 for n in counts.values() if n)
+    top = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[:len(clipped["worst"])]
+    assert [(w["step"], w["view"], w["light"]) for w in clipped["worst"]] == [k for k, n in top if n]
+    assert (clipped["worst"][0]["step"], clipped["worst"][0]["view"], clipped["worst"][0]["light"]) == (0, 0, 7)
+
+
 def test_too_many_refused_cameras_stop_the_dataset(footage_copy, tmp_path):
     cal = load_calibration(footage_copy / "calibration.json")
     for cam in (3, 7, 11):  # 3 of 25 cameras: more than 10 %

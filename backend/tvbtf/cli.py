@@ -407,7 +407,8 @@ def rectify(
                     progress=lambda done, total: progress.update(task, completed=done, total=total),
                     scheduler=scheduler)
     summary = {"shots_total": index["shots"]["total"], "shots_done": index["shots"]["done"],
-               "shots_skipped": index["shots"]["skipped"], "refused_cameras": index["refused_cameras"]}
+               "shots_skipped": index["shots"]["skipped"], "refused_cameras": index["refused_cameras"],
+               "clipped_share": index["clipped"]["share"], "clipped_worst": index["clipped"]["worst"]}
     if (footage / "ground_truth" / "truth.json").is_file():
         from .quality.evaluate import rectified_vs_truth
 
@@ -416,6 +417,11 @@ def rectify(
         print(json.dumps(summary, indent=1))
     else:
         _console().print(f"rectified {summary['shots_done']} of {summary['shots_total']} shots into {out}")
+        worst = summary["clipped_worst"]
+        _console().print(f"{100 * summary['clipped_share']:.3f} % of (texel, view, light) samples are clipped at every "
+                         "exposure level" + (f"; most in step {worst[0]['step']}, view {worst[0]['view']}, light "
+                                             f"{worst[0]['light']} ({100 * worst[0]['share']:.0f} % of its texels)"
+                                             if worst else ""))
     _report_refused(index["refused_cameras"], len(index["views"]), "rectify")
 
 

@@ -149,4 +149,8 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     matrices = json.loads((mats / MATRICES_NAME).read_text())
     report["cameras"] = len(matrices["views"])
     report["refused_cameras"] = matrices.get("refused_cameras", [])
+    # samples clipped at every exposure level (rectify's A = 0), and where
+    clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
+    if clipped is not None:
+        report["clipped_share"], report["clipped_worst"] = clipped["share"], clipped["worst"]
     return report

@@ -389,6 +389,7 @@ def _task(task: tuple) -> dict:
         with atomic_file(path, overwrite=True) as tmp:
             write_rgba(tmp, np.concatenate([value, usable[..., None]], -1))
         record["factors"][light] = factors.tolist()
+        record.setdefault("clipped", {})[light] = int((usable < 0.5).sum())  # texels clipped at every level
         record["done"] += 1
     done = out / PROGRESS_DIR / f"S{step:02d}_C{cam:03d}.json"
     with atomic_file(done, overwrite=True) as tmp:
@@ -495,9 +496,21 @@ def _index(footage: Footage, resolution: int, registration, records: list[dict])
                   "done": sum(r["done"] for r in records), "skipped": len(skipped)},
         "skipped": skipped,
         "refused_cameras": [refused[c] for c in sorted(refused)],
+        "clipped": _clipped_summary(records, resolution * resolution),
         "step_cameras": [{k: r.get(k) for k in ("step", "camera", "ecc", "marker_corners_px")} for r in records],
         "exposure_factors": {f"{r['step']},{r['camera']}": r.get("factors", {}) for r in records},
     }
+
+
+def _clipped_summary(records: list[dict], texels: int, worst: int = 5) -> dict:
+    """The share of (texel, view, light) samples clipped at every exposure level (their
+    images' A = 0: not measurements), and the shots where the most texels are."""
+    shots = [(r["step"], r["camera"], int(light), n) for r in records for light, n in r.get("clipped", {}).items()]
+    total = sum(n for *_, n in shots)
+    top = sorted((s for s in shots if s[3] > 0), key=lambda s: (-s[3], s[:3]))[:worst]
+    return {"share": total / max(1, len(shots) * texels), "samples": total,
+            "shots_with_clipping": sum(1 for s in shots if s[3] > 0),
+            "worst": [{"step": s, "view": c, "light": l, "share": n / texels} for s, c, l, n in top]}
 
 
 def load_rectified(folder: str | os.PathLike) -> dict:
