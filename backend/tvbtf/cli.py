@@ -307,6 +307,13 @@ def simulate(
                      f"{footage.shots_per_step()} shots per step")
 
 
+def _report_clipped(share: float, worst: list) -> None:
+    """One line on the samples clipped at every exposure level (not measurements) and where."""
+    _console().print(f"{100 * share:.3f} % of (texel, view, light) samples are clipped at every exposure level"
+                     + (f"; most in step {worst[0]['step']}, view {worst[0]['view']}, light {worst[0]['light']} "
+                        f"({100 * worst[0]['share']:.0f} % of its texels)" if worst else ""))
+
+
 def _report_refused(refused: list, cameras: int, stage: str) -> None:
     """Say on stderr how many cameras a stage refused and why (the JSON on stdout lists them too)."""
     if not refused:
@@ -417,11 +424,7 @@ def rectify(
         print(json.dumps(summary, indent=1))
     else:
         _console().print(f"rectified {summary['shots_done']} of {summary['shots_total']} shots into {out}")
-        worst = summary["clipped_worst"]
-        _console().print(f"{100 * summary['clipped_share']:.3f} % of (texel, view, light) samples are clipped at every "
-                         "exposure level" + (f"; most in step {worst[0]['step']}, view {worst[0]['view']}, light "
-                                             f"{worst[0]['light']} ({100 * worst[0]['share']:.0f} % of its texels)"
-                                             if worst else ""))
+        _report_clipped(summary["clipped_share"], summary["clipped_worst"])
     _report_refused(index["refused_cameras"], len(index["views"]), "rectify")
 
 
@@ -574,6 +577,8 @@ def process(
         print(json.dumps(report, indent=1))
     else:
         _console().print(f"wrote {out} (work in {report['work']})")
+        if "clipped_share" in report:
+            _report_clipped(report["clipped_share"], report["clipped_worst"])
     _report_refused(report["refused_cameras"], report["cameras"], "process")
 
 
