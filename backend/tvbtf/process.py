@@ -134,6 +134,14 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     mats = work / "matrices"
     stage("assemble", (mats / MATRICES_NAME).exists(),
           lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope))
+    # read before the package exists: once it is written, process only returns
+    # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
+    # samples clipped at every exposure level, rectify's A = 0: rectified.json)
+    matrices = json.loads((mats / MATRICES_NAME).read_text())
+    extra = {"cameras": len(matrices["views"]), "refused_cameras": matrices.get("refused_cameras", [])}
+    clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
+    if clipped is not None:
+        extra.update(clipped_share=clipped["share"], clipped_worst=clipped["worst"])
     t0 = time.perf_counter()
     if stage_progress:
         stage_progress("compress", "running", None)
@@ -145,12 +153,5 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         stage_progress("compress", "done", None)
     report["stage_seconds"] = timings
     report["work"] = str(work)
-    # cameras refused in calibration or rectify: their views are interpolated (matrices.json)
-    matrices = json.loads((mats / MATRICES_NAME).read_text())
-    report["cameras"] = len(matrices["views"])
-    report["refused_cameras"] = matrices.get("refused_cameras", [])
-    # samples clipped at every exposure level (rectify's A = 0), and where
-    clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
-    if clipped is not None:
-        report["clipped_share"], report["clipped_worst"] = clipped["share"], clipped["worst"]
+    report.update(extra)
     return report
