@@ -113,6 +113,9 @@ def uses_slots(holder, slots) -> bool:
     return recorded == _slot_objects(slots)
 
 
+_OSL_CACHE: dict = {}  # (image session uid, packed size) -> cache file of that atlas
+
+
 def osl_atlas_path(image) -> str:
     """An absolute path of a file that holds the atlas, for the OSL shader (which reads files,
     not Blender images): the image's own file where it exists, else a cache file written from
@@ -120,6 +123,10 @@ def osl_atlas_path(image) -> str:
     opens the .blend recreates it)."""
     if image.packed_file is None:
         return bpy.path.abspath(image.filepath)
+    key = (image.session_uid, image.packed_file.size)
+    known = _OSL_CACHE.get(key)
+    if known is not None and os.path.exists(known):  # sync runs this often: hash the atlas once
+        return known
     data = image.packed_file.data
     digest = hashlib.sha256(data).hexdigest()[:16]
     try:
@@ -130,6 +137,7 @@ def osl_atlas_path(image) -> str:
     path = os.path.join(folder, f"{digest}.exr")
     if not os.path.exists(path):
         write_atomic(path, data)
+    _OSL_CACHE[key] = path
     return path
 
 
