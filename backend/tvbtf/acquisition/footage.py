@@ -318,6 +318,15 @@ def check_sensor_levels(c: "_Check", sensor: Sensor) -> None:
                                      f"0 <= black < white <= {2 ** sensor.bits - 1}")
 
 
+def _cfa_of(raw) -> str:
+    """The CFA pattern of an open rawpy image, e.g. desc RGBG, pattern [[0, 1], [3, 2]] -> RGGB."""
+    pattern = raw.raw_pattern
+    if pattern is None:
+        return ""
+    desc = raw.color_desc.decode()
+    return "".join(desc[i] for i in pattern.ravel())
+
+
 def raw_metadata(path: Path) -> dict:
     """CFA pattern, black and white level of a camera raw, as LibRaw reads them from the file."""
     import rawpy
@@ -325,14 +334,13 @@ def raw_metadata(path: Path) -> dict:
     try:
         with _libraw_quiet(), rawpy.imread(os.fspath(path)) as raw:
             pattern = raw.raw_pattern
-            desc = raw.color_desc.decode()
+            cfa = _cfa_of(raw)
             blacks = [int(b) for b in raw.black_level_per_channel]
             white = int(raw.white_level)
     except Exception as e:  # LibRaw raises its own error types for truncated or foreign files
         raise TvbtfError(path, f"is not a raw LibRaw can read ({type(e).__name__}: {e})") from None
     if pattern is None or pattern.shape != (2, 2):
         raise TvbtfError(path, "is not a Bayer raw (no 2 x 2 colour filter pattern)")
-    cfa = "".join(desc[i] for i in pattern.ravel())  # e.g. desc RGBG, pattern [[0, 1], [3, 2]] -> RGGB
     if len(set(blacks)) != 1:
         raise TvbtfError(path, f"has per-channel black levels {blacks}: give sensor.black_level in footage.json")
     bits = next((b for b in (8, 10, 12, 14, 16) if white <= 2 ** b - 1), 16)
@@ -597,11 +605,9 @@ def read_raw(path: Path, sensor: Sensor) -> np.ndarray:
         try:
             with _libraw_quiet(), rawpy.imread(os.fspath(path)) as raw:
                 mosaic = raw.raw_image_visible.astype(np.float32)
-                pattern = raw.raw_pattern
-                desc = raw.color_desc.decode()
+                colors = _cfa_of(raw)
         except Exception as e:  # LibRaw raises its own error types for truncated or foreign files
             raise TvbtfError(path, f"is not a readable {suffix.upper()} raw ({type(e).__name__}: {e})") from None
-        colors = "".join(desc[i] for i in pattern.ravel())  # e.g. desc RGBG, pattern [[0,1],[3,2]] -> RGGB
         if colors != sensor.cfa:
             raise TvbtfError(path, f"has CFA pattern {colors}, expected {sensor.cfa}")
     elif suffix in ("png", "tiff", "tif"):
