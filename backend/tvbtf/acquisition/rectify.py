@@ -363,10 +363,7 @@ def _task(task: tuple) -> dict:
         # a camera that cannot be placed is refused on its own (its views are interpolated
         # from the other cameras' in assemble); the run fails only past MAX_REFUSED_SHARE
         record["refused"] = str(e)
-        done = _STATE["out"] / PROGRESS_DIR / f"S{step:02d}_C{cam:03d}.json"
-        with atomic_file(done, overwrite=True) as tmp:
-            tmp.write_text(json.dumps(record))
-        return record
+        return _save_record(out, record)
     reg = _STATE["registration"][step] if _STATE["registration"] else None
     points = texel_holder_points(f, _STATE["resolution"], reg, supersample=TEXEL_SUPERSAMPLE)
     record.update(ecc=sc.rho, marker_corners_px=sc.marker_corners_px().tolist(), factors={})
@@ -391,7 +388,12 @@ def _task(task: tuple) -> dict:
         record["factors"][light] = factors.tolist()
         record.setdefault("clipped", {})[light] = int((usable < 0.5).sum())  # texels clipped at every level
         record["done"] += 1
-    done = out / PROGRESS_DIR / f"S{step:02d}_C{cam:03d}.json"
+    return _save_record(out, record)
+
+
+def _save_record(out: Path, record: dict) -> dict:
+    """A (step, camera) task's record, written once its images are in place (resume reads it)."""
+    done = out / PROGRESS_DIR / f"S{record['step']:02d}_C{record['camera']:03d}.json"
     with atomic_file(done, overwrite=True) as tmp:
         tmp.write_text(json.dumps(record))
     return record
