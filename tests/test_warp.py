@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from tvbtf.compression.warp import estimate_interval, otsu_threshold
+from tvbtf.compression.warp import blend, estimate_interval, otsu_threshold
 
 
 def _disc_steps(radius_a: float, radius_b: float, size: int = 48):
@@ -72,6 +72,69 @@ def test_a_change_over_nearly_the_whole_plate_is_found():
     assert otsu_threshold(np.sqrt(np.mean((b - a) ** 2, -1)))[1] < 0.8
     warp = estimate_interval(a, b)
     assert np.mean(warp.changed == ~spots) > 0.98 and warp.kinds["front"] >= 1
+
+
+def _nuclei_plate(size: int = 48, matures: bool = True, seed: int = 0, nuclei: int = 12):
+    """A clean plate on which nuclei appear and grow at one pace until they cover nearly all of
+    it: a texel turns at t_on (its distance to the nearest nucleus plus that nucleus's birth),
+    and from then on matures, darkening by 0.3 over the interval (matures=False: it darkens by
+    a smooth random field instead, unrelated to when it turned). Returns the states at interval
+    fractions 0 and 1, the state function and t_on."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size]
+    centres = rng.uniform(0, size, (nuclei, 2))
+    head = rng.uniform(0, 0.3, nuclei)  # born at different times
+    d = np.min([np.hypot((x - cx + size / 2) % size - size / 2, (y - cy + size / 2) % size - size / 2) / 16.0 + h
+                for (cx, cy), h in zip(centres, head)], axis=0)
+    t_on = np.clip(d, 0, None)
+    texture = 0.05 * rng.random((size, size, 1))
+    from tvbtf.simulation.materials import tileable_noise
+
+    unrelated = tileable_noise(size, size, rng, octaves=3, base=2)[..., None]
+
+    def state(t):
+        turned = (t_on < t)[..., None]
+        age = np.clip(t - t_on, 0, None)[..., None]
+        old = np.array([0.8, 0.8, 0.85, 0.9]) + texture
+        new = np.array([0.35, 0.2, 0.1, 0.3]) - 0.3 * (age if matures else unrelated * (t > 0)) + texture
+        return np.where(turned, new, old)
+
+    return state(0.0), state(1.0), state, t_on
+
+
+def test_nuclei_over_nearly_the_whole_plate_are_ordered_by_how_far_they_matured():
+    """Nuclei that merge over nearly the whole plate between two steps: the few texels still
+    old at the later step are no guide to when the rest turned (they are where it turned last),
+    but how far each texel has matured is. The change is one lump with a small group of old
+    texels beside it: Otsu's equal-variance split cut such a lump at its middle (half the rust
+    called unchanged, the rest thin strips taken for scratches: -3.3 dB against linear on tuning
+    seed 1); the minimum-error split takes it all in."""
+    from scipy import stats
+
+    a, b, state, t_on = _nuclei_plate()
+    assert 0.9 < np.mean(t_on < 1) < 0.99
+    warp = estimate_interval(a, b)
+    turning = t_on < 1
+    # bounds from plate seeds 0-9 (seed 7, where every texel turns, left out): the changed set
+    # was exact on all, the order's rank correlation with the truth 0.72-0.94 (seed 0: 0.89),
+    # and the warped half-way state never farther from the truth than the cross-fade (0.71-1.0
+    # of its squared error; seed 0: 0.92)
+    assert np.mean(warp.changed == turning) > 0.97 and warp.kinds["scratch"] == 0
+    assert stats.spearmanr(warp.onset[turning], t_on[turning])[0] > 0.65
+    truth = state(0.5)
+    err = lambda w: np.mean((blend(a, b, w) - truth) ** 2)  # noqa: E731
+    assert err(warp.weight(0.5)) < err(np.full(a.shape[:2], 0.5))
+
+
+def test_cues_that_disagree_give_linear():
+    """A later state whose differences have nothing to do with when each texel turned: the two
+    cues do not agree, neither can be trusted, and the ramps are (nearly) the cross-fade."""
+    a, b, state, t_on = _nuclei_plate(matures=False)
+    warp = estimate_interval(a, b)
+    timed = warp.changed
+    # plate seeds 0-9 (7 left out): support at most 0.17, weights within 0.18 of linear's
+    assert warp.support[timed].max() < 0.25
+    np.testing.assert_allclose(warp.weight(0.3)[timed], 0.3, atol=0.25)
 
 
 def test_otsu_separates_two_groups():

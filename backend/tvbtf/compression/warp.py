@@ -60,6 +60,14 @@ NUCLEUS_GROWTH = 0.5
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
+UNCHANGED_SHARE = 0.1  # the least-changed share of texels taken for the noise floor
+# A region's cues for when its texels turned must agree this well (rank correlation of the
+# geometric and the maturity order, order_by_maturity; split-half reliability of a scratch
+# order) for its ramps to stand; below, they move toward linear in proportion, and cues that do
+# not agree at all give linear. Chosen on the tuning set (bench/holdout.py --seeds tuning, 48
+# hold-outs): 0.5 / 0.7 / 0.9 lost to linear in 1 / 0 / 0 (worst -0.67 / +0.01 / +0.24 dB),
+# median gain +2.47 / +2.43 / +2.30 dB
+FULL_SUPPORT = 0.7
 THIN_TEXELS = 2.0  # regions (nearly) everywhere at most this far from their border are scratches
 DEEP_SHARE = 0.1  # share of a thin region's texels that may lie deeper (where scratches cross)
 # A scratch's ramp, as a share of the interval: the weathering order is right for about four
@@ -78,6 +86,7 @@ class IntervalWarp:
     width: np.ndarray  # (H, W) fraction of the interval, in (0, 1]
     changed: np.ndarray  # (H, W) bool: texels that change distinctly in this interval
     kinds: dict  # how many regions of each kind: front, nucleus, scratch
+    support: np.ndarray  # (H, W) how well each timed region's two cues agree (order_by_maturity)
 
     def weight(self, tau: float, sharpness: float = 1.0) -> np.ndarray:
         """(H, W) weight of the later step at interval fraction tau."""
@@ -114,6 +123,29 @@ def otsu_threshold(values: np.ndarray, bins: int = 256) -> tuple[float, float]:
     return float(edges[i + 1]), float(between[i] / var) if var > 0 else 0.0
 
 
+def minimum_error_threshold(values: np.ndarray, bins: int = 256) -> float:
+    """Kittler and Illingworth's minimum-error threshold of `values`: the split that best fits
+    two normal classes of their own sizes and spreads. Where one class is a broad lump and the
+    other a small tight group (nearly the whole plate changed), it splits between them; Otsu's
+    equal-variance criterion splits the lump at its middle instead."""
+    v = values.ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi - lo <= 1e-12 * max(1.0, abs(hi)):
+        return hi
+    hist, edges = np.histogram(v, bins=bins, range=(lo, hi))
+    p = hist / hist.sum()
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    floor = (edges[1] - edges[0]) ** 2  # a class's variance is at least a bin's: no zero spread
+    w0, m0, s0 = np.cumsum(p), np.cumsum(p * centres), np.cumsum(p * centres ** 2)
+    w1, m1, s1 = 1 - w0, m0[-1] - m0, s0[-1] - s0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var0 = np.maximum(s0 / w0 - (m0 / w0) ** 2, floor)
+        var1 = np.maximum(s1 / w1 - (m1 / w1) ** 2, floor)
+        cost = w0 * np.log(var0) + w1 * np.log(var1) - 2 * (w0 * np.log(w0) + w1 * np.log(w1))
+    cost = np.where((w0 > 0) & (w1 > 0), cost, np.inf)[:-1]
+    return float(edges[int(np.argmin(cost)) + 1])
+
+
 def _coherent(mask: np.ndarray) -> bool:
     """Whether most of `mask` is in solid regions: it survives a 3 x 3 opening (wrapping), which
     noise split at a threshold inside its own spread (speckle) does not."""
@@ -131,31 +163,60 @@ def change_threshold(change: np.ndarray) -> float:
     change, but never below 4 x the change of the least-changed tenth (the noise floor), so that
     noise alone changes nothing."""
     otsu, separation = otsu_threshold(change)
-    floor = NOISE_FACTOR * float(np.quantile(change, 0.1))
+    # the least-changed tenth of Otsu's lower class: of the whole sample, where more than nine
+    # texels in ten changed, that tenth had changed and the floor rose above every change
+    floor = NOISE_FACTOR * float(np.quantile(change[change <= otsu], UNCHANGED_SHARE))
     if separation < MIN_SEPARATION and _coherent(change > otsu):
         # no two clear groups, but Otsu's upper class is whole regions, not speckle: a change
         # over most of the sample (rust spreading everywhere while its first spots mature), where
-        # the least-changed tenth is no noise floor
-        return otsu
+        # the least-changed tenth is no noise floor. Otsu cuts one lump of change at its middle
+        # (rust over 99 % of a plate looked like thin strips of change, taken for scratches in
+        # the wrong order, around half of it: tuning seed 1, rust 0 -> 70 min, -3.3 dB against
+        # linear). The minimum-error split finds a small group of texels apart from the lump,
+        # below it: where that group is under a tenth of the sample (the share the noise floor
+        # assumes unchanged), those are the unchanged ones. Where it splits above Otsu's, there
+        # is no such group, only the lump: every texel changed, and nothing tells when (linear)
+        split = minimum_error_threshold(change)
+        if split >= otsu:
+            return -np.inf
+        return split if np.mean(change <= split) <= UNCHANGED_SHARE else otsu
     # (an earlier rule fell back to the noise floor alone whenever Otsu's two groups were not
     # crisp; with capture noise that took in every texel next to a scratch: the demo's car paint
     # found 45 % of its texels changing instead of 21 %)
     return max(otsu, floor)
 
 
-def _typical_change(a, b, strips, changed: np.ndarray) -> np.ndarray:
+def _typical_change(a, b, strips, changed: np.ndarray, half=None) -> np.ndarray:
     """(H, W) the typical change over the samples, to set against the RMS one: how broad a
     change is (seen from every direction, as a marred groove's scattering, or only in a few
     mirror configurations, as a clear coat's highlight gone), whatever share of the texel it
     covers. Less each sample's noise (its mean change over the unchanged texels): noise would
-    make a faint change look broad. Two more passes over the steps: only scratches need it."""
+    make a faint change look broad. Two more passes over the steps: only scratches need it.
+    half: 0 or 1 for the even or odd samples only (a split-half check), None for all."""
+    pick = slice(None) if half is None else slice(half, None, 2)
+    diff = lambda r0, r1: np.abs(np.asarray(b[r0:r1], np.float64)[..., pick]  # noqa: E731
+                                 - np.asarray(a[r0:r1], np.float64)[..., pick])
     noise = 0.0
     for r0, r1 in strips:
-        m = ~changed[r0:r1]
-        noise = noise + np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))[m].sum(axis=0)
+        noise = noise + diff(r0, r1)[~changed[r0:r1]].sum(axis=0)
     noise = noise / max(1, int((~changed).sum()))
-    return np.concatenate([np.median(np.maximum(np.abs(np.asarray(b[r0:r1], np.float64) - np.asarray(a[r0:r1], np.float64))
-                                                - noise, 0.0), axis=-1) for r0, r1 in strips])
+    return np.concatenate([np.median(np.maximum(diff(r0, r1) - noise, 0.0), axis=-1) for r0, r1 in strips])
+
+
+def _scratch_broadness(a, b, strips, changed, change, m, half=None) -> np.ndarray:
+    """How broad each scratch texel's change is (its typical over its RMS change), averaged over
+    its 3 x 3 scratch neighbours (one texel's median is noisy): (count of m,)."""
+    from scipy import ndimage
+
+    if half is not None:
+        pick = slice(half, None, 2)
+        change = np.concatenate([np.sqrt(np.mean((np.asarray(b[r0:r1], np.float64)[..., pick]
+                                                  - np.asarray(a[r0:r1], np.float64)[..., pick]) ** 2, axis=-1))
+                                 for r0, r1 in strips])
+    broad = _typical_change(a, b, strips, changed, half) / np.maximum(change, 1e-12)
+    num = ndimage.uniform_filter(np.where(m, broad, 0.0), 3, mode="wrap")
+    den = ndimage.uniform_filter(m.astype(np.float64), 3, mode="wrap")
+    return num[m] / np.maximum(den[m], 1e-12)
 
 
 def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
@@ -175,7 +236,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     changed = change > threshold
     kinds = {"front": 0, "nucleus": 0, "scratch": 0}
     if not changed.any() or changed.all():
-        return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds)
+        return IntervalWarp(onset, width, np.zeros((h, w), bool), kinds, np.ones((h, w)))
     # unchanged texels that already look like the changed ones' end state are where it spreads from
     new_sum, old_sum = 0.0, 0.0
     for r0, r1 in strips:
@@ -189,7 +250,10 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
                              for r0, r1 in strips])
     to_old = np.concatenate([np.sqrt(np.mean((np.asarray(a[r0:r1], np.float64) - old_centre) ** 2, axis=-1))
                              for r0, r1 in strips])
-    source = still & (to_new < to_old) & (to_new < threshold)
+    # (the tolerance is never below Otsu's split: where the minimum-error split took in more
+    # texels as changed, what counts as already in the end state stays as it was)
+    tolerance = max(threshold, otsu_threshold(change)[0])
+    source = still & (to_new < to_old) & (to_new < tolerance)
     old = still & ~source
     far = float(h + w)
     d_new = ndimage.distance_transform_edt(~source) if source.any() else np.full((h, w), np.inf)
@@ -223,17 +287,89 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     thin = np.flatnonzero(is_thin)
     if len(thin):
         m = region(is_thin).astype(bool)
-        texel_broad = _typical_change(a, b, strips, changed) / np.maximum(change, 1e-12)
-        # averaged over each texel's scratch neighbours (3 x 3): one texel's median is noisy
-        num = ndimage.uniform_filter(np.where(m, texel_broad, 0.0), 3, mode="wrap")
-        den = ndimage.uniform_filter(m.astype(np.float64), 3, mode="wrap")
-        smooth = num[m] / np.maximum(den[m], 1e-12)
+        smooth = _scratch_broadness(a, b, strips, changed, change, m)
         rank = np.empty(len(smooth))
         rank[np.argsort(-smooth, kind="stable")] = np.arange(len(smooth))
         onset[m] = (rank + 0.5) / len(smooth)
         width[m] = SCRATCH_WIDTH
+        # the order's split-half reliability: the same order from the even and from the odd
+        # samples (Spearman-Brown of their rank correlation); an order that noise sets is no order
+        halves = [_ranks(-_scratch_broadness(a, b, strips, changed, change, m, half)) for half in (0, 1)]
+        r = float(np.corrcoef(*halves)[0, 1]) if len(smooth) > 3 and min(map(np.std, halves)) > 0 else 0.0
+        scratch_support = max(0.0, 2 * r / (1 + r)) if r > -1 else 0.0
     kinds.update(front=int(is_front.sum()), nucleus=int(is_nucleus.sum()), scratch=len(thin))
-    return IntervalWarp(onset, width, changed, kinds)
+    support = np.ones((h, w))
+    if len(thin):
+        support[m] = scratch_support
+    timed = np.flatnonzero(is_front | is_nucleus) + 1
+    if len(timed):
+        onset, timed_support = order_by_maturity(b, strips, labels, timed, onset, d_old)
+        support = np.minimum(support, timed_support)
+        # a region's ramps move toward linear (onset 1/2, width 1) as its two cues disagree, so
+        # that where neither can be trusted a wrong guess costs no more than the cross-fade
+        trust = np.clip(support / FULL_SUPPORT, 0.0, 1.0)
+        onset = trust * onset + (1 - trust) * 0.5
+        width = trust * width + (1 - trust) * 1.0
+    return IntervalWarp(onset, width, changed, kinds, support)
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks of x scaled to [0, 1], ties sharing their mean rank."""
+    from scipy.stats import rankdata
+
+    return (rankdata(x) - 1) / max(1, len(x) - 1)
+
+
+def order_by_maturity(b, strips, labels, timed, onset, d_old):
+    """(onset, support): the onsets of the timed regions (labels `timed`: fronts and nuclei)
+    reordered by both cues, and per texel its region's support, the rank correlation of the
+    geometric order with the maturity order (1 outside timed regions).
+
+    Aging goes on after a texel turns (rust darkens and pits, a groove weathers), so the
+    texels that turned first have matured most by the later step. Which texels turned last is
+    known: the changed texels at the border with texels still in the old state (within 1.5
+    texels). A texel's maturity is how far its end state lies from theirs along the offset of
+    the timed texels' mean end state, averaged over its 3 x 3 timed neighbours (a texel's own
+    end state carries its texture too). Each region keeps the distribution of its geometric
+    onsets (their timing: fronts at a uniform pace, nuclei under the square-root prior) and
+    takes its order from the mean of the two ranks. A strip of rows of b at a time."""
+    from scipy import ndimage
+
+    support = np.ones(onset.shape)
+    region = np.isin(labels, timed)
+    last = region & (d_old <= 1.5)
+    if last.sum() < 3 or last.sum() == region.sum():
+        return onset, support  # no border with the old state to tell the fresh end state by
+    region_sum, last_sum = 0.0, 0.0
+    for r0, r1 in strips:
+        x = np.asarray(b[r0:r1], np.float64)
+        region_sum = region_sum + x[region[r0:r1]].sum(axis=0)
+        last_sum = last_sum + x[last[r0:r1]].sum(axis=0)
+    fresh = last_sum / last.sum()
+    axis = region_sum / region.sum() - fresh
+    if not np.any(axis):
+        return onset, support
+    maturity = np.concatenate([(np.asarray(b[r0:r1], np.float64) - fresh) @ axis for r0, r1 in strips])
+    num = ndimage.uniform_filter(np.where(region, maturity, 0.0), 3, mode="wrap")
+    den = ndimage.uniform_filter(region.astype(np.float64), 3, mode="wrap")
+    maturity = (num / np.maximum(den, 1e-12)).ravel()
+    onset, support = onset.copy(), support.ravel()
+    flat_onset, flat_labels = onset.ravel(), labels.ravel()
+    order = np.argsort(flat_labels, kind="stable")
+    starts = np.searchsorted(flat_labels[order], timed, side="left")
+    ends = np.searchsorted(flat_labels[order], timed, side="right")
+    for r0, r1 in zip(starts, ends):
+        idx = order[r0:r1]
+        if len(idx) < 4:
+            continue  # too few texels to rank
+        geometric, mature = flat_onset[idx], maturity[idx]
+        if np.ptp(mature) <= 1e-9 * max(1.0, float(np.abs(mature).max())):
+            continue  # the end state is the same everywhere: no maturity to check the geometry by
+        g, m = _ranks(geometric), _ranks(-mature)
+        rho = float(np.corrcoef(g, m)[0, 1]) if np.std(g) > 0 and np.std(m) > 0 else 0.0
+        support[idx] = max(0.0, rho)
+        flat_onset[idx[np.argsort(g + m, kind="stable")]] = np.sort(geometric)
+    return onset, support.reshape(onset.shape)
 
 
 def blend(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:

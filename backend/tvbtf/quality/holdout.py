@@ -111,6 +111,13 @@ def _scores(pred: np.ndarray, truth: np.ndarray, n_frontal: int, state_pred, sta
             "state_accuracy": float(np.mean(state_pred[changed] == state_true[changed])) if n else 1.0}
 
 
+def _support_summary(warp) -> dict:
+    """How well the timed regions' two cues agreed (compression.warp.order_by_maturity): the
+    texel-weighted mean and the least over the changing texels (scratches count as 1)."""
+    s = warp.support[warp.changed] if warp.support is not None and warp.changed.any() else np.ones(1)
+    return {"mean": float(s.mean()), "min": float(s.min())}
+
+
 def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
     steps = _Steps(Path(source), seed)
     n = len(steps.ages)
@@ -134,6 +141,7 @@ def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
     report = {"source": str(source), "holdout_step": k, "age": steps.ages[k], "unit": steps.unit,
               "neighbours": [steps.ages[k - 1], steps.ages[k + 1]], "tau": tau, "sharpness": sharpness,
               "changed_fraction": float(warp.changed.mean()), "regions": warp.kinds,
+              "support": _support_summary(warp),
               "frontal": {"view": steps.frontal_view, "lights": steps.frontal_lights},
               "columns": len(steps.columns)}
     for mode, weight in (("linear", np.full((h, w), tau)), ("warped", warp.weight(tau, sharpness))):
