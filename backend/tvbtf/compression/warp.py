@@ -305,11 +305,11 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     if len(timed):
         onset, timed_support = order_by_maturity(b, strips, labels, timed, onset, d_old)
         support = np.minimum(support, timed_support)
-        # a region's ramps move toward linear (onset 1/2, width 1) as its two cues disagree, so
-        # that where neither can be trusted a wrong guess costs no more than the cross-fade
-        trust = np.clip(support / FULL_SUPPORT, 0.0, 1.0)
-        onset = trust * onset + (1 - trust) * 0.5
-        width = trust * width + (1 - trust) * 1.0
+    # a region's ramps move toward linear (onset 1/2, width 1) as its cues disagree, so that
+    # where neither can be trusted a wrong guess costs no more than the cross-fade
+    trust = np.clip(support / FULL_SUPPORT, 0.0, 1.0)
+    onset = trust * onset + (1 - trust) * 0.5
+    width = trust * width + (1 - trust) * 1.0
     return IntervalWarp(onset, width, changed, kinds, support)
 
 
