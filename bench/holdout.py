@@ -19,7 +19,7 @@ the estimator is judged on the same packages.
     python bench/holdout.py [--quick] [--json] [--seeds validation|tuning|10-29|10,11]
                             [--kinds synth,processed] [--cache DIR] [--cached-only]
 
---quick: synth only, validation seeds 10 and 11, 3 and 4 steps, 24 texels (under a minute).
+--quick: synth only, validation seed 10, 3 and 4 steps (under a minute).
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="synth, seeds 10-11, 3 and 4 steps, 24 texels")
+    ap.add_argument("--quick", action="store_true", help="synth, seed 10, 3 and 4 steps")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--seeds", default="validation", help="validation (10-29), tuning (0-2), or a list: 10-14,20")
     ap.add_argument("--materials", default=",".join(MATERIALS))
@@ -132,7 +132,7 @@ def main() -> None:
     step_counts = [int(s) for s in args.steps.split(",")]
     resolution = RESOLUTION
     if args.quick:
-        seeds, kinds, step_counts, resolution = [10, 11], ["synth"], [3, 4], 24
+        seeds, kinds, step_counts = [10], ["synth"], [3, 4]
     materials = args.materials.split(",")
     tmp = None
     cache = args.cache

@@ -169,21 +169,24 @@ def rust_synth(tmp_path_factory):
 
 def test_holdout_warped_beats_linear_on_rust(rust_synth, tvbtf_cli):
     """Rust at 40 min predicted from 10 and 70 min: the rust front is where it is, not a veil.
-    Over validation seeds 10-15 warped gained 1.5-3.8 dB, SSIM 0.050-0.098 and state accuracy
-    0.24-0.54 (seed 10: 21.3 vs 19.8 dB, SSIM 0.829 vs 0.779, state 69 vs 45 %)."""
+    Over validation seeds 10-15 warped gained 2.9-5.3 dB, SSIM 0.050-0.085 and state accuracy
+    0.40-0.59 (seed 10: 24.1 vs 19.8 dB, SSIM 0.908 vs 0.829, state 85 vs 45 %)."""
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "2", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["tau"] == pytest.approx(0.5) and report["changed_fraction"] > 0.3
-    assert war["psnr_db"] > lin["psnr_db"] + 1.0
+    assert war["psnr_db"] > lin["psnr_db"] + 2.0
     assert war["ssim"] > lin["ssim"] + 0.03
-    assert war["state_accuracy"] > lin["state_accuracy"] + 0.15
-    # 10 min from a clean plate and 40 min: nuclei, fast at first. Over seeds 10-15 warped
-    # gained -0.26 to +2.3 dB and 0.015-0.047 SSIM (seed 10: 27.1 vs 25.5 dB, SSIM 0.948 vs
-    # 0.917); it must never lose more than the 0.5 dB the warp's hedging allows
+    assert war["state_accuracy"] > lin["state_accuracy"] + 0.25
+    # 10 min from a clean plate and 40 min: nuclei, ordered by how far each texel's rust has
+    # matured by 40 min as well as by the square-root prior. Over seeds 10-15 warped gained
+    # 1.2-3.1 dB, SSIM 0.025-0.043 and state accuracy 0.01-0.09 (seed 10: 28.1 vs 25.5 dB,
+    # SSIM 0.963 vs 0.932); before the maturity order it gained -0.26 to +2.3 dB and predicted
+    # the state of fewer texels than linear
     report = json.loads(tvbtf_cli("eval", rust_synth, "--holdout", "1", "--json", check=True).stdout)
     lin, war = report["linear"], report["warped"]
     assert report["regions"]["nucleus"] >= 1
-    assert war["psnr_db"] > lin["psnr_db"] - 0.5 and war["ssim"] > lin["ssim"]
+    assert war["psnr_db"] > lin["psnr_db"] + 0.5 and war["ssim"] > lin["ssim"] + 0.01
+    assert war["state_accuracy"] > lin["state_accuracy"] - 0.05
 
 
 @pytest.fixture(scope="module")
@@ -197,7 +200,7 @@ def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
     linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4), so winning
     on average means the weathering order is mostly right. Over validation seeds 10-15 (18
     hold-outs) warped lost once, by 0.29 dB (seed 11, 75 washes), and its mean gain per seed
-    was 2.6-4.6 dB in PSNR and 0.28-0.50 in state accuracy (seed 10: +6.2 / +6.8 / +0.65 dB)."""
+    was 2.6-4.6 dB in PSNR and 0.28-0.50 in state accuracy (seed 10: +6.2 / +6.9 / +0.66 dB)."""
     margins = []
     for k in (1, 2, 3):
         report = json.loads(tvbtf_cli("eval", carpaint_synth, "--holdout", str(k), "--json", check=True).stdout)
