@@ -126,14 +126,8 @@ def main() -> None:
     ap.add_argument("--steps", default=",".join(map(str, STEP_COUNTS)))
     ap.add_argument("--kinds", default="synth,processed")
     ap.add_argument("--cache", type=Path, default=None, help="package cache (default: a temporary folder)")
-    ap.add_argument("--no-timing", action="store_true",
-                    help="estimate each interval from its two steps alone (no timing from the other steps)")
     ap.add_argument("--cached-only", action="store_true", help="skip processed packages not in the cache")
     args = ap.parse_args()
-    if args.no_timing:
-        import tvbtf.compression.warp as warp
-
-        warp.USE_TIMING = False
     seeds, kinds = parse_seeds(args.seeds), args.kinds.split(",")
     step_counts = [int(s) for s in args.steps.split(",")]
     resolution = RESOLUTION

@@ -219,11 +219,9 @@ def _scratch_broadness(a, b, strips, changed, change, m, half=None) -> np.ndarra
     return num[m] / np.maximum(den[m], 1e-12)
 
 
-def estimate_interval(a: np.ndarray, b: np.ndarray, timing=None) -> IntervalWarp:
+def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     """The warp of the interval from step samples a to b, each (H, W, N) (N: values of the
-    texel over views, lights and channels, the same for both). timing: (fractions, shares),
-    the share of the interval's change done by each interval fraction as the other measured
-    steps show it (coverage_timing), or None: the priors alone."""
+    texel over views, lights and channels, the same for both)."""
     from scipy import ndimage
 
     h, w = a.shape[:2]
@@ -292,7 +290,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray, timing=None) -> IntervalWarp
         smooth = _scratch_broadness(a, b, strips, changed, change, m)
         rank = np.empty(len(smooth))
         rank[np.argsort(-smooth, kind="stable")] = np.arange(len(smooth))
-        onset[m] = _onsets_at((rank + 0.5) / len(smooth), timing)
+        onset[m] = (rank + 0.5) / len(smooth)
         width[m] = SCRATCH_WIDTH
         # the order's split-half reliability: the same order from the even and from the odd
         # samples (Spearman-Brown of their rank correlation); an order that noise sets is no order
@@ -305,7 +303,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray, timing=None) -> IntervalWarp
         support[m] = scratch_support
     timed = np.flatnonzero(is_front | is_nucleus) + 1
     if len(timed):
-        onset, timed_support = order_by_maturity(b, strips, labels, timed, onset, d_old, timing)
+        onset, timed_support = order_by_maturity(b, strips, labels, timed, onset, d_old)
         support = np.minimum(support, timed_support)
     # a region's ramps move toward linear (onset 1/2, width 1) as its cues disagree, so that
     # where neither can be trusted a wrong guess costs no more than the cross-fade
@@ -322,16 +320,7 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return (rankdata(x) - 1) / max(1, len(x) - 1)
 
 
-def _onsets_at(quantiles: np.ndarray, timing) -> np.ndarray:
-    """Onsets (interval fractions) of changes at these quantiles of the interval's change: the
-    quantiles themselves (change spread evenly over the interval) without a timing curve."""
-    if timing is None:
-        return quantiles
-    fractions, shares = timing
-    return np.interp(quantiles, shares, fractions)
-
-
-def order_by_maturity(b, strips, labels, timed, onset, d_old, timing=None):
+def order_by_maturity(b, strips, labels, timed, onset, d_old):
     """(onset, support): the onsets of the timed regions (labels `timed`: fronts and nuclei)
     reordered by both cues, and per texel its region's support, the rank correlation of the
     geometric order with the maturity order (1 outside timed regions).
@@ -379,48 +368,8 @@ def order_by_maturity(b, strips, labels, timed, onset, d_old, timing=None):
         g, m = _ranks(geometric), _ranks(-mature)
         rho = float(np.corrcoef(g, m)[0, 1]) if np.std(g) > 0 and np.std(m) > 0 else 0.0
         support[idx] = max(0.0, rho)
-        ordered = idx[np.argsort(g + m, kind="stable")]
-        flat_onset[ordered] = (np.sort(geometric) if timing is None
-                               else _onsets_at((np.arange(len(idx)) + 0.5) / len(idx), timing))
+        flat_onset[idx[np.argsort(g + m, kind="stable")]] = np.sort(geometric)
     return onset, support.reshape(onset.shape)
-
-
-USE_TIMING = True
-
-
-def step_coverage(steps) -> np.ndarray:
-    """(steps,) the share of texels changed distinctly since the first step, at each step (the
-    steps' samples, each (H, W, N) or a LazyStep), never falling."""
-    first = steps[0]
-    h = first.shape[0]
-    rows = max(1, STRIP_BYTES // max(1, first.shape[1] * first.shape[2] * 8))
-    strips = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
-    shares = [0.0]
-    for step in steps[1:]:
-        change = np.concatenate([change_magnitude(first[r0:r1], step[r0:r1]) for r0, r1 in strips])
-        shares.append(float(np.mean(change > change_threshold(change))))
-    return np.maximum.accumulate(np.array(shares))
-
-
-def coverage_timing(ages, coverage, t0: float, t1: float, points: int = 65):
-    """(fractions, shares): how much of the change between ages t0 and t1 is done by each
-    fraction of the interval, from the coverage at every measured age through a monotone
-    cubic (PCHIP): where the change slowed or sped up from step to step, it does so inside
-    the interval too. None with fewer than three measured ages (two say nothing of a shape)
-    or no change between t0 and t1."""
-    from scipy.interpolate import PchipInterpolator
-
-    ages, coverage = np.asarray(ages, np.float64), np.asarray(coverage, np.float64)
-    if len(ages) < 3 or not USE_TIMING:
-        return None
-    t = np.linspace(t0, t1, points)
-    c = PchipInterpolator(ages, np.maximum.accumulate(coverage))(t)
-    span = c[-1] - c[0]
-    if not span > 1e-6:
-        return None
-    fractions = (t - t0) / (t1 - t0)
-    shares = np.maximum.accumulate(np.clip((c - c[0]) / span, 0.0, 1.0))
-    return fractions, shares + 1e-9 * fractions  # strictly increasing, for np.interp
 
 
 def blend(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -468,7 +417,7 @@ class LazyStep:
         return np.concatenate([_reconstruct(f, rows, self.columns) for f in self.factors], axis=-1)
 
 
-def estimate_warps(factors, seed: int = 0, unmeasured=(), ages=None) -> list[np.ndarray]:
+def estimate_warps(factors, seed: int = 0, unmeasured=()) -> list[np.ndarray]:
     """(H, W, 3) maps (onset, width, changed) for every interval of a package's factors
     ([step][channel] ChannelFactors), estimated from the compressed steps themselves, so the
     warp follows exactly what a renderer shows; `unmeasured` flat (view * L + light) columns
@@ -476,9 +425,7 @@ def estimate_warps(factors, seed: int = 0, unmeasured=(), ages=None) -> list[np.
     v, l = factors[0][0].angular.shape[:2]
     columns = measured_columns(sample_columns(v, l, seed), unmeasured)
     steps = [LazyStep(per_channel, columns) for per_channel in factors]
-    coverage = step_coverage(steps) if ages is not None and len(steps) >= 3 else None
-    timing = lambda i: None if coverage is None else coverage_timing(ages, coverage, ages[i], ages[i + 1])  # noqa: E731
-    return [estimate_interval(a, b, timing(i)).maps() for i, (a, b) in enumerate(zip(steps, steps[1:]))]
+    return [estimate_interval(a, b).maps() for a, b in zip(steps, steps[1:])]
 
 
 def measured_columns(columns: np.ndarray, unmeasured) -> np.ndarray:

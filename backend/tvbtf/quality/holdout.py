@@ -21,8 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..format.errors import TvbtfError
-from ..compression.warp import (blend, coverage_timing, estimate_interval, measured_columns, sample_columns,
-                                step_coverage, step_values)
+from ..compression.warp import blend, estimate_interval, measured_columns, sample_columns, step_values
 
 FRONTAL_LIGHTS = 8
 
@@ -133,12 +132,7 @@ def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
     h, w = a.shape[:2]
     flat = lambda x: x.reshape(h, w, -1)  # noqa: E731
     measured = steps.warp_columns
-    # the other measured steps shape the timing inside the interval (all but K: K is the answer)
-    others = [s for s in range(n) if s != k]
-    known = {k - 1: a, k + 1: b}
-    coverage = step_coverage([flat((known[s] if s in known else steps.values(s))[:, :, measured]) for s in others])
-    timing = coverage_timing([steps.ages[s] for s in others], coverage, t0, t1)
-    warp = estimate_interval(flat(a[:, :, measured]), flat(b[:, :, measured]), timing)
+    warp = estimate_interval(flat(a[:, :, measured]), flat(b[:, :, measured]))
     # a texel's state at K: past half-way from its K-1 toward its K+1 appearance
     direction = flat(b - a)
     norm2 = np.sum(direction ** 2, axis=-1)
