@@ -60,6 +60,7 @@ NUCLEUS_GROWTH = 0.5
 STRIP_BYTES = 8 << 20  # of one step's samples (float64) held at once
 WORKING_BYTES_PER_TEXEL = 120  # the scalar maps estimate_interval keeps for the whole sample
 NOISE_FACTOR = 4.0
+MATURITY_WINDOW = 3  # texels over which maturity is averaged (5: tuning median +2.20 against +2.29 dB)
 UNCHANGED_SHARE = 0.1  # the least-changed share of texels taken for the noise floor
 # A region's cues for when its texels turned must agree this well (rank correlation of the
 # geometric and the maturity order, order_by_maturity; split-half reliability of a scratch
@@ -350,8 +351,8 @@ def order_by_maturity(b, strips, labels, timed, onset, d_old):
     if not np.any(axis):
         return onset, support
     maturity = np.concatenate([(np.asarray(b[r0:r1], np.float64) - fresh) @ axis for r0, r1 in strips])
-    num = ndimage.uniform_filter(np.where(region, maturity, 0.0), 3, mode="wrap")
-    den = ndimage.uniform_filter(region.astype(np.float64), 3, mode="wrap")
+    num = ndimage.uniform_filter(np.where(region, maturity, 0.0), MATURITY_WINDOW, mode="wrap")
+    den = ndimage.uniform_filter(region.astype(np.float64), MATURITY_WINDOW, mode="wrap")
     maturity = (num / np.maximum(den, 1e-12)).ravel()
     onset, support = onset.copy(), support.ravel()
     flat_onset, flat_labels = onset.ravel(), labels.ravel()
