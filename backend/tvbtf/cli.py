@@ -600,6 +600,7 @@ def evaluate(
     from .quality.evaluate import evaluate_package
 
     if holdout is not None:
+        from .compression.warp import FULL_SUPPORT
         from .quality.holdout import holdout as run_holdout
 
         report = run_holdout(package, holdout, sharpness)
@@ -608,6 +609,9 @@ def evaluate(
             return
         _console().print(f"{package}: step {holdout} (age {report['age']:g} {report['unit']}) from its neighbours, "
                          f"{100 * report['changed_fraction']:.1f} % of the texels changing")
+        kinds = ", ".join(f"{n} {kind}" for kind, n in report["regions"].items() if n)
+        _console().print(f"  regions: {kinds or 'none'}; support of their timing {report['support']['mean']:.2f} "
+                         f"(least {report['support']['min']:.2f}; below {FULL_SUPPORT} ramps move toward linear)")
         for mode in ("linear", "warped"):
             r = report[mode]
             _console().print(f"  {mode:>6}: PSNR {r['psnr_db']:.2f} dB, SSIM {r['ssim']:.4f}, "
