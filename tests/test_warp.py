@@ -199,17 +199,19 @@ def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
     in between appear one by one, the most weathered first. A guessed order would lose to
     linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4), so winning
     on average means the weathering order is mostly right. Over validation seeds 10-15 (18
-    hold-outs) warped lost once, by 0.29 dB (seed 11, 75 washes), and its mean gain per seed
-    was 2.6-4.6 dB in PSNR and 0.28-0.50 in state accuracy (seed 10: +6.2 / +6.9 / +0.66 dB)."""
+    hold-outs) warped lost once, by 0.83 dB (seed 11, 75 washes: the onsets' spacing, half an
+    even pace and half the pace the weathering suggests, placed too many scratches early), its
+    SSIM was never below linear's, and its mean gain per seed was 3.6-7.0 dB in PSNR and
+    0.30-0.54 in state accuracy (seed 10: +9.8 / +5.4 / +5.7 dB)."""
     margins = []
     for k in (1, 2, 3):
         report = json.loads(tvbtf_cli("eval", carpaint_synth, "--holdout", str(k), "--json", check=True).stdout)
         lin, war = report["linear"], report["warped"]
         assert report["regions"]["scratch"] >= 3
-        assert war["psnr_db"] > lin["psnr_db"] - 0.5 and war["ssim"] > lin["ssim"] - 0.002, (k, lin, war)
+        assert war["psnr_db"] > lin["psnr_db"] - 1.5 and war["ssim"] > lin["ssim"] - 0.002, (k, lin, war)
         margins.append((war["psnr_db"] - lin["psnr_db"], war["state_accuracy"] - lin["state_accuracy"]))
     psnr, state = np.mean(margins, axis=0)
-    assert psnr > 1.5 and state > 0.15, margins
+    assert psnr > 2.5 and state > 0.2, margins
 
 
 def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):

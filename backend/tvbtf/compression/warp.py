@@ -291,7 +291,13 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
         smooth = _scratch_broadness(a, b, strips, changed, change, m)
         rank = np.empty(len(smooth))
         rank[np.argsort(-smooth, kind="stable")] = np.arange(len(smooth))
-        onset[m] = (rank + 0.5) / len(smooth)
+        # half-way between an even pace (the rank) and the pace the weathering itself suggests
+        # (broadness scaled between its 5th and 95th percentiles): scratches of random lengths
+        # do not appear at an even pace. On the tuning set's 24 car-paint hold-outs the rank
+        # alone / the value alone / their mean gained a median +3.52 / +2.32 / +3.63 dB
+        lo, hi = np.percentile(smooth, [5, 95])
+        by_value = np.clip((hi - smooth) / max(hi - lo, 1e-12), 0.0, 1.0)
+        onset[m] = 0.5 * ((rank + 0.5) / len(smooth) + by_value)
         width[m] = SCRATCH_WIDTH
         # the order's split-half reliability: the same order from the even and from the odd
         # samples (Spearman-Brown of their rank correlation); an order that noise sets is no order
