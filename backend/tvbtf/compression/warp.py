@@ -13,7 +13,8 @@ and onset 1/2 with width 1 is exactly linear (what texels that do not change kee
 
 Estimated from the two steps alone, from how aging spreads:
 - texels whose appearance changed markedly (Otsu threshold on the per-texel change, never
-  below the noise floor) are split into connected regions; samples that were not measured
+  below the noise floor; where one lump of change covers nearly the whole plate, the
+  minimum-error split below it) are split into connected regions; samples that were not measured
   (clipped at every exposure for part of the sample: `unmeasured`) are left out, since their
   values are the compression's fill-in and change everywhere;
 - a region next to texels that already look like its end state grows out of them: a
@@ -23,14 +24,18 @@ Estimated from the two steps alone, from how aging spreads:
   onset = (1 - d_old / rho_max)^(1 / NUCLEUS_GROWTH) (the widest nucleus started at the
   interval's beginning, all growing alike, fast at first);
 - a thin region (nearly every texel at most two texels from its border: scratches, crossings
-  allowed) appears scratch by scratch, the most weathered first: onsets spread evenly over
-  the interval in the order of how broad each texel's change is (its median over the samples,
+  allowed) appears scratch by scratch, the most weathered first: onsets in the order of how
+  broad each texel's change is, half an even pace and half the pace of that broadness (its median over the samples,
   less each sample's noise, against its RMS, so whatever share of the texel the groove covers;
   averaged over its 3 x 3 scratch neighbours), since a groove that appeared early has been
   marred by more washes and scatters light everywhere, where a fresh one mostly takes the
   clear coat's highlight away. Per texel, not per region: scratches that cross or run side by
   side form one region but appeared apart. A thin region stays scratches where it runs along
   old ones.
+- fronts and nuclei are then ordered by how far each texel has matured by the later step as
+  well (order_by_maturity): texels that turned first have aged most since;
+- each region's support (its cues' agreement, or a scratch order's split-half reliability)
+  moves its ramps toward linear where it falls below FULL_SUPPORT.
 Widths: fronts and nuclei the time they take to cross the edge blur of a texel (EDGE_TEXELS),
 but at least FRONT_WIDTH of the interval, scratches SCRATCH_WIDTH (both hedge where the
 estimate is least sure); `sharpness` divides them.
