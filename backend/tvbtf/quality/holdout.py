@@ -10,7 +10,10 @@ with the measured step K:
 - state_accuracy: over the texels that change distinctly between K-1 and K+1, the fraction
   whose state at K (past half-way to their K+1 appearance, or not) is predicted right.
 
-SOURCE is a package (its decoded steps are the data) or simulated footage (its ground truth).
+The report also gives the regions the warp found (front, nucleus, scratch) and their support
+(`support`: mean and least over the changing texels; below compression.warp.FULL_SUPPORT the
+ramps were moved toward linear). SOURCE is a package (its decoded steps are the data) or
+simulated footage (its ground truth).
 The warp leaves out the package's unmeasured columns, as compress does.
 """
 
