@@ -83,11 +83,15 @@ def processed_package(cache: Path, material: str, seed: int, steps: int, cached_
     case.mkdir(parents=True)
     tvbtf = [sys.executable, "-m", "tvbtf.cli"]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent / "backend"))
-    subprocess.run(tvbtf + ["simulate", str(footage), "--material", material, "--dome", "tiny", "--resolution",
-                            str(RESOLUTION), "--steps", str(steps), "--seed", str(seed)],
-                   check=True, env=env, capture_output=True)
-    subprocess.run(tvbtf + ["process", str(footage), str(out), "--resolution", str(RESOLUTION), "--components",
-                            str(COMPONENTS)], check=True, env=env, capture_output=True)
+    for command in (["simulate", str(footage), "--material", material, "--dome", "tiny", "--resolution",
+                     str(RESOLUTION), "--steps", str(steps), "--seed", str(seed)],
+                    ["process", str(footage), str(out), "--resolution", str(RESOLUTION), "--components",
+                     str(COMPONENTS)]):
+        proc = subprocess.run(tvbtf + command, env=env, capture_output=True, text=True)
+        if proc.returncode:
+            shutil.rmtree(case, ignore_errors=True)  # nothing half made stays in the cache
+            raise SystemExit(f"bench/holdout.py: tvbtf {' '.join(command)} failed (exit {proc.returncode}):\n"
+                             + proc.stderr[-2000:])
     shutil.rmtree(footage)
     shutil.rmtree(case / "package.tvbtf.work", ignore_errors=True)
     return out

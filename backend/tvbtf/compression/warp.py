@@ -92,7 +92,7 @@ class IntervalWarp:
     width: np.ndarray  # (H, W) fraction of the interval, in (0, 1]
     changed: np.ndarray  # (H, W) bool: texels that change distinctly in this interval
     kinds: dict  # how many regions of each kind: front, nucleus, scratch
-    support: np.ndarray  # (H, W) how well each timed region's two cues agree (order_by_maturity)
+    support: np.ndarray  # (H, W) in [0, 1]: each region's support (its cues' agreement; 1 where unchanged)
 
     def weight(self, tau: float, sharpness: float = 1.0) -> np.ndarray:
         """(H, W) weight of the later step at interval fraction tau."""
@@ -164,10 +164,12 @@ def _coherent(mask: np.ndarray) -> bool:
     return float(opened.sum()) >= COHERENT_SHARE * float(mask.sum())
 
 
-def change_threshold(change: np.ndarray) -> float:
-    """The per-texel change (H, W) above which a texel changes distinctly: Otsu's split of the
-    change, but never below 4 x the change of the least-changed tenth (the noise floor), so that
-    noise alone changes nothing."""
+def change_threshold(change: np.ndarray) -> tuple[float, float]:
+    """(threshold, otsu): the per-texel change (H, W) above which a texel changes distinctly,
+    and Otsu's split of the change. The threshold is Otsu's split, but never below 4 x the
+    change of the least-changed tenth of Otsu's lower class (the noise floor), so that noise
+    alone changes nothing; where one lump of change covers nearly the whole plate, the
+    minimum-error split below it, or -inf (every texel changed)."""
     otsu, separation = otsu_threshold(change)
     # the least-changed tenth of Otsu's lower class: of the whole sample, where more than nine
     # texels in ten changed, that tenth had changed and the floor rose above every change
@@ -184,12 +186,12 @@ def change_threshold(change: np.ndarray) -> float:
         # is no such group, only the lump: every texel changed, and nothing tells when (linear)
         split = minimum_error_threshold(change)
         if split >= otsu:
-            return -np.inf
-        return split if np.mean(change <= split) <= UNCHANGED_SHARE else otsu
+            return -np.inf, otsu
+        return (split if np.mean(change <= split) <= UNCHANGED_SHARE else otsu), otsu
     # (an earlier rule fell back to the noise floor alone whenever Otsu's two groups were not
     # crisp; with capture noise that took in every texel next to a scratch: the demo's car paint
     # found 45 % of its texels changing instead of 21 %)
-    return max(otsu, floor)
+    return max(otsu, floor), otsu
 
 
 def _typical_change(a, b, strips, changed: np.ndarray, half=None) -> np.ndarray:
@@ -216,8 +218,7 @@ def _scratch_broadness(a, b, strips, changed, change, m, half=None) -> np.ndarra
 
     if half is not None:
         pick = slice(half, None, 2)
-        change = np.concatenate([np.sqrt(np.mean((np.asarray(b[r0:r1], np.float64)[..., pick]
-                                                  - np.asarray(a[r0:r1], np.float64)[..., pick]) ** 2, axis=-1))
+        change = np.concatenate([change_magnitude(np.asarray(a[r0:r1])[..., pick], np.asarray(b[r0:r1])[..., pick])
                                  for r0, r1 in strips])
     broad = _typical_change(a, b, strips, changed, half) / np.maximum(change, 1e-12)
     num = ndimage.uniform_filter(np.where(m, broad, 0.0), 3, mode="wrap")
@@ -238,7 +239,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     rows = max(1, STRIP_BYTES // max(1, w * a.shape[2] * 8))
     strips = [(r0, min(h, r0 + rows)) for r0 in range(0, h, rows)]
     change = np.concatenate([change_magnitude(a[r0:r1], b[r0:r1]) for r0, r1 in strips])
-    threshold = change_threshold(change)
+    threshold, otsu = change_threshold(change)
     changed = change > threshold
     kinds = {"front": 0, "nucleus": 0, "scratch": 0}
     if not changed.any() or changed.all():
@@ -258,7 +259,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
                              for r0, r1 in strips])
     # (the tolerance is never below Otsu's split: where the minimum-error split took in more
     # texels as changed, what counts as already in the end state stays as it was)
-    tolerance = max(threshold, otsu_threshold(change)[0])
+    tolerance = max(threshold, otsu)
     source = still & (to_new < to_old) & (to_new < tolerance)
     old = still & ~source
     far = float(h + w)

@@ -115,9 +115,10 @@ def _scores(pred: np.ndarray, truth: np.ndarray, n_frontal: int, state_pred, sta
 
 
 def _support_summary(warp) -> dict:
-    """How well the timed regions' two cues agreed (compression.warp.order_by_maturity): the
-    texel-weighted mean and the least over the changing texels (scratches count as 1)."""
-    s = warp.support[warp.changed] if warp.support is not None and warp.changed.any() else np.ones(1)
+    """The regions' support (compression.warp: the agreement of a front's or nucleus's two
+    cues, a scratch order's split-half reliability): the texel-weighted mean and the least
+    over the changing texels."""
+    s = warp.support[warp.changed] if warp.changed.any() else np.ones(1)
     return {"mean": float(s.mean()), "min": float(s.min())}
 
 
