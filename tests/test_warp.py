@@ -199,9 +199,8 @@ def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
     in between appear one by one, the most weathered first. A guessed order would lose to
     linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4), so winning
     on average means the weathering order is mostly right. Over validation seeds 10-15 (18
-    hold-outs) warped lost once, by 0.83 dB (seed 11, 75 washes: the onsets' spacing, half an
-    even pace and half the pace the weathering suggests, placed too many scratches early), its
-    SSIM was never below linear's, and its mean gain per seed was 3.6-7.0 dB in PSNR and
+    hold-outs) warped lost once, by 0.83 dB (seed 11, 75 washes; with onsets spread at an even
+    pace alone it lost there by 0.28 dB), its SSIM was never below linear's, and its mean gain per seed was 3.6-7.0 dB in PSNR and
     0.30-0.54 in state accuracy (seed 10: +9.8 / +5.4 / +5.7 dB)."""
     margins = []
     for k in (1, 2, 3):
