@@ -22,14 +22,15 @@ def fg(sim_footage):
 
 def test_layout_matches_the_description(sim_footage, fg):
     f, gt = fg
-    assert len(f.cameras) == 25 and len(f.flashes) == 25 and len(f.steps) == 3 and len(f.exposures) == 4
+    # 4 levels from full flash power up, and the default dark level below them
+    assert len(f.cameras) == 25 and len(f.flashes) == 25 and len(f.steps) == 3 and len(f.exposures) == 5
     assert [s.age for s in f.steps] == [0.0, 35.0, 70.0] and f.time_unit == "min"
     for s in range(3):
         for l in (0, 13, 24):
             for c in (0, 7, 24):
-                for e in range(4):
+                for e in range(5):
                     assert f.shot_path(s, l, c, e).is_file()
-    assert len(list((sim_footage / "steps" / "S01").rglob("*.dng"))) == f.shots_per_step() == 2500
+    assert len(list((sim_footage / "steps" / "S01").rglob("*.dng"))) == f.shots_per_step() == 3125
     assert all((sim_footage / shot.file).is_file() for shot in f.calibration)
     assert gt.btf[0].shape == (25, 25, 16, 16, 3) and np.isfinite(gt.btf[2]).all()
     assert not (sim_footage / ".simulation").exists()
@@ -39,10 +40,12 @@ def test_layout_matches_the_description(sim_footage, fg):
 def test_exposure_factors_follow_the_bracket(fg):
     f, gt = fg
     nominal = np.array([e.nominal_factor for e in f.exposures])
-    assert nominal.tolist() == [1.0, 4.0, 16.0, 64.0]
+    assert nominal.tolist() == [0.25, 1.0, 4.0, 16.0, 64.0] and f.reference_level() == 1
     ratio = gt.exposure[1] / nominal
-    assert (ratio[:, :, 0] == 1).all()
-    assert 0.005 < ratio[:, :, 1:].std() < 0.04 and abs(ratio.mean() - 1) < 0.01
+    # the reference level (full flash power) is exact; the others vary shot to shot
+    assert (ratio[:, :, 1] == 1).all()
+    others = ratio[:, :, [0, 2, 3, 4]]
+    assert 0.005 < others.std() < 0.04 and abs(others.mean() - 1) < 0.01
 
 
 def test_dng_round_trip_through_libraw():

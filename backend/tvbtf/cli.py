@@ -241,7 +241,10 @@ def simulate(
     dome: str = typer.Option("tiny", help="Dome: full (151 cameras and flashes), small (52), tiny (25) or micro (13, for quick checks)."),
     steps: Optional[int] = typer.Option(None, min=1, max=64, help="Aging steps (default: the material's own)."),
     resolution: int = typer.Option(32, min=4, max=1024, help="Texels per side of the sample's ground truth."),
-    exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot (ISO and flash power double each)."),
+    exposures: int = typer.Option(4, min=1, max=8, help="Exposure levels per shot from the flash's full power up "
+                                                        "(ISO and flash power double each)."),
+    dark_levels: int = typer.Option(1, min=0, max=4, help="Levels below full power for highlights, each at a "
+                                                         "quarter of the next one's flash power (ISO 100)."),
     raw: str = typer.Option("dng", help="Raw file type: dng (Bayer, 16-bit), png, tiff (16-bit mosaic) or exr."),
     cfa: str = typer.Option("RGGB", help="The sensor's Bayer pattern: RGGB, BGGR, GRBG or GBRG."),
     seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
@@ -292,7 +295,8 @@ def simulate(
         raise TvbtfError("--zoom-steps", f"{zoom_steps!r} is not a comma-separated list of numbers") from None
     if zooms[-1] != 1.0 or any(not 0.1 <= z <= 1.0 for z in zooms) or list(zooms) != sorted(set(zooms)):
         raise TvbtfError("--zoom-steps", f"{zoom_steps!r} must increase strictly within [0.1, 1] and end at 1")
-    config = SimConfig(material=material, dome=dome, steps=steps, resolution=resolution, exposures=exposures, raw=raw,
+    config = SimConfig(material=material, dome=dome, steps=steps, resolution=resolution, exposures=exposures,
+                       dark_levels=dark_levels, raw=raw,
                        cfa=cfa,
                        seed=seed, image_width=width, image_height=height, holder_shift_mm=holder_shift,
                        holder_rotation_deg=holder_rotation, sample_shift_mm=sample_shift,

@@ -72,7 +72,7 @@ class CameraCalibration:
 @dataclass
 class Calibration:
     cameras: list[CameraCalibration]
-    radiometric: np.ndarray  # (cameras, flashes, 3): level-0 DN above black per unit relative radiance
+    radiometric: np.ndarray  # (cameras, flashes, 3): reference DN above black per unit relative radiance
     flash_positions_m: np.ndarray  # (flashes, 3) in the dome frame
     reference_distance_m: float
     generator: str = ""
@@ -87,7 +87,7 @@ class Calibration:
             "cameras": [c.__dict__ for c in self.cameras],
             "flash_positions_m": self.flash_positions_m.tolist(),
             "radiometric": {
-                "meaning": "per camera, flash and RGB channel: raw digital numbers above black, at exposure level 0, "
+                "meaning": "per camera, flash and RGB channel: raw digital numbers above black, at nominal exposure factor 1 (the reference level), "
                            "that a white Lambertian facing the flash at reference_distance_m would give",
                 "model": self.model,
                 "factors": self.radiometric.tolist(),
@@ -312,7 +312,7 @@ def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.nda
 
 
 def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.ndarray], regions: list[np.ndarray]):
-    """Per target (T, 3) mean level-0 DN of the HDR-merged shot, and the exposure factors used,
+    """Per target (T, 3) mean reference DN of the HDR-merged shot, and the exposure factors used,
     measured on `regions` (exposure_regions)."""
     nominal = np.array([e.nominal_factor for e in footage.exposures])
     factors = measure_exposure_factors(levels, footage.sensor, regions, nominal)

@@ -82,6 +82,16 @@ class Exposure:
         return self.iso / 100.0 * self.flash_power
 
 
+def reference_level(nominal_factors) -> int:
+    """Index of the level whose nominal exposure factor is closest to 1 (in stops).
+
+    HDR values are "reference DN": DN above black at nominal exposure factor 1. Measured
+    factors are chained from this level, so a ladder that adds a darker level for highlights
+    (a fraction of the flash power) keeps its units, and its darkest level, with the fewest
+    photons on the targets, is not what every other level's factor hangs on."""
+    return int(np.argmin(np.abs(np.log2(np.asarray(nominal_factors, dtype=np.float64)))))
+
+
 @dataclass
 class Marker:
     id: int
@@ -208,6 +218,10 @@ class Footage:
     def isos(self) -> list[float]:
         """The ISO of each exposure level (the noise model's gain per level)."""
         return [e.iso for e in self.exposures]
+
+    def reference_level(self) -> int:
+        """The exposure level that HDR values are measured in (reference_level)."""
+        return reference_level([e.nominal_factor for e in self.exposures])
 
     def shots_per_step(self) -> int:
         return len(self.flashes) * len(self.cameras) * len(self.exposures)

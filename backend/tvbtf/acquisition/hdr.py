@@ -2,7 +2,8 @@
 
 Merging happens per raw pixel, before demosaicing, so that clipping is judged on the values
 the sensor actually recorded; the merged mosaic is then demosaiced once (bilinear, float).
-Units: digital numbers above black at exposure level 0 ("level-0 DN").
+Units: digital numbers above black at nominal exposure factor 1, i.e. at the reference level
+(footage.reference_level; level 0 of a ladder that starts at factor 1): "reference DN".
 """
 
 from __future__ import annotations
@@ -60,11 +61,11 @@ def demosaic_float(mosaic: np.ndarray, weights: np.ndarray | None = None,
 
 @dataclass
 class MergedShot:
-    """One shot's HDR mosaic in level-0 DN above black, and which raw pixels had any usable level."""
+    """One shot's HDR mosaic in reference DN above black, and which raw pixels had any usable level."""
 
     mosaic: np.ndarray  # (H, W) float32
     usable: np.ndarray  # (H, W) float32 in {0, 1}
-    factors: np.ndarray  # (E,) exposure factors used (level 0 = 1)
+    factors: np.ndarray  # (E,) exposure factors used (the reference level's is its nominal factor)
     pattern: str = "RGGB"  # the sensor's CFA
 
     def demosaic(self) -> tuple[np.ndarray, np.ndarray]:
@@ -79,8 +80,9 @@ def clip_threshold(sensor: Sensor) -> float:
 
 def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: list[np.ndarray],
                              nominal: np.ndarray, min_mean_dn: float = 10.0) -> np.ndarray:
-    """Exposure factor of each level relative to level 0, measured on uniform regions (the
-    reflectance targets), chained level to level: ratio of the regions' summed signal.
+    """Exposure factor of each level, measured on uniform regions (the reflectance targets),
+    chained level to level (ratio of the regions' summed signal) both ways from the reference
+    level (footage.reference_level: nominal factor closest to 1), which keeps its nominal factor.
 
     A region takes part in a pair of levels when it is wholly unclipped in both and its mean in
     the shorter one is above `min_mean_dn`. The choice is made per region, never per pixel:
@@ -88,7 +90,12 @@ def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: 
     nominal ratio is used. levels: (E) mosaics in DN above black; regions: boolean masks or
     flat pixel indices (faster for many small regions)."""
     clip = clip_threshold(sensor)
+    from .footage import reference_level
+
+    nominal = np.asarray(nominal, dtype=np.float64)
+    ref = reference_level(nominal)
     factors = np.ones(len(levels))
+    factors[ref] = nominal[ref]
     # every region's pixels gathered once per level, reduced per region (52 regions one by one
     # cost 5 x the rest of the measurement)
     indices = [np.flatnonzero(r) if r.dtype == bool else np.asarray(r, dtype=np.int64) for r in regions]
@@ -101,11 +108,15 @@ def measure_exposure_factors(levels: list[np.ndarray], sensor: Sensor, regions: 
         v = np.asarray(level).ravel()[flat].astype(np.float64)
         # (no region: empty statistics, so every pair takes the nominal ratio below)
         stats.append((np.maximum.reduceat(v, starts), np.add.reduceat(v, starts)) if indices else (v, v))
-    for k in range(1, len(levels)):
+    def ratio(k):  # level k over level k - 1
         (lo_max, lo_sum), (hi_max, hi_sum) = stats[k - 1], stats[k]
         ok = (hi_max < clip) & (lo_max < clip) & (lo_sum / sizes > min_mean_dn)
-        ratio = hi_sum[ok].sum() / lo_sum[ok].sum() if ok.any() and lo_sum[ok].sum() > 0 else nominal[k] / nominal[k - 1]
-        factors[k] = factors[k - 1] * ratio
+        return hi_sum[ok].sum() / lo_sum[ok].sum() if ok.any() and lo_sum[ok].sum() > 0 else nominal[k] / nominal[k - 1]
+
+    for k in range(ref + 1, len(levels)):
+        factors[k] = factors[k - 1] * ratio(k)
+    for k in range(ref - 1, -1, -1):
+        factors[k] = factors[k + 1] / ratio(k + 1)
     return factors
 
 
@@ -116,7 +127,7 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray,
     factor, and a level below the noise floor is dropped wherever a longer unclipped level
     exists. When the sensor has a noise model and the levels' ISO is given, that merge only
     sets the signal at which the levels are then weighted by their inverse variance. A pixel
-    clipped at every level keeps level 0's (clipped) value and is marked unusable.
+    clipped at every level keeps the darkest level's (clipped) value and is marked unusable.
     """
     clip = clip_threshold(sensor)
     floor = NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level)
@@ -131,7 +142,7 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray,
         den += weight
         longer_ok |= unclipped[k]
     usable = den > 0
-    merged = np.where(usable, num / np.where(usable, den, 1.0), levels[0])
+    merged = np.where(usable, num / np.where(usable, den, 1.0), levels[0] / factors[0])
     if iso is not None and sensor.dn_per_electron is not None and usable.any():
         merged = _inverse_variance(levels, sensor, np.asarray(factors, float), np.asarray(iso, float), merged,
                                    unclipped, usable)
@@ -140,7 +151,7 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray,
 
 
 def _inverse_variance(levels, sensor: Sensor, factors, iso, first, unclipped, usable) -> np.ndarray:
-    """Every unclipped level weighted by the inverse of its variance in level-0 units, from the
+    """Every unclipped level weighted by the inverse of its variance in reference units, from the
     sensor's noise model at the first merge's value (not at each level's own noisy value, which
     would bias the weights): shot noise g * DN, read noise (g * R)^2 and ADC noise A^2 in DN at
     the level's gain g. A dark pixel then takes its short levels too, each by how little it

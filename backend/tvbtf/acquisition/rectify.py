@@ -37,7 +37,7 @@ from .calibrate import (
 )
 from .footage import Footage, load_footage
 from ..format.errors import TvbtfError
-from .hdr import measure_exposure_factors, merge_bracket
+from .hdr import demosaic_float, measure_exposure_factors, merge_bracket
 from .holder import holder_homography
 from ..common.parallel import run_tasks, worker_count
 
@@ -162,6 +162,11 @@ class StepCamera:
         factors = measure_exposure_factors(levels, f.sensor, self.exposure_pixels, nominal)
         merged = merge_bracket(levels, f.sensor, factors, f.isos())
         rgb, valid = merged.demosaic()
+        if (merged.usable < 1).any():
+            # where every level clipped, the darkest level's value (what the sensor saturated
+            # at) is a lower bound: the A = 0 texels carry it, not the usable neighbours' mean
+            bound, _ = demosaic_float(merged.mosaic, None, merged.pattern)
+            rgb = np.where(valid < 1, np.maximum(rgb, bound), rgb)
         key = (points_mm.shape, points_mm.tobytes())
         if key not in self._pixel_maps:
             self._pixel_maps[key] = raw_pixel_map(points_mm, self.H, self.K, self.dist)

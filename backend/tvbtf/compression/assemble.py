@@ -40,6 +40,10 @@ def matrix_name(step: int, channel: str) -> str:
     return f"S{step:02d}_{channel}.zarr"
 
 
+def clipped_name(step: int) -> str:
+    return f"S{step:02d}_clipped.zarr"
+
+
 def plan_blocks(texels: int, columns: int, buffer_bytes: int) -> tuple[int, int]:
     """(columns per block, rows per chunk): the image buffer of one block (3 channels, float32)
     takes at most `buffer_bytes`; chunks are ~8 MB."""
@@ -183,6 +187,15 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
                 arrays[ch] = zarr.create_array(store=str(path), shape=(texels, columns), chunks=(rows, cols),
                                                dtype="float32", compressors=None, fill_value=0.0, overwrite=True)
                 _fsync_files(path, ["zarr.json"])
+        # every sample clipped at every exposure level (its image's A = 0) is not a measurement:
+        # compress treats it as missing, bounded below by its value (docs/compression.md)
+        mask_path = out / clipped_name(s)
+        if started:
+            masks = zarr.open_array(str(mask_path), mode="r+")
+        else:
+            masks = zarr.create_array(store=str(mask_path), shape=(texels, columns), chunks=(rows, cols),
+                                      dtype="bool", fill_value=False, overwrite=True)
+            _fsync_files(mask_path, ["zarr.json"])
         for b, (j0, j1) in enumerate(blocks):
             record = out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json"
             if record.exists():
@@ -191,7 +204,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
                     progress(done_count, total)
                 continue
             buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
-            saturated = np.zeros(j1 - j0, np.int64)
+            clipped = np.zeros((texels, j1 - j0), bool)  # samples clipped at every exposure level
             # each column is its own image, or, for a refused camera's view, the barycentric
             # blend of its neighbours' images of the same light
             reads = [(j - j0, view, w) for j in range(j0, j1) for view, w in sources[j // n_l]]
@@ -207,12 +220,16 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
                         buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
                     else:
                         buffer[:, :, k] += np.float32(w) * item[:, :, :3].reshape(texels, 3).T
-                    saturated[k] += int((item[:, :, 3] < 0.5).sum())
+                    clipped[:, k] |= item[:, :, 3].reshape(texels) < 0.5
             for c, ch in enumerate(CHANNELS):
                 arrays[ch][:, j0:j1] = buffer[c]
                 # the block is recorded as done only once its chunks are on disk
                 encode = arrays[ch].metadata.chunk_key_encoding.encode_chunk_key
                 _fsync_files(out / matrix_name(s, ch), [encode((i, b)) for i in range(-(-texels // rows))])
+            saturated = clipped.sum(axis=0)
+            masks[:, j0:j1] = clipped
+            _fsync_files(out / clipped_name(s), [masks.metadata.chunk_key_encoding.encode_chunk_key((i, b))
+                                                 for i in range(-(-texels // rows))])
             stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
                      "energy": _column_energy(buffer).tolist(),
                      "saturated": saturated.tolist()}
@@ -242,6 +259,8 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         "matrices": [[matrix_name(s, ch) for ch in CHANNELS] for s in range(steps)],
         "column_sums": "column_sums.npy", "column_energy": "column_energy.npy",
         "saturated_texels": int(saturated.sum()),
+        "clipped": [clipped_name(s) for s in range(steps)],
+        "clipped_samples": saturated.sum(axis=1).tolist(),
         # columns clipped at every exposure for some texel in some step: their values are not
         # measurements (the time warp is estimated without them)
         # and the views of refused cameras, interpolated from their neighbours

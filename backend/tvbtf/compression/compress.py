@@ -106,13 +106,23 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     for s, names in enumerate(doc["matrices"]):
         row, report = [], {"age": doc["time"]["steps"][s]["age"], "channels": {}}
         residual_energy, total_energy = 0.0, 0.0
+        # matrices assembled before the clipped samples were kept have no mask: measured as they are
+        clipped = doc.get("clipped_samples", [0] * len(doc["matrices"]))[s]
+        if clipped:
+            check_mask(root / doc["clipped"][s], rows, n_v * n_l)
         for c, name in enumerate(names):
-            mean = sums[s, c] / rows
             t0 = time.perf_counter()
-            src = RowBlocks(str(root / name), mean, block_rows, device, client=client)
-            result = run_pca(src, components, method, passes)
+            if clipped:
+                result, mean, total, fill = _pca_filling_clipped(root / name, root / doc["clipped"][s], sums[s, c],
+                                                                 energy[s, c], components, method, passes, block_rows,
+                                                                 device, client)
+                fill["samples"] = int(clipped)
+            else:
+                mean = sums[s, c] / rows
+                src = RowBlocks(str(root / name), mean, block_rows, device, client=client)
+                result = run_pca(src, components, method, passes)
+                total, fill = float(energy[s, c].sum()), None
             seconds = time.perf_counter() - t0
-            total = float(energy[s, c].sum())
             centred = total - rows * float(np.sum(mean ** 2))
             k = len(result.S)
             row.append(ChannelFactors(
@@ -125,6 +135,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
             report["channels"][doc["channels"][c]] = {
                 "method": result.method, "passes": result.passes, "seconds": seconds, "components": k,
                 "rel_error": residual, "singular_values": result.S.tolist()}
+            if fill is not None:
+                report["channels"][doc["channels"][c]]["filled"] = fill
             if progress:
                 progress()
         report["rel_error_rgb"] = float(np.sqrt(residual_energy / total_energy)) if total_energy > 0 else 0.0
@@ -143,6 +155,50 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     if isinstance(scheduler, str) and client is not None:
         client.close()
     return {"package": str(out), "components": components, "device": device, "steps": steps_report}
+
+
+# Filling clipped samples: rounds of PCA, each refilling them from the last one's rank-c
+# reconstruction, until the fill's excess over the bounds changes by less than this share of
+# the filled values' norm.
+FILL_ROUNDS = 12
+FILL_TOLERANCE = 1e-3
+
+
+def _pca_filling_clipped(path, mask, sums, energy, components, method, passes, block_rows, device, client):
+    """PCA of a matrix whose clipped samples (`mask`, a boolean zarr array) are not
+    measurements but lower bounds (rectify gives them the level the sensor saturated at):
+    censored EM imputation. Round 1 takes the bounds; each later round refills them with the
+    last PCA's reconstruction, kept at or above the bound, measures the filled matrix's mean
+    and energy in one pass and repeats the PCA, until the fill settles. Returns the last PCA,
+    its column mean, the filled matrix's energy and a report of the fill."""
+    from .pca import Fill, RowBlocks, run_pca
+
+    rows = int(np.asarray(_zarr_shape(path))[0])
+    mean, total = sums / rows, float(energy.sum())
+    fill, previous, change, all_passes = Fill(str(mask)), 0.0, np.inf, 0
+    excess = fill_norm = 0.0
+    for rounds in range(1, FILL_ROUNDS + 1):
+        src = RowBlocks(str(path), mean, block_rows, device, client=client, fill=fill)
+        if rounds > 1:
+            column_sums, column_energy, excess2, values2 = src.fill_statistics()
+            mean, total = column_sums / rows, float(column_energy.sum())
+            src.mean = mean.astype(np.float32)
+            excess, fill_norm = float(np.sqrt(excess2)), float(np.sqrt(values2))
+            change = abs(excess - previous) / max(fill_norm, 1e-30)
+            previous = excess
+        result = run_pca(src, components, method, passes)
+        all_passes += src.passes
+        if change < FILL_TOLERANCE:
+            break
+        fill = Fill(str(mask), result.U, result.S[:, None] * result.V.T.astype(np.float64), mean.astype(np.float64))
+    return result, mean, total, {"rounds": rounds, "passes": all_passes, "excess_over_bounds": excess,
+                                 "filled_norm": fill_norm, "last_change": change}
+
+
+def _zarr_shape(path):
+    import zarr
+
+    return zarr.open_array(str(path), mode="r").shape
 
 
 def check_matrix(path, rows: int, cols: int) -> None:
@@ -165,6 +221,23 @@ def check_matrix(path, rows: int, cols: int) -> None:
     for chunk in (path / "c").rglob("*"):
         if chunk.is_file() and chunk.stat().st_size != size:
             raise TvbtfError(chunk, f"holds {chunk.stat().st_size} bytes, a chunk of this array holds {size}")
+
+
+def check_mask(path, rows: int, cols: int) -> None:
+    """Refuse, before any pass, a clipped-sample mask that is missing or of another shape or type."""
+    import zarr
+
+    from ..format.errors import TvbtfError
+
+    if not (path / "zarr.json").is_file():
+        raise TvbtfError(path, "is missing (or not a zarr array): rerun `tvbtf assemble`")
+    try:
+        array = zarr.open_array(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a malformed zarr.json
+        raise TvbtfError(path / "zarr.json", f"is not a readable zarr array ({type(e).__name__}: {e})") from None
+    if array.shape != (rows, cols) or array.dtype != np.bool_:
+        raise TvbtfError(path, f"is a {array.dtype} {'x'.join(map(str, array.shape))} array, matrices.json says "
+                               f"a bool {rows}x{cols} mask of the clipped samples")
 
 
 def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: str, device: str,

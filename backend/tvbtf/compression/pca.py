@@ -48,12 +48,56 @@ def _block(source, r0: int, r1: int, combine) -> np.ndarray:
     return sum(w * np.asarray(_open(src)[r0:r1]) for w, src in zip(combine, source))
 
 
-def _run_kernel(kernel, source, combine, mean, r0, r1, device, args):
+@dataclass
+class Fill:
+    """Samples that are not measurements but lower bounds (clipped at every exposure level):
+    a boolean zarr mask of the matrix's shape, and the reconstruction that fills them, kept at
+    or above their recorded value: mean + U (S V^T) of a previous PCA (None: the bound itself)."""
+
+    mask: str
+    U: np.ndarray | None = None  # (rows, c)
+    SVt: np.ndarray | None = None  # (c, cols)
+    mean: np.ndarray | None = None  # (cols,)
+
+    def part(self, r0: int, r1: int) -> tuple:
+        """What the block r0:r1 needs (shipped to a dask worker instead of all of U)."""
+        return self.mask, None if self.U is None else self.U[r0:r1], self.SVt, self.mean
+
+
+def _apply_fill(data: np.ndarray, part, r0: int, r1: int) -> tuple[np.ndarray, np.ndarray]:
+    """(filled block, its mask); `data` is not changed."""
+    mask_path, U_b, SVt, mean = part
+    mask = np.asarray(_open(mask_path)[r0:r1], dtype=bool)
+    if U_b is None or not mask.any():
+        return data, mask
+    rows = np.flatnonzero(mask.any(axis=1))  # the reconstruction only where it is needed
+    recon = mean[None, :] + U_b[rows].astype(np.float64) @ SVt
+    out = data.copy()
+    sub = out[rows]
+    out[rows] = np.where(mask[rows], np.maximum(sub, recon), sub)
+    return out, mask
+
+
+def _run_kernel(kernel, source, combine, mean, r0, r1, device, args, fill=None):
+    data = np.ascontiguousarray(_block(source, r0, r1, combine), dtype=np.float32)
+    if fill is not None:
+        data = _apply_fill(data, fill, r0, r1)[0]
     # not in place: the block may be a view of the caller's array
-    block = torch.as_tensor(np.ascontiguousarray(_block(source, r0, r1, combine), dtype=np.float32), device=device)
+    block = torch.as_tensor(data, device=device)
     block = block - torch.as_tensor(mean, device=device)
     args = [torch.as_tensor(a, device=device) if isinstance(a, np.ndarray) else a for a in args]
     return [o.cpu().numpy() if torch.is_tensor(o) else o for o in kernel(block, *args)]
+
+
+def _fill_statistics(source, fill, r0, r1):
+    """Per column sum and energy of the filled block, and over its filled samples the energy
+    of their excess over the recorded bound and of their values (float64)."""
+    raw = np.ascontiguousarray(_block(source, r0, r1, None), dtype=np.float32)
+    data, mask = _apply_fill(raw, fill, r0, r1)
+    excess = (data - raw)[mask].astype(np.float64)
+    values = data[mask].astype(np.float64)
+    wide = data.astype(np.float64)
+    return [wide.sum(axis=0), np.einsum("ij,ij->j", wide, wide), np.array(excess @ excess), np.array(values @ values)]
 
 
 class RowBlocks:
@@ -61,11 +105,14 @@ class RowBlocks:
 
     `source` is a zarr path (workers open it themselves), an array (numpy, memmap, zarr), or
     with `combine` a list of such whose weighted sum is the matrix. Memory is one block per
-    worker plus the method's small factors."""
+    worker plus the method's small factors.
+
+    `fill` (a Fill) replaces the samples that are not measurements as blocks are read."""
 
     def __init__(self, source, mean: np.ndarray, block_rows: int = 8192, device: str = "cpu", combine=None,
-                 client=None):
+                 client=None, fill: Fill | None = None):
         self.source = source
+        self.fill = fill
         self.combine = combine
         first = _open(source[0] if combine is not None else source)
         self.rows, self.cols = first.shape
@@ -78,17 +125,35 @@ class RowBlocks:
     def ranges(self):
         return [(r0, min(self.rows, r0 + self.block_rows)) for r0 in range(0, self.rows, self.block_rows)]
 
+    def _fill_of(self, r0: int, r1: int):
+        return None if self.fill is None else self.fill.part(r0, r1)
+
+    def fill_statistics(self) -> list[np.ndarray]:
+        """One pass: _fill_statistics summed over the row blocks (needs `fill` and a zarr path)."""
+        self.passes += 1
+        if self.client is None:
+            parts = (_fill_statistics(self.source, self._fill_of(r0, r1), r0, r1) for r0, r1 in self.ranges())
+        else:
+            futures = [self.client.submit(_fill_statistics, self.source, self._fill_of(r0, r1), r0, r1, pure=False)
+                       for r0, r1 in self.ranges()]
+            parts = (f.result() for f in futures)
+        total = None
+        for out in parts:
+            total = out if total is None else [t + o for t, o in zip(total, out)]
+        return total
+
     def _map(self, kernel, args):
         self.passes += 1
         if self.client is None:
             for r0, r1 in self.ranges():
-                yield r0, r1, _run_kernel(kernel, self.source, self.combine, self.mean, r0, r1, self.device, args)
+                yield r0, r1, _run_kernel(kernel, self.source, self.combine, self.mean, r0, r1, self.device, args,
+                                          self._fill_of(r0, r1))
             return
         if not isinstance(self.source, str) and self.combine is None:
             raise ValueError("a dask client needs the matrix as a zarr path")
         args = [a.cpu().numpy() if torch.is_tensor(a) else a for a in args]
         futures = [self.client.submit(_run_kernel, kernel, self.source, self.combine, self.mean, r0, r1, "cpu", args,
-                                      pure=False) for r0, r1 in self.ranges()]
+                                      self._fill_of(r0, r1), pure=False) for r0, r1 in self.ranges()]
         for (r0, r1), fut in zip(self.ranges(), futures):
             yield r0, r1, fut.result()
 

@@ -43,13 +43,22 @@ from ..common.parallel import run_tasks, worker_count
 
 TRUTH_DIR = "ground_truth"
 PROGRESS_DIR = ".simulation"
-# Electrons a white Lambertian facing its flash at the dome radius collects at exposure level 0;
-# with a 40,000 e- full well this leaves 6 stops of headroom for highlights at the lowest level.
+# Electrons a white Lambertian facing its flash at the dome radius collects at nominal exposure
+# factor 1 (full flash power, ISO 100); a 40,000 e- full well leaves 6 stops of headroom there.
 ELECTRONS_WHITE = 600.0
 FULL_WELL = 40000.0
 READ_NOISE_E = 3.0
 ADC_NOISE_DN = 0.8
 LED_ELECTRONS = 22000.0
+
+
+def exposure_ladder(levels: int, dark_levels: int = 1) -> list[Exposure]:
+    """The bracket an operator sets: `dark_levels` at ISO 100 and a quarter, a sixteenth, ...
+    of the flash's power, for highlights that clip at full power (car paint's clear coat
+    reaches a reflectance factor of 70, the 6 stops of headroom at full power end near 66),
+    then `levels` with ISO and flash power doubling from ISO 100 at full power (factor 1)."""
+    dark = [Exposure(iso=100.0, flash_power=4.0 ** -k) for k in range(dark_levels, 0, -1)]
+    return dark + [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(levels)]
 
 
 @dataclass
@@ -60,7 +69,8 @@ class SimConfig:
     dome: str = "tiny"
     steps: int | None = None
     resolution: int = 32
-    exposures: int = 4
+    exposures: int = 4  # levels from the flash's full power up (exposure_ladder)
+    dark_levels: int = 1  # levels below it, each at a quarter of the power of the next
     raw: str = "dng"
     cfa: str = "RGGB"  # the sensor's Bayer pattern (RGGB, BGGR, GRBG, GBRG)
     seed: int = 0
@@ -169,7 +179,7 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
         holder_R=holder_R, holder_t_m=holder_t, sample_angle_deg=s_angle, sample_shift_mm=s_shift,
     )
     truth.board_R, truth.board_t_m = _board_poses(config, cameras, truth, rng)
-    exposures = [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(config.exposures)]
+    exposures = exposure_ladder(config.exposures, config.dark_levels)
     unit = make_material(config.material, 4).unit
     footage = Footage(
         sensor=_sensor(width, height, config.cfa), cameras=cameras, flashes=flashes, holder=holder, led_target=LedTarget(),
@@ -465,6 +475,7 @@ class _Worker:
         gt = np.load(truth_path, mmap_mode="r+")
         gain = np.array(t.cameras[cam].gain_rgb)
         factors = np.empty((len(f.flashes), len(f.exposures)), dtype=np.float64)
+        reference = f.reference_level()
         written = 0
         for light in range(len(f.flashes)):
             if light % LIGHT_CHUNK == 0:
@@ -479,7 +490,8 @@ class _Worker:
             mosaic = mosaic_rgb(rel, f.sensor.cfa)
             for e, exp in enumerate(f.exposures):
                 rng = np.random.default_rng([cfg.seed, 23, step, light, cam, e])
-                jitter = 1.0 if e == 0 else 1.0 + rng.normal(0, t.exposure_jitter_sigma)
+                # the reference level's output is the flash's calibrated power; the others vary
+                jitter = 1.0 if e == reference else 1.0 + rng.normal(0, t.exposure_jitter_sigma)
                 factors[light, e] = exp.nominal_factor * jitter
                 dn = expose(mosaic * ELECTRONS_WHITE * exp.flash_power * jitter, exp.iso, f.sensor,
                             None if cfg.noise_free else rng)
@@ -627,7 +639,8 @@ def _write_truth(out: Path, footage: Footage, truth: Truth, config: SimConfig) -
         "format": "tvbtf-ground-truth", "format_version": 1, "config": asdict(config),
         "exposure": {"files": [f"exposure_S{s:02d}.npy" for s in range(len(footage.steps))],
                      "shape": "(cameras, flashes, exposure levels) float64: true exposure factor of each shot "
-                              "relative to level 0 (nominal factor times the flash's shot-to-shot jitter)"},
+                              "(nominal factor times the flash's shot-to-shot jitter; exact at the reference level, the one "
+                              "of nominal factor 1)"},
         "btf": {"files": [f"btf_S{s:02d}.npy" for s in range(len(footage.steps))],
                 "shape": "(cameras = views, flashes = lights, rows, columns, RGB) float32 reflectance factor",
                 "frame": "the sample frame of step 0; texel row 0 at the top; value at the true (view, light) "
