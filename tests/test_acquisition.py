@@ -237,6 +237,25 @@ def test_the_clipped_share_counts_every_sample_clipped_at_every_level(footage_co
     top = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[:len(clipped["worst"])]
     assert [(w["step"], w["view"], w["light"]) for w in clipped["worst"]] == [k for k, n in top if n]
     assert (clipped["worst"][0]["step"], clipped["worst"][0]["view"], clipped["worst"][0]["light"]) == (0, 0, 7)
+    # a clipped texel carries the level its raw pixels saturated at, a lower bound far above
+    # what the rust reflects there (not the mean of usable neighbours, of which it has none)
+    burnt = read_rgba((rect / image_name(0, 0, 7)).read_bytes(), "x")
+    lost = burnt[:, :, 3] < 0.5
+    assert burnt[:, :, :3][lost].min() > 10 * burnt[:, :, :3][~lost].max()
+    # assemble keeps exactly these samples as its mask, which compress fills (censored EM)
+    import zarr
+
+    from tvbtf.compression.assemble import assemble
+
+    doc = assemble(rect, tmp_path / "m")
+    assert sum(doc["clipped_samples"]) == clipped["samples"]
+    n_l = len(index["lights"])
+    for s in range(len(index["time"]["steps"])):
+        mask = zarr.open_array(str(tmp_path / "m" / doc["clipped"][s]), mode="r")[:]
+        for v in range(len(index["views"])):
+            for l in range(n_l):
+                assert int(mask[:, v * n_l + l].sum()) == counts[(s, v, l)]
+    assert not mask.any()  # the last step: rust, nothing clipped (the burnt shot is in step 0)
 
 
 def test_too_many_refused_cameras_stop_the_dataset(footage_copy, tmp_path):

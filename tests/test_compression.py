@@ -303,3 +303,57 @@ def test_area_average_weights_resample_the_bilinear_truth():
         basis[np.arange(len(x)), i0 % n_in] += 1 - f
         basis[np.arange(len(x)), (i0 + 1) % n_in] += f
         np.testing.assert_allclose(basis.reshape(n_out, 999, n_in).mean(axis=1), w, atol=1e-5)
+
+
+def _clipped_low_rank(tmp_path, rows=600, cols=40, rank=3, seed=0):
+    """A non-negative rank-3 matrix whose brightest samples in five columns are clipped: the
+    matrix records them at the clip level (a lower bound) and the mask marks them."""
+    import zarr
+
+    rng = np.random.default_rng(seed)
+    truth = rng.gamma(2.0, 1.0, (rows, rank)) @ rng.gamma(2.0, 1.0, (rank, cols))
+    mask = np.zeros((rows, cols), bool)
+    for j in (3, 11, 17, 25, 31):
+        cap = np.percentile(truth[:, j], 90)
+        mask[:, j] = truth[:, j] > cap
+    recorded = np.where(mask, np.minimum(truth, np.array([np.percentile(truth[:, j], 90) for j in range(cols)])),
+                        truth).astype(np.float32)
+    matrix = zarr.create_array(store=str(tmp_path / "m.zarr"), shape=(rows, cols), chunks=(128, cols),
+                               dtype="float32", compressors=None)
+    matrix[:] = recorded
+    stored = zarr.create_array(store=str(tmp_path / "mask.zarr"), shape=(rows, cols), chunks=(128, cols),
+                               dtype="bool", fill_value=False, compressors=None)
+    stored[:] = mask
+    return truth, recorded, mask
+
+
+@pytest.mark.parametrize("method", ["gram", "subspace"])
+def test_clipped_samples_are_filled_as_missing_not_taken_as_measured(tmp_path, method):
+    """Censored EM imputation (compress with a clipped-sample mask): a rank-3 matrix with 10 % of
+    five columns clipped at the column's 90th percentile. The plain PCA reconstructs the clip
+    level there; the filled one the true values, which the other columns determine."""
+    from tvbtf.compression.compress import FILL_ROUNDS, _pca_filling_clipped
+
+    truth, recorded, mask = _clipped_low_rank(tmp_path)
+    rows = truth.shape[0]
+    sums = recorded.astype(np.float64).sum(axis=0)
+    energy = (recorded.astype(np.float64) ** 2).sum(axis=0)
+    plain = run_pca(RowBlocks(recorded, sums / rows, 128), 3, method)
+    plain_recon = sums / rows + (plain.U * plain.S) @ plain.V.T
+    result, mean, total, report = _pca_filling_clipped(tmp_path / "m.zarr", tmp_path / "mask.zarr", sums, energy, 3,
+                                                       method, 3, 128, "cpu", None)
+    recon = mean + (result.U * result.S) @ result.V.T
+    shortfall = np.sqrt(np.mean((truth - recorded)[mask] ** 2))
+    plain_error = np.sqrt(np.mean((plain_recon - truth)[mask] ** 2)) / shortfall
+    filled_error = np.sqrt(np.mean((recon - truth)[mask] ** 2)) / shortfall
+    # measured on seeds 0-5 (both methods alike): plain 0.50-0.57 of the shortfall below the
+    # truth, filled 0.0035-0.0078 after 10-12 rounds
+    assert plain_error > 0.3, plain_error
+    assert filled_error < 0.03, filled_error
+    assert 1 < report["rounds"] <= FILL_ROUNDS and report["last_change"] < 1e-2
+    # the mean and energy are those of the filled matrix, as the package and its errors need
+    filled = np.where(mask, recon, recorded)
+    np.testing.assert_allclose(mean, filled.mean(axis=0), rtol=1e-3)
+    assert total == pytest.approx(float((filled ** 2).sum()), rel=1e-3)
+    # the measured samples are still reproduced
+    assert np.abs(recon - truth)[~mask].max() < 1e-2 * truth.max()

@@ -80,3 +80,29 @@ def test_calibration_json_refuses_a_bad_measured_table(tmp_path):
     path.write_text(json.dumps(doc))
     with pytest.raises(TvbtfError, match="measured_factors"):
         load_calibration(path)
+
+
+def test_exposure_factors_are_chained_from_the_reference_level():
+    """A ladder with a dark level below full flash power (factor 0.25): factors are measured
+    both ways from the level of nominal factor 1, which keeps it, so HDR values stay in DN at
+    factor 1 whatever levels are added below; the dark level alone holds the highlight."""
+    from tvbtf.acquisition.footage import Sensor, reference_level
+    from tvbtf.acquisition.hdr import clip_threshold, measure_exposure_factors, merge_bracket
+
+    sensor = Sensor(64, 48)
+    nominal = np.array([0.25, 1.0, 4.0, 16.0])
+    true = np.array([0.2575, 1.0, 3.92, 16.32])  # each level off its nominal factor, as flashes are
+    assert reference_level(nominal) == 1 and reference_level([1.0, 4.0]) == 0 and reference_level([2.0, 8.0]) == 0
+    signal = np.full((48, 64), 150.0)  # DN at factor 1
+    signal[:8, :8] = 30000.0  # a highlight: clipped at factor 1 and above, not at 0.25
+    region = np.zeros((48, 64), bool)
+    region[20:40, 20:40] = True
+    span = sensor.white_level - sensor.black_level
+    levels = [np.minimum(signal * f, span).astype(np.float64) for f in true]
+    factors = measure_exposure_factors(levels, sensor, [region], nominal)
+    np.testing.assert_allclose(factors, true, rtol=1e-12)
+    assert factors[1] == 1.0
+    merged = merge_bracket(levels, sensor, factors)
+    assert merged.usable.all()
+    np.testing.assert_allclose(merged.mosaic, signal, rtol=1e-6)
+    assert (levels[1][:8, :8] >= clip_threshold(sensor)).all()

@@ -158,8 +158,9 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         held = (QUEUE_IMAGES + 1) * texels * 4 * 4 * 2 + 3 * CHUNK_BYTES + len(CHANNELS) * ENERGY_ROWS * 1024 * 8
         free = buffer_bytes(memory_budget, budget_scope, held, 2 * per_image, f"assembling {r} x {r} images")
         # zarr encodes all chunks of a channel's column block at once (measured: about two
-        # copies of that channel's part of the block), so the block gets 3/5 of what is free
-        buffer = int(free * 3 / 5)
+        # copies of that channel's part of the block), so the block gets 3/5 of what is free,
+        # less its mask of clipped samples (a byte per sample against the block's 12)
+        buffer = int(free * 3 / 5 * 12 / 13)
     cols, rows = plan_blocks(texels, columns, buffer)
     settings = {"rectified": str(root.resolve()), "block_columns": cols, "chunk_rows": rows}
     (out / PROGRESS_DIR).mkdir(parents=True, exist_ok=True)
@@ -194,7 +195,7 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
             masks = zarr.open_array(str(mask_path), mode="r+")
         else:
             masks = zarr.create_array(store=str(mask_path), shape=(texels, columns), chunks=(rows, cols),
-                                      dtype="bool", fill_value=False, overwrite=True)
+                                      dtype="bool", fill_value=False, compressors=None, overwrite=True)
             _fsync_files(mask_path, ["zarr.json"])
         for b, (j0, j1) in enumerate(blocks):
             record = out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json"

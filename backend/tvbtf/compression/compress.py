@@ -96,7 +96,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
             check_matrix(root / name, rows, n_v * n_l)
     if memory_budget is not None:
         block_rows = plan_row_blocks(rows, n_v * n_l, len(doc["matrices"]), components, method, device,
-                                     memory_budget, budget_scope)
+                                     memory_budget, budget_scope, filling=any(doc.get("clipped_samples", ())))
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
@@ -190,7 +190,7 @@ def _pca_filling_clipped(path, mask, sums, energy, components, method, passes, b
         all_passes += src.passes
         if change < FILL_TOLERANCE:
             break
-        fill = Fill(str(mask), result.U, result.S[:, None] * result.V.T.astype(np.float64), mean.astype(np.float64))
+        fill = Fill(str(mask), result.U, (result.S[:, None] * result.V.T).astype(np.float32), mean.astype(np.float32))
     return result, mean, total, {"rounds": rounds, "passes": all_passes, "excess_over_bounds": excess,
                                  "filled_norm": fill_norm, "last_change": change}
 
@@ -235,20 +235,26 @@ def check_mask(path, rows: int, cols: int) -> None:
         array = zarr.open_array(str(path), mode="r")
     except Exception as e:  # zarr raises several types for a malformed zarr.json
         raise TvbtfError(path / "zarr.json", f"is not a readable zarr array ({type(e).__name__}: {e})") from None
-    if array.shape != (rows, cols) or array.dtype != np.bool_:
+    if array.shape != (rows, cols) or array.dtype != np.bool_ or array.compressors:
         raise TvbtfError(path, f"is a {array.dtype} {'x'.join(map(str, array.shape))} array, matrices.json says "
-                               f"a bool {rows}x{cols} mask of the clipped samples")
+                               f"a bool {rows}x{cols} mask of the clipped samples, stored uncompressed")
+    size = int(np.prod(array.chunks))
+    for chunk in (path / "c").rglob("*"):
+        if chunk.is_file() and chunk.stat().st_size != size:
+            raise TvbtfError(chunk, f"holds {chunk.stat().st_size} bytes, a chunk of this mask holds {size}")
 
 
 def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: str, device: str,
-                    memory_budget: int, budget_scope: str) -> int:
+                    memory_budget: int, budget_scope: str, filling: bool = False) -> int:
     """Rows per block so that compression stays within the budget (see compress_matrices).
 
     Counted: the factors of every step and channel, held until the package is written; the
     method's own matrices (for subspace iteration the basis, its update and QR workspace on
     the columns, and the projection Y = C Q with its float64 copies on the rows; for the Gram
     method the Gram matrix, its eigenvectors and workspace); per block row the block as read
-    and centred (two float32 copies), and the chunk zarr decodes on the way."""
+    and centred (two float32 copies), and the chunk zarr decodes on the way. When clipped
+    samples are filled (`filling`): the previous round's factors, and per block row the filled
+    copy and the mask."""
     from .assemble import CHUNK_BYTES
     from .memory import buffer_bytes
     from .pca import choose_method
@@ -266,6 +272,9 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
     else:
         factors = 6 * cols * k * 8 + rows * k * (4 + 8 + 8) + rows * c * 8
     per_row = cols * 4 * 2 + k * 8
+    if filling:
+        factors += (rows + cols) * c * 4 + cols * 4
+        per_row += cols * (4 + 1)
     least = per_row * min(rows, 64)
     free = buffer_bytes(memory_budget, budget_scope, results + factors + 2 * CHUNK_BYTES, least,
                         f"compressing {steps} x 3 matrices of {rows} x {cols} into {c} components ({method})")

@@ -48,6 +48,9 @@ def _block(source, r0: int, r1: int, combine) -> np.ndarray:
     return sum(w * np.asarray(_open(src)[r0:r1]) for w, src in zip(combine, source))
 
 
+FILL_ROWS = 64
+
+
 @dataclass
 class Fill:
     """Samples that are not measurements but lower bounds (clipped at every exposure level):
@@ -70,11 +73,13 @@ def _apply_fill(data: np.ndarray, part, r0: int, r1: int) -> tuple[np.ndarray, n
     mask = np.asarray(_open(mask_path)[r0:r1], dtype=bool)
     if U_b is None or not mask.any():
         return data, mask
-    rows = np.flatnonzero(mask.any(axis=1))  # the reconstruction only where it is needed
-    recon = mean[None, :] + U_b[rows].astype(np.float64) @ SVt
     out = data.copy()
-    sub = out[rows]
-    out[rows] = np.where(mask[rows], np.maximum(sub, recon), sub)
+    rows = np.flatnonzero(mask.any(axis=1))  # the reconstruction only where it is needed,
+    for i in range(0, len(rows), FILL_ROWS):  # a few rows at a time (bounded temporaries)
+        sel = rows[i:i + FILL_ROWS]
+        recon = mean[None, :] + U_b[sel] @ SVt
+        sub = out[sel]
+        out[sel] = np.where(mask[sel], np.maximum(sub, recon), sub)
     return out, mask
 
 
@@ -94,10 +99,15 @@ def _fill_statistics(source, fill, r0, r1):
     of their excess over the recorded bound and of their values (float64)."""
     raw = np.ascontiguousarray(_block(source, r0, r1, None), dtype=np.float32)
     data, mask = _apply_fill(raw, fill, r0, r1)
-    excess = (data - raw)[mask].astype(np.float64)
-    values = data[mask].astype(np.float64)
-    wide = data.astype(np.float64)
-    return [wide.sum(axis=0), np.einsum("ij,ij->j", wide, wide), np.array(excess @ excess), np.array(values @ values)]
+    sums, energy, excess2, values2 = np.zeros(data.shape[1]), np.zeros(data.shape[1]), 0.0, 0.0
+    for i in range(0, data.shape[0], FILL_ROWS):  # float64 a few rows at a time
+        part, m = data[i:i + FILL_ROWS].astype(np.float64), mask[i:i + FILL_ROWS]
+        sums += part.sum(axis=0)
+        energy += np.einsum("ij,ij->j", part, part)
+        excess = part[m] - raw[i:i + FILL_ROWS][m]
+        excess2 += float(excess @ excess)
+        values2 += float(part[m] @ part[m])
+    return [sums, energy, np.array(excess2), np.array(values2)]
 
 
 class RowBlocks:
