@@ -204,15 +204,19 @@ def test_process_end_to_end(moving_sample_footage, tmp_path, tvbtf_cli):
     report = json.loads(proc.stdout)
     work = Path(report["work"])
     vs_rect = evaluate_package(out, work / "rectified")
-    # against the truth over what the capture could measure: car paint's clear coat at its 75
-    # degree mirror directions reads ~67 x white, clipped at every level (docs/rectified-format.md)
-    vs_truth = evaluate_package(out, footage, unclipped_in=work / "rectified")
+    # car paint's clear coat at its mirror directions reads ~70 x white: the default ladder's
+    # dark level (a quarter of the flash power) holds it, so the truth is met over every texel
+    vs_truth = evaluate_package(out, footage)
+    assert report["clipped_share"] == 0.0
     for st in vs_rect["steps"]:
         assert min(st["psnr_db"].values()) >= 40.0, st
         assert max(st["rel_rmse"].values()) < 0.02, st
     assert vs_rect["compression_ratio_raw"] > 100
     for st in vs_truth["steps"]:
         assert min(st["psnr_db"].values()) >= 35.0, st
+        # issue 18's bound; measured 1.3-2.4 % here (seed 0, 16 texels), 5.7-9.7 % at 32 texels
+        # and 5 steps (docs/rectified-format.md)
+        assert max(st["rel_rmse"].values()) < 0.10, st
     # resuming: every stage is done, a rerun only recompresses
     again = json.loads(tvbtf_cli("process", footage, out, "--resolution", "16", "--components", "32", "--json",
                                  "--overwrite", check=True).stdout)
