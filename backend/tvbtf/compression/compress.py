@@ -173,7 +173,9 @@ def _pca_filling_clipped(path, mask, sums, energy, components, method, passes, b
     its column mean, the filled matrix's energy and a report of the fill."""
     from .pca import Fill, RowBlocks, run_pca
 
-    rows = int(np.asarray(_zarr_shape(path))[0])
+    import zarr
+
+    rows = zarr.open_array(str(path), mode="r").shape[0]
     mean, total = sums / rows, float(energy.sum())
     fill, previous, change, all_passes = Fill(str(mask)), 0.0, np.inf, 0
     excess = fill_norm = 0.0
@@ -193,12 +195,6 @@ def _pca_filling_clipped(path, mask, sums, energy, components, method, passes, b
         fill = Fill(str(mask), result.U, (result.S[:, None] * result.V.T).astype(np.float32), mean.astype(np.float32))
     return result, mean, total, {"rounds": rounds, "passes": all_passes, "excess_over_bounds": excess,
                                  "filled_norm": fill_norm, "last_change": change}
-
-
-def _zarr_shape(path):
-    import zarr
-
-    return zarr.open_array(str(path), mode="r").shape
 
 
 def check_matrix(path, rows: int, cols: int) -> None:
