@@ -121,6 +121,8 @@ def test_bonn_round_trip_through_the_cli(tvbtf_cli, random_zip, tmp_path):
     (["simulate", "OUT", "--zoom-steps", "0.5,2"], "--zoom-steps: '0.5,2' must increase strictly"),
     (["simulate", "OUT", "--raw", "jpg"], "--raw: 'jpg' is not one of"),
     (["simulate", "PKG"], "exists and is not a folder"),
+    (["simulate", "OUT", "--effect", "flash_offset=10"], "--effect: 'flash_offset=10' is not NAME=VALUE"),
+    (["simulate", "OUT", "--no-effects", "--effect", "beam_exponent=-2"], "--effect: 'beam_exponent=-2': the value"),
     (["convert", "PKG", "NOWHERE/x.tvbtf"], "output folder does not exist"),
 ])
 def test_bad_input_gives_one_line_and_exit_2(tvbtf_cli, random_zip, tmp_path, args, needle):

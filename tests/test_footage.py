@@ -48,7 +48,22 @@ CASES = {
     "calibration file escapes": (lambda d: d["calibration"]["shots"][0].update(file="../x.dng"),
                                  "calibration.shots[0].file: '../x.dng' must be a plain relative path"),
     "missing dome": (lambda d: d.pop("dome"), "dome: missing"),
+    # the simulator states a 40 mm mount above the lens: one in millimetres puts the flash metres off
+    "flash offset in mm": (lambda d: d["dome"]["cameras"][4].update(flash_offset_m=[0, -40, 0]),
+                           "dome.cameras[4].flash_offset_m: puts flash 4"),
+    "flash offset of 2": (lambda d: d["dome"]["cameras"][4].update(flash_offset_m=[0, -0.04]),
+                          "dome.cameras[4].flash_offset_m: must be a list of 3 numbers"),
 }
+
+
+def test_a_dome_without_flash_offsets_loads_as_before(footage_json):
+    """footage.json written before the flash offset existed (or a dome whose flashes sit at their
+    cameras) leaves it out: the cameras then carry none."""
+    def drop(d):
+        for cam in d["dome"]["cameras"]:
+            cam.pop("flash_offset_m")
+    _edit(footage_json, drop)
+    assert all(c.flash_offset_m is None for c in load_footage(footage_json).cameras)
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

@@ -129,6 +129,10 @@ def test_shot_equals_ground_truth_within_noise(fg, step, light, cam):
         spread = np.maximum(spread, np.abs(mid - btf).max(axis=1))
     flash = np.array(gt.truth.flash_position_m[light])
     falloff = 0.65 ** 2 / np.sum((flash - world) ** 2, axis=1)
+    if gt.truth.beam_exponent > 0:  # the flash's output falls off its axis as cos^n
+        to_flash = flash - world
+        cos_axis = -(to_flash @ np.array(gt.truth.flash_axis[light])) / np.linalg.norm(to_flash, axis=1)
+        falloff *= np.clip(cos_axis, 0, 1) ** gt.truth.beam_exponent
     bayer = np.zeros((f.sensor.height, f.sensor.width), int)
     bayer[0::2, 1::2] = bayer[1::2, 0::2] = 1
     bayer[1::2, 1::2] = 2
@@ -154,14 +158,16 @@ def test_shot_equals_ground_truth_within_noise(fg, step, light, cam):
 
 @pytest.mark.parametrize("step,light,cam", [(0, 0, 0), (1, 12, 3), (2, 20, 14)])
 def test_holder_pixels_equal_their_albedo_model_within_noise(fg, step, light, cam):
-    """Frame, markers and reflectance targets: albedo * cos(theta_light) * falloff, through the true
-    calibration, away from edges (where a pixel straddles two albedos)."""
-    from tvbtf.simulation.simulate import HolderScene
+    """Frame, markers and reflectance targets: albedo * cos(theta_light) * falloff (times the
+    flash's beam), through the true calibration, away from edges (where a pixel straddles two
+    albedos). The holder is the one made (true target albedos, printed markers), which
+    test_printed_holder checks against the model."""
+    from tvbtf.simulation.simulate import printed_holder
 
     f, gt = fg
     ct = gt.truth.cameras[cam]
     geo = gt.geometry(step)
-    scene = HolderScene(f.holder)
+    scene = printed_holder(f.holder, gt.truth)
     h, w = f.sensor.height, f.sensor.width
     ys, xs = np.mgrid[0:h, 0:w]
     centres = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
@@ -181,6 +187,9 @@ def test_holder_pixels_equal_their_albedo_model_within_noise(fg, step, light, ca
     d2 = np.sum(to_flash ** 2, axis=1)
     cos_l = to_flash @ geo.holder_R[:, 2] / np.sqrt(d2)
     relative = albedos[0] * cos_l * 0.65 ** 2 / d2
+    if gt.truth.beam_exponent > 0:
+        cos_axis = -(to_flash @ np.array(gt.truth.flash_axis[light])) / np.sqrt(d2)
+        relative *= np.clip(cos_axis, 0, 1) ** gt.truth.beam_exponent
     bayer = np.zeros((h, w), int)
     bayer[0::2, 1::2] = bayer[1::2, 0::2] = 1
     bayer[1::2, 1::2] = 2
@@ -306,3 +315,58 @@ def test_pixels_integrate_sharp_edges_over_their_area():
         assert abs(img.sum() - np.pi * 3.1 ** 2) < 0.15
         centroid = np.array([(img * xs).sum(), (img * ys).sum()]) / img.sum()
         assert np.abs(centroid - [cx, cy]).max() < 0.02, centroid  # jittered samples: ~0.01 px of noise
+
+
+def test_printed_holder_differs_from_the_model_as_configured():
+    """The holder the simulator renders is the one made, not the pipeline's model: each target's
+    albedo off its datasheet's within +-target_albedo_error (and not all on it), the markers'
+    contrast scaled about their mid grey, their printed edges a Gaussian blur of sigma
+    print_blur_mm (the albedo half-way at the edge, 84 % of the way one sigma in); the frame's
+    cut edges stay sharp. With every effect off the renderer is the model itself."""
+    from scipy.stats import norm
+
+    from tvbtf.acquisition.holder import HolderScene
+    from tvbtf.simulation.simulate import SimConfig, build_dome, printed_holder
+
+    config = SimConfig(seed=3)
+    footage, truth = build_dome(config)
+    nominal = np.array([t.albedo for t in footage.holder.targets])
+    ratio = np.array(truth.target_albedo) / nominal
+    assert (np.abs(ratio - 1) <= config.target_albedo_error).all() and (np.abs(ratio - 1) > 1e-4).any()
+    holder = footage.holder
+    scene = printed_holder(holder, truth)
+    marker = holder.markers[0]
+    # along y through the marker's centre row, across its left edge (frame -> the black border)
+    edge_x = marker.centre_mm[0] - holder.marker_size_mm / 2
+    sigma = config.print_blur_mm
+    xs = edge_x + np.array([-6, -1, 0, 1, 6]) * sigma
+    albedo, _ = scene.albedo(np.stack([xs, np.full(5, marker.centre_mm[1])], 1))
+    mid, half = (holder.marker_white + holder.marker_black) / 2, (holder.marker_white - holder.marker_black) / 2
+    black = mid - config.print_contrast * half
+    expected = holder.frame_albedo + (black - holder.frame_albedo) * norm.cdf((xs - edge_x) / sigma)
+    np.testing.assert_allclose(albedo, expected, atol=2e-3)
+    assert albedo[-1] == pytest.approx(black, abs=1e-6) and albedo[0] == pytest.approx(holder.frame_albedo, abs=1e-6)
+    # the frame's outer edge is cut, not printed: sharp
+    outer = holder.extent_mm / 2
+    a, _ = scene.albedo(np.array([[outer - 0.01, 0.0], [outer + 0.01, 0.0]]))
+    assert a[0] == holder.frame_albedo and a[1] == 0.0
+    # every effect off: the model's own albedos, flashes at their cameras, OpenCV's 5 terms
+    off_footage, off_truth = build_dome(config.without_effects())
+    assert type(printed_holder(holder, off_truth)) is HolderScene
+    assert off_truth.target_albedo == list(nominal) and off_truth.beam_exponent == 0
+    assert all(c.flash_offset_m is None and len(ct.dist) == 5 for c, ct in zip(off_footage.cameras, off_truth.cameras))
+    assert all(np.allclose(f.position_m, c.position_m) for f, c in zip(off_footage.flashes, off_footage.cameras))
+
+
+def test_effects_are_set_by_name_and_refused_when_unknown():
+    from tvbtf.format.errors import TvbtfError
+    from tvbtf.simulation.simulate import EFFECTS_OFF, SimConfig, apply_effects
+
+    config = apply_effects(SimConfig(), ["beam_exponent=5", "k3_sigma=0"])
+    assert config.beam_exponent == 5 and config.k3_sigma == 0 and config.flash_offset_mm == 40
+    config = apply_effects(SimConfig(), ["flash_offset_mm=25"], none=True)
+    assert config.flash_offset_mm == 25 and all(getattr(config, k) == v for k, v in EFFECTS_OFF.items()
+                                                  if k != "flash_offset_mm")
+    for bad in ("beam=3", "beam_exponent", "beam_exponent=x", "beam_exponent=-1"):
+        with pytest.raises(TvbtfError, match="--effect"):
+            apply_effects(SimConfig(), [bad])

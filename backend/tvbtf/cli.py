@@ -257,6 +257,11 @@ def simulate(
     poses: int = typer.Option(10, min=3, max=50, help="LED-target poses per camera and zoom step."),
     zoom_steps: str = typer.Option("0.25,1", help="Calibration zoom steps as focal multipliers, ending at the "
                                                   "measurement zoom 1 (a wide step pins down the principal point)."),
+    effect: list[str] = typer.Option([], help="Set one effect the pipeline does not share, NAME=VALUE "
+                                              "(repeatable; names and defaults in docs/footage-format.md), "
+                                              "e.g. --effect flash_offset_mm=0."),
+    no_effects: bool = typer.Option(False, "--no-effects", help="Turn every such effect off (then --effect "
+                                                               "turns single ones on)."),
     workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
     overwrite: bool = typer.Option(False, help="Replace finished footage in OUT."),
 ):
@@ -271,7 +276,7 @@ def simulate(
     from .common.directions import DOME_SUBSETS
     from .acquisition.footage import RAW_FORMATS
     from .simulation.materials import MATERIALS
-    from .simulation.simulate import SimConfig, simulate as run
+    from .simulation.simulate import SimConfig, apply_effects, simulate as run
 
     if material not in MATERIALS:
         raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
@@ -301,6 +306,7 @@ def simulate(
                        seed=seed, image_width=width, image_height=height, holder_shift_mm=holder_shift,
                        holder_rotation_deg=holder_rotation, sample_shift_mm=sample_shift,
                        sample_rotation_deg=sample_rotation, calibration_poses=poses, zoom_steps=zooms, workers=workers)
+    config = apply_effects(config, effect, no_effects)
     columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("camera tasks"),
                TimeRemainingColumn())
     with Progress(*columns, console=_console(), transient=True) as progress:

@@ -78,6 +78,14 @@ class Calibration:
     generator: str = ""
     measured: np.ndarray | None = None  # per-pair factors from each shot's targets alone
     model: str = "per-pair"  # "separable" (camera gain x flash output) or "per-pair"
+    # (flashes, 3) beam pattern (a, bx, by) per flash, see beam_at; None: every flash even
+    flash_beam: np.ndarray | None = None
+
+    def beam_at(self, light: int, points_mm: np.ndarray) -> np.ndarray:
+        """(...) the flash's relative output toward dome-frame points (..., 2) mm, 1 at the sample centre."""
+        if self.flash_beam is None:
+            return np.ones(points_mm.shape[:-1])
+        return beam_pattern(self.flash_beam[light], points_mm)
 
     def to_dict(self) -> dict:
         return {
@@ -94,6 +102,8 @@ class Calibration:
                 **({"measured_factors": self.measured.tolist(), **separable_residual(self.measured, self.radiometric)}
                    if self.measured is not None else {}),
             },
+            **({"flash_beam": {"meaning": BEAM_MEANING, "coefficients": self.flash_beam.tolist()}}
+               if self.flash_beam is not None else {}),
         }
 
     def save(self, path: Path) -> None:
@@ -122,9 +132,17 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     measured = None if measured is None else np.asarray(measured, dtype=np.float64)
     if measured is not None and (measured.shape != radiometric.shape or not np.isfinite(measured).all()):
         raise TvbtfError(path, "radiometric.measured_factors has the wrong shape or non-finite values")
+    beam = d.get("flash_beam")  # calibrations before the beam pattern have none: every flash even
+    if beam is not None:
+        try:
+            beam = np.asarray(beam["coefficients"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise TvbtfError(path, "flash_beam has no numeric coefficients") from None
+        if beam.shape != (len(d["flash_positions_m"]), 3) or not np.isfinite(beam).all():
+            raise TvbtfError(path, f"flash_beam.coefficients must be (flashes, 3) finite numbers, not {beam.shape}")
     return Calibration(cams, radiometric, np.asarray(d["flash_positions_m"], dtype=np.float64),
                        float(d["reference_distance_m"]), d.get("generator", ""), measured,
-                       d["radiometric"].get("model", "per-pair"))
+                       d["radiometric"].get("model", "per-pair"), beam)
 
 
 def load_calibration_of(footage: Footage, path: str | os.PathLike) -> Calibration:
@@ -328,24 +346,89 @@ def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.n
     return out, factors
 
 
-def radiometric_factors(footage: Footage, cam: int, cal: CameraCalibration, flash_positions: np.ndarray,
-                        step: int = 0) -> np.ndarray:
-    """(flashes, 3) factors F so that a Lambertian of albedo a reads F * a * cos * falloff."""
+BEAM_MEANING = ("per flash (a, bx, by): its output toward a dome-frame point (x, y) mm of the holder plane, "
+                "relative to its output toward the sample centre, is exp(a (x^2 + y^2) + bx x + by y); fitted on the bare "
+                "frame of every camera's step-0 shots (median over cameras)")
+MIN_BEAM_TILES = 8  # frame tiles a shot needs for its own fit of the beam
+
+
+def beam_pattern(coefficients, points_mm: np.ndarray) -> np.ndarray:
+    """(...) exp(a (x^2 + y^2) + bx x + by y) at points (..., 2) mm: a flash's output off its
+    axis (cos^n of the angle from an axis that meets the holder near the sample centre is this,
+    to second order in the angle), 1 at the sample centre."""
+    a, bx, by = coefficients
+    x, y = points_mm[..., 0], points_mm[..., 1]
+    return np.exp(a * (x * x + y * y) + bx * x + by * y)
+
+
+def fit_beam(readings: np.ndarray, centres_mm: np.ndarray, shade: np.ndarray) -> np.ndarray:
+    """(a, bx, by) of one shot's beam from the bare frame's tiles: (N, 3) reference DN, (N, 2)
+    tile centres, (N,) cos * falloff there (the frame's albedo is even, so what is left of the
+    luminance is the beam). NaN where too few tiles are readable."""
+    lum = readings.mean(axis=1)
+    ok = np.isfinite(lum) & (lum > 0) & (shade > 0)
+    if ok.sum() < MIN_BEAM_TILES:
+        return np.full(3, np.nan)
+    x, y = centres_mm[ok, 0], centres_mm[ok, 1]
+    A = np.stack([np.ones_like(x), x * x + y * y, x, y], 1)
+    coef, *_ = np.linalg.lstsq(A, np.log(lum[ok] / shade[ok]), rcond=None)
+    return coef[1:]
+
+
+def radiometric_readings(footage: Footage, cam: int, cal: CameraCalibration, step: int = 0):
+    """One camera's step-0 readings under every flash: (flashes, targets, 3) and (flashes,
+    tiles, 3) mean reference DN of the reflectance targets and of the bare frame's tiles."""
     K, dist, R, t = cal.matrices()
     H = holder_homography(K, R, t)
     masks = target_mask(footage, H, K, dist)
-    regions = exposure_regions(footage, H, K, dist)
+    tiles = _rect_masks(footage, H, K, dist, footage.holder.frame_tiles_mm())
+    regions = [np.flatnonzero(m) for m in masks + tiles]
+    targets = np.zeros((len(footage.flashes), len(masks), 3))
+    frame = np.zeros((len(footage.flashes), len(tiles), 3))
+    for light in range(len(footage.flashes)):
+        readings, _ = target_readings(footage, read_bracket(footage, step, light, cam), masks + tiles, regions)
+        targets[light], frame[light] = readings[:len(masks)], readings[len(masks):]
+        if np.isfinite(targets[light]).all(axis=1).sum() < 2:
+            raise TvbtfError(footage.shot_path(step, light, cam, 0), "fewer than two reflectance targets are readable")
+    return targets, frame
+
+
+def _shade_at(footage: Footage, flash_pos: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
+    """cos(theta_light) * falloff at dome-frame holder points (N, 2) mm."""
+    v = flash_pos - np.concatenate([points_mm / 1000.0, np.zeros((len(points_mm), 1))], 1)
+    d2 = np.sum(v * v, axis=1)
+    return np.clip(v[:, 2] / np.sqrt(d2), 0, None) * footage.dome_radius_m ** 2 / d2
+
+
+def flash_beams(footage: Footage, frame: dict, flash_positions: np.ndarray) -> np.ndarray:
+    """(flashes, 3) beam pattern per flash: each camera's shot fitted on its own (fit_beam),
+    then the median over cameras (a flash's beam is the same from every camera; the median
+    keeps a camera that saw the frame badly from pulling it)."""
+    tiles = np.array([((x0 + x1) / 2, (y0 + y1) / 2) for x0, y0, x1, y1 in footage.holder.frame_tiles_mm()])
+    if not len(tiles):
+        return np.zeros((len(footage.flashes), 3))
+    beams = np.zeros((len(footage.flashes), 3))
+    for light in range(len(footage.flashes)):
+        shade = _shade_at(footage, flash_positions[light], tiles)
+        fits = np.array([fit_beam(readings[light], tiles, shade) for readings in frame.values()])
+        fits = fits[np.isfinite(fits).all(axis=1)]
+        beams[light] = np.median(fits, axis=0) if len(fits) else 0.0
+    return beams
+
+
+def radiometric_factors(footage: Footage, targets: np.ndarray, flash_positions: np.ndarray,
+                        beams: np.ndarray | None = None) -> np.ndarray:
+    """(flashes, 3) factors F so that a Lambertian of albedo a at the sample centre reads
+    F * a * cos * falloff (times the flash's beam elsewhere), from one camera's target readings."""
     albedo = np.array([tg.albedo for tg in footage.holder.targets])
-    centres = np.array([[*tg.centre_mm, 0.0] for tg in footage.holder.targets]) / 1000.0
+    centres = np.array([tg.centre_mm for tg in footage.holder.targets], dtype=np.float64)
     out = np.zeros((len(footage.flashes), 3))
     for light in range(len(footage.flashes)):
-        readings, _ = target_readings(footage, read_bracket(footage, step, light, cam), masks, regions)
-        v = flash_positions[light] - centres
-        d2 = np.sum(v * v, axis=1)
-        g = albedo * np.clip(v[:, 2] / np.sqrt(d2), 0, None) * footage.dome_radius_m ** 2 / d2
+        g = albedo * _shade_at(footage, flash_positions[light], centres)
+        if beams is not None:
+            g = g * beam_pattern(beams[light], centres)
+        readings = targets[light]
         ok = np.isfinite(readings).all(axis=1)
-        if ok.sum() < 2:
-            raise TvbtfError(footage.shot_path(step, light, cam, 0), "fewer than two reflectance targets are readable")
         out[light] = (readings[ok] * g[ok, None]).sum(axis=0) / (g[ok] ** 2).sum()
     return out
 
@@ -413,9 +496,8 @@ def _geometric_task(cam: int):
 
 
 def _radiometric_task(args):
-    cam, cal_dict, flash_positions = args
-    cal = CameraCalibration(**cal_dict)
-    return cam, radiometric_factors(_FOOTAGE, cam, cal, np.asarray(flash_positions))
+    cam, cal_dict = args
+    return cam, radiometric_readings(_FOOTAGE, cam, CameraCalibration(**cal_dict))
 
 
 def _map(fn, items, workers: int, root: str, progress=None):
@@ -466,23 +548,35 @@ def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = No
                         "could not be calibrated", skip_bad)
     flash_positions = np.array([f.position_m for f in footage.flashes], dtype=np.float64)
     for cam in cams:
-        # a flash mounted on a camera sits where that camera's calibration puts it
         if not cam.refused:
-            flash = footage.cameras[cam.id].flash
-            if np.allclose(footage.flashes[flash].position_m, footage.cameras[cam.id].position_m, atol=1e-6):
-                flash_positions[flash] = cam.centre()
+            flash_positions[footage.cameras[cam.id].flash] = mounted_flash_position(footage, cam, flash_positions)
     radiometric = np.full((n, len(footage.flashes), 3), np.nan)
     good = [c for c in cams if not c.refused]
-    for cam, factors in _map(_radiometric_task, [(c.id, c.__dict__, flash_positions.tolist()) for c in good],
-                             workers, root, step):
-        radiometric[cam] = factors
+    readings = dict(_map(_radiometric_task, [(c.id, c.__dict__) for c in good], workers, root, step))
+    beams = flash_beams(footage, {cam: frame for cam, (_, frame) in readings.items()}, flash_positions)
+    for cam, (targets, _) in readings.items():
+        radiometric[cam] = radiometric_factors(footage, targets, flash_positions, beams)
     measured = np.nan_to_num(radiometric, nan=0.0)
     model = "per-pair" if per_pair else "separable"
     factors = measured if per_pair else separable_factors(measured)
     cal = Calibration(cams, factors, flash_positions, footage.dome_radius_m, f"tvbtf {__version__} calibrate",
-                      measured, model)
+                      measured, model, beams)
     cal.save(out)
     return cal
+
+
+def mounted_flash_position(footage: Footage, cam: CameraCalibration, nominal: np.ndarray) -> np.ndarray:
+    """Where the flash mounted with a calibrated camera sits: the calibrated pose carries the
+    mount's stated offset (footage.json's flash_offset_m, in the camera's frame), a flash at the
+    camera's own nominal position sits at the calibrated camera centre, and any other keeps its
+    nominal position (it is not on this camera)."""
+    nominal_cam = footage.cameras[cam.id]
+    flash = nominal_cam.flash
+    if nominal_cam.flash_offset_m is not None:
+        return cam.centre() + np.array(cam.R).T @ np.asarray(nominal_cam.flash_offset_m)
+    if np.allclose(footage.flashes[flash].position_m, nominal_cam.position_m, atol=1e-6):
+        return cam.centre()
+    return np.asarray(nominal[flash], dtype=np.float64)
 
 
 def calibration_summary(cal: Calibration) -> dict:

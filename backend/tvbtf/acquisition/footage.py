@@ -33,6 +33,9 @@ CFA_PATTERNS = ("RGGB", "BGGR", "GRBG", "GBRG")  # colours of the top-left 2 x 2
 ARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_6X6_50")
 MAX_IMAGE_SIDE = 16384
 MAX_CAMERAS = 4096
+# a camera's flash_offset_m and its flash's position_m may disagree by this much (a dome's
+# nominal drawing rounds positions; a wrong frame or unit is off by centimetres or more)
+FLASH_MOUNT_TOLERANCE_MM = 5.0
 
 
 @dataclass
@@ -62,6 +65,11 @@ class Camera:
     focal_px: float
     principal_px: tuple[float, float]
     flash: int  # id of the flash mounted with this camera
+    # where that flash sits in this camera's frame (x right, y down, z forward; metres), when it
+    # is mounted beside the lens: calibrate then places the flash at the calibrated camera pose
+    # plus this offset. Without it a flash at the camera's nominal position takes the calibrated
+    # camera centre, and any other flash keeps its nominal position.
+    flash_offset_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -436,6 +444,17 @@ def load_footage_dict(data: Any, source: str | os.PathLike) -> Footage:
             c.vec(c.get(cam, "position_m", where), 3, f"{where}.position_m"), R.tolist(),
             c.positive(c.get(cam, "focal_px", where), f"{where}.focal_px"),
             c.vec(c.get(cam, "principal_px", where), 2, f"{where}.principal_px"), flash))
+        if cam.get("flash_offset_m") is not None:
+            offset = c.vec(cam["flash_offset_m"], 3, f"{where}.flash_offset_m")
+            cameras[-1].flash_offset_m = offset
+            # the offset and the flash's nominal position describe one mount: refuse a dome file
+            # where they disagree (an offset in another frame or unit, or the wrong flash id)
+            mounted = np.asarray(cameras[-1].position_m) + R.T @ np.asarray(offset)
+            apart = 1000 * float(np.linalg.norm(mounted - np.asarray(flashes[flash].position_m)))
+            if apart > FLASH_MOUNT_TOLERANCE_MM:
+                c.fail(f"{where}.flash_offset_m", f"puts flash {flash} {apart:.1f} mm from its position_m (more than "
+                                                  f"{FLASH_MOUNT_TOLERANCE_MM:g} mm): the offset is in the camera's frame "
+                                                  f"(x right, y down, z forward), in metres")
 
     h = c.get(data, "holder", "", dict)
     markers = [Marker(c.get(m, "id", f"holder.markers[{i}]", int), c.vec(c.get(m, "centre_mm", f"holder.markers[{i}]"), 2,

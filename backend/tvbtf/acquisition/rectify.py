@@ -176,6 +176,7 @@ class StepCamera:
         ok = np.stack([cv2.remap(valid[:, :, c], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
                        for c in range(3)], -1).min(axis=-1)
         falloff = falloff_at(points_mm, self.calibration.flash_positions_m[light], self.calibration.reference_distance_m)
+        falloff = falloff * self.calibration.beam_at(light, points_mm)
         sampled = sampled / falloff[..., None]
         if supersample > 1:
             # a texel is the average of the surface it covers: box-filter the sub-texel samples

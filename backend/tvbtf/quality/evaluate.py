@@ -190,10 +190,34 @@ def calibration_from_truth(footage_dir) -> "Calibration":
     dn = (footage.sensor.white_level - footage.sensor.black_level) / FULL_WELL
     rad = np.array([ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
                     * np.array(t.flash_power)[:, None] * dn for ct in t.cameras])
-    return Calibration(cams, rad, np.array(flashes), footage.dome_radius_m, "ground truth")
+    beams = None
+    if t.flash_axis and t.beam_exponent > 0:
+        # the true beam in the calibration's model, fitted over the holder: the factor is the
+        # output toward the sample centre, the coefficients the shape around it
+        half = footage.holder.extent_mm / 2
+        gx, gy = np.meshgrid(np.linspace(-half, half, 15), np.linspace(-half, half, 15))
+        grid = np.stack([gx.ravel(), gy.ravel()], 1)
+        true = true_beams(t, geo, np.vstack([[0.0, 0.0], grid]))
+        rad = rad * true[None, :, :1]
+        A = np.stack([grid[:, 0] ** 2 + grid[:, 1] ** 2, grid[:, 0], grid[:, 1]], 1)
+        beams = np.linalg.lstsq(A, np.log(true[:, 1:] / true[:, :1]).T, rcond=None)[0].T
+    return Calibration(cams, rad, np.array(flashes), footage.dome_radius_m, "ground truth", flash_beam=beams)
 
 
 # ----------------------------------------------------------------------------- packages
+
+
+def true_beams(t, geo, points_mm: np.ndarray) -> np.ndarray:
+    """(flashes, N) the true flashes' relative output toward dome-frame holder points (N, 2) mm
+    (cos^n off each flash's axis; ones where the simulator had no beam pattern)."""
+    true_flash = (np.asarray(t.flash_position_m) - np.asarray(geo.holder_t)) @ np.asarray(geo.holder_R)
+    out = np.ones((len(true_flash), len(points_mm)))
+    if t.flash_axis and t.beam_exponent > 0:
+        points = np.concatenate([points_mm / 1000.0, np.zeros((len(points_mm), 1))], 1)
+        for light, (p, axis) in enumerate(zip(true_flash, np.asarray(t.flash_axis) @ np.asarray(geo.holder_R))):
+            to_flash = p - points
+            out[light] = np.clip(-(to_flash @ axis) / np.linalg.norm(to_flash, axis=1), 0, 1) ** t.beam_exponent
+    return out
 
 
 def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
@@ -204,7 +228,9 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
     true flash's output x cos x falloff, over a 5 x 5 grid of the sample window, per camera,
     flash and channel. radiometric_factor_rel_err_*: the bare factor against the true gain x
     output; it also carries the flash's distance error (2 x the focal length's), which the
-    falloff term takes back on the sample."""
+    falloff term takes back on the sample. The true reading includes the flash's beam pattern
+    where the simulator has one. flash_position_err_mm_max: calibrated against true flash
+    positions (the dome frame)."""
     from ..acquisition.calibrate import shading_function
     from ..acquisition.geometry import camera_centre
     from ..simulation.simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
@@ -222,6 +248,10 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
     eye = np.eye(3), np.zeros(3)
     shade = np.array([[shading_function(p, *eye, cal.reference_distance_m)(gx.ravel(), gy.ravel())
                        for p in positions] for positions in (cal.flash_positions_m, true_flash)])
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    shade[0] *= np.array([cal.beam_at(light, grid) for light in range(len(true_flash))])
+    shade[1] *= true_beams(t, geo, grid)
+    flash_err = np.linalg.norm(np.asarray(cal.flash_positions_m) - true_flash, axis=1) * 1000
     for c in cal.cameras:
         if c.refused:
             continue
@@ -242,6 +272,7 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
         read_err.extend(np.abs(ratio - 1).max(axis=1).ravel().tolist())
     return {"focal_rel_err_max": max(f_err), "principal_point_err_px_max": max(pp_err),
             "rotation_err_deg_max": max(rot_err), "position_err_mm_max": max(pos_err),
+            "flash_position_err_mm_max": float(flash_err.max()),
             "radiometric_rel_err_max": max(read_err), "radiometric_rel_err_median": float(np.median(read_err)),
             "radiometric_factor_rel_err_max": max(rad_err),
             "radiometric_factor_rel_err_median": float(np.median(rad_err))}

@@ -9,8 +9,10 @@ with the sample itself slightly moved in the holder after each aging step.
 Rendering model (docs/footage-format.md, "The simulator"): a pixel sees the holder plane
 through its true, distorted camera; the sample's radiance is the material's reflectance
 factor for the shot's (view, light) directions, bilinear between texel centres, times the
-flash's irradiance at that point (inverse square, its tint and power) over pi; Lambertian
-parts read albedo * cos(theta_light) likewise. Pixels integrate supersamples, and over
+flash's irradiance at that point (inverse square, its beam pattern, its tint and power) over
+pi; Lambertian parts read albedo * cos(theta_light) likewise. The holder rendered is the one
+made (true target albedos, printed markers), not the pipeline's model of it; SimConfig lists
+these effects the pipeline does not share. Pixels integrate supersamples, and over
 their whole area where a sharp edge (marker, target, LED) passes (integrate_pixels).
 
 Every shot is seeded by (seed, step, light, camera, exposure), so the output is the same
@@ -25,8 +27,10 @@ import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import scipy.sparse as sp
+from scipy.ndimage import map_coordinates
 
 from .. import __version__
 from ..common.atomic import atomic_file, fsync_tree, write_text_atomic
@@ -61,6 +65,12 @@ def exposure_ladder(levels: int, dark_levels: int = 1) -> list[Exposure]:
     return dark + [Exposure(iso=100.0 * 2 ** k, flash_power=float(2 ** k)) for k in range(levels)]
 
 
+# The SimConfig fields of the effects the pipeline does not share, at the value that turns each off.
+EFFECTS_OFF = {"flash_offset_mm": 0.0, "flash_mount_mm": 0.0, "principal_drift_px": 0.0, "k3_sigma": 0.0,
+               "prism_sigma": 0.0, "beam_exponent": 0.0, "beam_aim_deg": 0.0, "target_albedo_error": 0.0,
+               "print_contrast": 1.0, "print_blur_mm": 0.0}
+
+
 @dataclass
 class SimConfig:
     """Options of `tvbtf simulate` (see its --help)."""
@@ -82,16 +92,56 @@ class SimConfig:
     # between steps undoes it; 0.3 mm / 0.3 degrees is what a sample loose in its window moves
     sample_shift_mm: float = 0.3
     sample_rotation_deg: float = 0.3
+    # Effects of a real dome that the pipeline does not share (issue 18, item 3), each on at a
+    # realistic size (docs/footage-format.md); 0 turns one off, and all at 0 give the dome of the
+    # simulator before them, draw for draw (they take their own random stream).
+    flash_offset_mm: float = 40.0  # each flash this far above its lens; footage.json states the mount
+    flash_mount_mm: float = 1.0  # the true mount off that statement, sigma per axis
+    principal_drift_px: float = 3.0  # principal point moves between zoom steps, sigma per axis (on top of 0.3)
+    k3_sigma: float = 0.1  # sixth-order radial distortion term
+    prism_sigma: float = 5e-4  # thin-prism distortion terms s1..s4
+    beam_exponent: float = 3.0  # flash output falls as cos^n off the flash's axis (1 EV at 37.5 degrees)
+    beam_aim_deg: float = 1.0  # that axis off the camera's optical axis, sigma per axis
+    target_albedo_error: float = 0.01  # each target's albedo off its datasheet's, uniform within +-
+    print_contrast: float = 0.9  # the markers' printed contrast relative to the holder model's (1: as modelled)
+    print_blur_mm: float = 0.1  # their printed edges' blur, Gaussian sigma
     calibration_poses: int = 10
     zoom_steps: tuple[float, ...] = (0.25, 1.0)
     noise_free: bool = False  # for error budgets only: no shot, read or ADC noise
     supersample: int = 2
     workers: int = 0  # 0: all cores
 
+    def without_effects(self, keep: tuple[str, ...] = ()) -> "SimConfig":
+        """This configuration with every effect the pipeline does not share turned off, except `keep`."""
+        from dataclasses import replace
+
+        return replace(self, **{k: v for k, v in EFFECTS_OFF.items() if k not in keep})
+
     def image_size(self) -> tuple[int, int]:
         w = self.image_width or max(320, 6 * self.resolution)
         h = self.image_height or (w * 3 // 4)
         return w + (w % 2), h + (h % 2)
+
+
+def apply_effects(config: SimConfig, settings: list[str], none: bool = False) -> SimConfig:
+    """`config` with every effect off (`none`, the CLI's --no-effects), then each NAME=VALUE of
+    `settings` (--effect) applied."""
+    from dataclasses import replace
+
+    if none:
+        config = config.without_effects()
+    for item in settings:
+        name, sep, value = item.partition("=")
+        if name not in EFFECTS_OFF or not sep:
+            raise TvbtfError("--effect", f"{item!r} is not NAME=VALUE with NAME one of {', '.join(EFFECTS_OFF)}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise TvbtfError("--effect", f"{item!r}: {value!r} is not a number") from None
+        if not np.isfinite(number) or number < 0:
+            raise TvbtfError("--effect", f"{item!r}: the value must be a finite number >= 0")
+        config = replace(config, **{name: number})
+    return config
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -121,6 +171,13 @@ class Truth:
     board_R: list = field(default_factory=list)  # [camera][zoom][pose] board -> world
     board_t_m: list = field(default_factory=list)
     exposure_jitter_sigma: float = 0.02
+    # the effects the pipeline does not share (SimConfig): each flash's beam axis (world) and
+    # exponent, the targets' true albedos, the markers' printed contrast and blur
+    flash_axis: list = field(default_factory=list)
+    beam_exponent: float = 0.0
+    target_albedo: list = field(default_factory=list)
+    print_contrast: float = 1.0
+    print_blur_mm: float = 0.0
 
 
 def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
@@ -134,28 +191,43 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
     # Focal length so that the whole holder fits 90 % of the image height from the zenith.
     f_nom = 0.9 * height * radius / (holder.extent_mm / 1000.0)
     centre = ((width - 1) / 2.0, (height - 1) / 2.0)
-    cameras, flashes, truths, true_flashes = [], [], [], []
+    cameras, flashes, truths, true_flashes, flash_axes = [], [], [], [], []
     zooms = tuple(config.zoom_steps)
+    effects = np.random.default_rng([config.seed, 13])  # the effects' own stream (SimConfig)
+    # the flash above the lens: camera y points down the image
+    offset = np.array([0.0, -config.flash_offset_mm / 1000.0, 0.0])
     for i, d in enumerate(dirs.vectors):
         pos = radius * d
         R_nom = look_at(pos)
         cameras.append(Camera(i, (float(angles[i, 0]), float(angles[i, 1])), tuple(pos.tolist()), R_nom.tolist(),
-                              f_nom * zooms[-1], centre, flash=i))
-        flashes.append(Flash(i, tuple(pos.tolist())))
+                              f_nom * zooms[-1], centre, flash=i,
+                              flash_offset_m=tuple(offset.tolist()) if config.flash_offset_mm else None))
+        flashes.append(Flash(i, tuple((pos + R_nom.T @ offset).tolist())))
         true_pos = pos + rng.normal(0, 0.0015, 3)
-        true_flashes.append(true_pos.tolist())  # mounted on its camera: it sits where the camera does
         R = small_rotation(rng, np.radians(0.3)) @ look_at(true_pos)
         t = -R @ true_pos
+        # the flash rides on its camera: the stated offset in the camera's true frame, plus the
+        # mount's own error; its beam points along the optical axis, aimed a little off
+        mount = offset + effects.normal(0, config.flash_mount_mm / 1000.0, 3)
+        true_flashes.append((true_pos + R.T @ mount).tolist())
+        aim = effects.normal(0, np.radians(config.beam_aim_deg), 3)
+        flash_axes.append((R.T @ cv2.Rodrigues(aim)[0] @ np.array([0.0, 0.0, 1.0])).tolist())
         f_true = f_nom * (1 + rng.normal(0, 0.01))
         c_true = np.array(centre) + rng.normal(0, 4.0, 2)
         dist = np.array([rng.normal(-0.25, 0.08), rng.normal(0.0, 0.1), rng.normal(0, 3e-4), rng.normal(0, 3e-4), 0.0])
+        higher = np.zeros(12)  # OpenCV's (k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4)
+        higher[4] = effects.normal(0, config.k3_sigma)
+        higher[8:12] = effects.normal(0, config.prism_sigma, 4)
+        drift = effects.normal(0, config.principal_drift_px, (len(zooms), 2))
         zoom_K, zoom_dist = [], []
-        for z in zooms:
+        for zi, z in enumerate(zooms):
             # Each zoom step has its own optics: the focal length scales (not exactly by the nominal
-            # factor), the principal point wanders a little and barrel distortion grows toward wide.
+            # factor), the principal point wanders and barrel distortion grows toward wide.
             fz = f_true * z * (1 + rng.normal(0, 0.003) * (z != zooms[-1]))
-            cz = c_true + rng.normal(0, 0.3, 2) * (z != zooms[-1])
+            cz = c_true + (rng.normal(0, 0.3, 2) + drift[zi]) * (z != zooms[-1])
             dz = dist * np.array([1 + 0.6 * (1 - z), 1.0, 1.0, 1.0, 0.0])
+            if higher.any():
+                dz = np.concatenate([dz, np.zeros(7)]) + higher * np.r_[1, 1, 1, 1, 1 + 0.6 * (1 - z), 0, 0, 0, 1, 1, 1, 1]
             zoom_K.append(intrinsics(fz, cz).tolist())
             zoom_dist.append(dz.tolist())
         gain = rng.uniform(0.85, 1.15) * (1 + rng.normal(0, 0.03, 3))
@@ -177,6 +249,9 @@ def build_dome(config: SimConfig) -> tuple[Footage, Truth]:
         flash_tint_rgb=(1 + rng.normal(0, 0.04, (len(flashes), 3))).tolist(),
         flash_power=rng.uniform(0.9, 1.1, len(flashes)).tolist(),
         holder_R=holder_R, holder_t_m=holder_t, sample_angle_deg=s_angle, sample_shift_mm=s_shift,
+        flash_axis=flash_axes, beam_exponent=config.beam_exponent,
+        target_albedo=[t.albedo * (1 + effects.uniform(-1, 1) * config.target_albedo_error) for t in holder.targets],
+        print_contrast=config.print_contrast, print_blur_mm=config.print_blur_mm,
     )
     truth.board_R, truth.board_t_m = _board_poses(config, cameras, truth, rng)
     exposures = exposure_ladder(config.exposures, config.dark_levels)
@@ -400,17 +475,69 @@ class CameraView:
                                         shape=(n_pix, resolution * resolution))
         self.shape = (h, w)
 
-    def radiance(self, flash_pos: np.ndarray, texel_image: np.ndarray) -> np.ndarray:
+    def radiance(self, flash_pos: np.ndarray, texel_image: np.ndarray, axis=None, beam_exponent: float = 0.0) -> np.ndarray:
         """(H, W, 3) relative radiance (before flash tint/power and camera gain) under one flash.
 
-        Units: a white Lambertian facing the flash at the dome radius reads 1."""
+        Units: a white Lambertian facing the flash at the dome radius reads 1, on the flash's
+        axis. Off that axis (a world direction) the flash's output falls as cos^beam_exponent."""
         to_flash = flash_pos[None, :] - self.points
         d2 = np.einsum("ij,ij->i", to_flash, to_flash)
         falloff = (0.65 ** 2) / d2
+        if axis is not None and beam_exponent > 0:
+            falloff = falloff * np.clip(-(to_flash @ np.asarray(axis)) / np.sqrt(d2), 0.0, 1.0) ** beam_exponent
         cos_l = np.clip(to_flash @ self.normal / np.sqrt(d2), 0.0, None)
         lambert = (self.albedo * cos_l * falloff)[:, None]
         btf = self.sample_map @ texel_image.reshape(-1, 3)
         return ((lambert + btf * falloff[:, None]).reshape(*self.shape, 3)).astype(np.float64)
+
+
+def printed_holder(holder: Holder, truth: Truth) -> HolderScene:
+    """The holder as made, not as modelled: its targets at their true albedos, its markers
+    printed at the truth's contrast and blur."""
+    from dataclasses import replace
+
+    made = replace(holder, targets=[replace(t, albedo=a) for t, a in zip(holder.targets, truth.target_albedo)]
+                   if truth.target_albedo else holder.targets)
+    if truth.print_contrast != 1.0:
+        mid, half = (made.marker_white + made.marker_black) / 2, (made.marker_white - made.marker_black) / 2
+        made = replace(made, marker_white=float(np.clip(mid + truth.print_contrast * half, 0, 1)),
+                       marker_black=float(np.clip(mid - truth.print_contrast * half, 0, 1)))
+    return PrintedHolderScene(made, truth.print_blur_mm) if truth.print_blur_mm > 0 else HolderScene(made)
+
+
+class PrintedHolderScene(HolderScene):
+    """A holder whose markers are printed with blurred edges (a Gaussian of sigma blur_mm):
+    each marker with a margin around it is drawn on a fine raster, blurred and read bilinearly;
+    the rest of the holder keeps its sharp edges (the frame's and the window's are cut, not printed)."""
+
+    RASTER_MM = 0.02
+
+    def __init__(self, holder: Holder, blur_mm: float):
+        super().__init__(holder)
+        self.margin = 4 * blur_mm
+        half = holder.marker_size_mm / 2 + self.margin
+        self.axis = np.arange(-half, half + self.RASTER_MM / 2, self.RASTER_MM)
+        self.rasters = {}
+        for m in holder.markers:
+            # each raster cell is read at its centre, so the drawn edge sits where the model's does
+            cells = self.axis + self.RASTER_MM / 2
+            sharp, _ = HolderScene.albedo_grid(self, m.centre_mm[0] + cells, m.centre_mm[1] + cells)
+            sigma = blur_mm / self.RASTER_MM
+            self.rasters[m.id] = cv2.GaussianBlur(sharp.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
+    def albedo(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        albedo, window = super().albedo(xy_mm)
+        half = self.holder.marker_size_mm / 2 + self.margin
+        for m in self.holder.markers:
+            u = xy_mm[:, 0] - m.centre_mm[0]
+            v = xy_mm[:, 1] - m.centre_mm[1]
+            near = np.flatnonzero((np.abs(u) < half) & (np.abs(v) < half))
+            if near.size:
+                # raster row i is y = centre + axis[i] + RASTER_MM / 2 (albedo_grid's ys), columns likewise in x
+                albedo[near] = map_coordinates(self.rasters[m.id], [(v[near] + half) / self.RASTER_MM - 0.5,
+                                                                    (u[near] + half) / self.RASTER_MM - 0.5],
+                                               order=1, mode="nearest")
+        return albedo, window
 
 
 def mosaic_rgb(rgb: np.ndarray, pattern: str = "RGGB") -> np.ndarray:
@@ -449,7 +576,7 @@ class _Worker:
         self.out = out
         self.footage, self.truth = build_dome(config)
         self.footage.root = out
-        self.scene = HolderScene(self.footage.holder)
+        self.scene = printed_holder(self.footage.holder, self.truth)
         ages = [s.age for s in self.footage.steps]
         self.material = make_material(config.material, config.resolution, seed=config.seed, ages=ages)
         self._step = None
@@ -485,7 +612,8 @@ class _Worker:
                 images = reflectance(self.state, view_dir, self.light_dirs[chunk], self.shadows[chunk])
                 gt[cam, chunk] = images
             flash = np.array(t.flash_position_m[light])
-            rel = view.radiance(flash, images[light - chunk.start])
+            rel = view.radiance(flash, images[light - chunk.start], t.flash_axis[light] if t.flash_axis else None,
+                                t.beam_exponent)
             rel *= np.array(t.flash_tint_rgb[light]) * t.flash_power[light] * gain
             mosaic = mosaic_rgb(rel, f.sensor.cfa)
             for e, exp in enumerate(f.exposures):
@@ -676,7 +804,8 @@ def load_ground_truth(footage_dir: str | os.PathLike) -> GroundTruth:
     if not path.is_file():
         raise TvbtfError(path, "is missing: this footage has no ground truth (only simulated footage does)")
     doc = json.loads(path.read_text())
-    fields = {k: doc[k] for k in Truth.__dataclass_fields__ if k != "cameras"}
+    # footage simulated before a field existed leaves it out: it takes the field's default (no effect)
+    fields = {k: doc[k] for k in Truth.__dataclass_fields__ if k != "cameras" and k in doc}
     truth = Truth(cameras=[CameraTruth(**c) for c in doc["cameras"]], **fields)
     btf = [np.load(folder / name, mmap_mode="r") for name in doc["btf"]["files"]]
     exposure = [np.load(folder / name, mmap_mode="r") for name in doc["exposure"]["files"]]
