@@ -32,8 +32,9 @@ from tvbtf.acquisition.rectify import rectify  # noqa: E402
 from tvbtf.simulation.simulate import SimConfig, simulate  # noqa: E402
 
 RECTIFIED_KEYS = ("psnr_db_median", "psnr_db_p10", "rel_err_median", "rel_err_p90", "marker_err_px_max")
-CALIBRATION_KEYS = ("principal_point_err_px_max", "rotation_err_deg_max", "position_err_mm_max",
-                    "flash_position_err_mm_max", "radiometric_rel_err_median", "radiometric_rel_err_max")
+CALIBRATION_KEYS = ("focal_rel_err_max", "principal_point_err_px_max", "rotation_err_deg_max", "position_err_mm_max",
+                    "flash_position_err_mm_max", "radiometric_rel_err_median", "radiometric_rel_err_max",
+                    "radiometric_factor_rel_err_median", "radiometric_factor_rel_err_max")
 # the effects in groups that describe one cause each (SimConfig's fields)
 EFFECT_GROUPS = {
     "flash beside the lens": ("flash_offset_mm", "flash_mount_mm"),

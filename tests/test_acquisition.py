@@ -17,10 +17,13 @@ from tvbtf.acquisition.rectify import image_name, load_rectified, rectify, regis
 
 
 # Bounds from the spread over seeds: the fixture's configuration (tiny dome, 16 texels, one
-# step) calibrated with seeds 0-7, and the fixture itself (seed 0, 3 steps); each bound is the
-# worst value plus the spread (worst - best), docs/calibration-format.md.
-#   focal 0.15-0.31 %, principal point 0.71-0.96 px, rotation 0.026-0.072 deg,
-#   camera position 0.92-2.03 mm, Lambertian on the sample 0.28-0.47 %, bare factors 0.49-0.86 %
+# step) calibrated with seeds 0-9, with the simulator's effects on (issue 18, item 3;
+# bench/bench_error_budget.py --effects --groups all); each bound is the worst value plus the
+# spread (worst - best), docs/calibration-format.md. Measured over the seeds:
+#   focal 0.20-0.47 %, principal point 6.3-9.3 px (the drift between zoom steps, not
+#   calibrated), rotation 0.25-0.38 deg, camera position 1.3-3.0 mm, flash position 3.0-4.4 mm,
+#   Lambertian on the sample 0.58-1.11 % worst and 0.18-0.63 % median, bare factors 1.2-3.1 %
+#   worst (they carry each flash's distance error and the targets' albedo errors)
 
 
 def test_geometric_calibration_meets_its_accuracy(processed_footage):
@@ -30,26 +33,32 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
     assert s["calibrated"] == 25 and not s["refused"]
     assert s["reprojection_rms_px_mean"] < 0.3
     g = calibration_vs_truth(cal, footage)
-    assert g["focal_rel_err_max"] < 0.005
-    assert g["principal_point_err_px_max"] < 1.2
-    assert g["rotation_err_deg_max"] < 0.12
-    assert g["position_err_mm_max"] < 3.1
+    assert g["focal_rel_err_max"] < 0.0075
+    assert g["principal_point_err_px_max"] < 12.4
+    assert g["rotation_err_deg_max"] < 0.5
+    assert g["position_err_mm_max"] < 4.7
 
 
 def test_radiometric_calibration(processed_footage):
-    """What the factors promise, a Lambertian of albedo a on the sample reading a, within 1 % for
-    every camera, flash and channel (0.28-0.47 % over the seeds above; 1.6 % with per-pair
-    factors), and the bare factors within 1.25 % (0.49-0.86 %). A bare factor also carries its
-    flash's distance error, twice the focal length's (0.2 % at worst), which the falloff takes
-    back on the sample."""
+    """What the factors promise, a Lambertian of albedo a on the sample reading a, within
+    1.65 % for every camera, flash and channel and 1.1 % in the median (seeds 0-9: 0.58-1.11 %
+    and 0.18-0.63 %; most of it is the targets' albedo errors, which the footage cannot show),
+    and the bare factors within 5 % (1.2-3.1 %). Each flash sits 40 mm beside its lens:
+    calibrate places it by footage.json's mount on the calibrated pose, within 5.9 mm (3.0-4.4
+    mm: the camera's own position error and the mount's 1 mm per axis), where the camera
+    centre would be 40 mm off."""
     footage, _ = processed_footage
     cal = load_calibration(footage / "calibration.json")
     s = calibration_summary(cal)
     g = calibration_vs_truth(cal, footage)
     assert s["radiometric_model"] == "separable"
-    assert g["radiometric_rel_err_max"] < 0.01, g
-    assert g["radiometric_rel_err_median"] < 0.003, g
-    assert g["radiometric_factor_rel_err_max"] < 0.0125, g  # 0.49-0.86 % over the seeds above
+    assert g["radiometric_rel_err_max"] < 0.0165, g
+    assert g["radiometric_rel_err_median"] < 0.011, g
+    assert g["radiometric_factor_rel_err_max"] < 0.05, g
+    assert g["flash_position_err_mm_max"] < 5.9, g
+    centres = np.array([c.centre() for c in cal.cameras])
+    assert (np.linalg.norm(cal.flash_positions_m - centres, axis=1) * 1000 > 35).all()
+    assert cal.flash_beam is not None and np.isfinite(cal.flash_beam).all()
     # the separable model describes the simulated dome: the measured factors scatter about it by noise
     assert s["measured_vs_factors_rel_rms"] < 0.005, s
 
@@ -58,9 +67,11 @@ def test_rectified_hdr_meets_its_accuracy(processed_footage):
     footage, rect = processed_footage
     r = rectified_vs_truth(rect, footage)
     assert r["images_compared"] == 3 * 25 * 25
-    assert r["psnr_db_median"] >= 35.0, r
-    assert r["rel_err_median"] < 0.02, r
-    assert r["marker_err_px_max"] < 0.12, r  # measured 0.047 (0.236 with ECC alone)
+    # seeds 0-9 with the simulator's effects (above), one step: PSNR 35.1-36.9 dB, rel_err
+    # 1.24-1.42 %, marker corners 0.042-0.067 px (0.236 with ECC alone, before the marker fit)
+    assert r["psnr_db_median"] >= 33.2, r
+    assert r["rel_err_median"] < 0.016, r
+    assert r["marker_err_px_max"] < 0.091, r
     assert r["registration_err_px_max"] < 0.25, r
     # the frontal views are the sharpest; grazing ones lose resolution along one axis
     by_theta = r["psnr_db_median_by_view_theta"]
@@ -343,4 +354,4 @@ def test_cameras_that_see_the_holder_are_placed(seed, cameras, tmp_path):
         assert pose["holder_ecc"] >= 0.9, (seed, cam, pose["holder_ecc"])
         R, R_true = np.array(pose["R"]), np.array(truth.cameras[cam].R)
         angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_true) - 1) / 2, -1, 1)))
-        assert angle < 0.12, (seed, cam, angle)  # the bound every calibrated camera meets above
+        assert angle < 0.5, (seed, cam, angle)  # the bound every calibrated camera meets above

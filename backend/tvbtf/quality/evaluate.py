@@ -227,10 +227,10 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
     reading a, checked: factor x cos x falloff from the calibrated flash position against the
     true flash's output x cos x falloff, over a 5 x 5 grid of the sample window, per camera,
     flash and channel. radiometric_factor_rel_err_*: the bare factor against the true gain x
-    output; it also carries the flash's distance error (2 x the focal length's), which the
-    falloff term takes back on the sample. The true reading includes the flash's beam pattern
-    where the simulator has one. flash_position_err_mm_max: calibrated against true flash
-    positions (the dome frame)."""
+    output toward the sample centre; it also carries the flash's distance error (2 x the focal
+    length's, and the mount's), which the falloff term takes back on the sample. The true
+    reading includes the flash's beam pattern where the simulator has one.
+    flash_position_err_mm_max: calibrated against true flash positions (the dome frame)."""
     from ..acquisition.calibrate import shading_function
     from ..acquisition.geometry import camera_centre
     from ..simulation.simulate import ELECTRONS_WHITE, FULL_WELL, load_ground_truth
@@ -250,7 +250,7 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
                        for p in positions] for positions in (cal.flash_positions_m, true_flash)])
     grid = np.stack([gx.ravel(), gy.ravel()], 1)
     shade[0] *= np.array([cal.beam_at(light, grid) for light in range(len(true_flash))])
-    shade[1] *= true_beams(t, geo, grid)
+    shade[1] *= true_beams(t, geo, grid) / (centre_beam := true_beams(t, geo, np.zeros((1, 2))))
     flash_err = np.linalg.norm(np.asarray(cal.flash_positions_m) - true_flash, axis=1) * 1000
     for c in cal.cameras:
         if c.refused:
@@ -265,8 +265,9 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
         R = np.array(c.R)
         rot_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1)))))
         pos_err.append(float(np.linalg.norm(camera_centre(R, c.t_m) - camera_centre(Rt, tt)) * 1000))
+        # the true output toward the sample centre, which is what a factor is (calibration.json)
         true_f = (ELECTRONS_WHITE * np.array(ct.gain_rgb)[None, :] * np.array(t.flash_tint_rgb)
-                  * np.array(t.flash_power)[:, None] * dn_per_e)
+                  * np.array(t.flash_power)[:, None] * dn_per_e) * centre_beam
         rad_err.extend(np.abs(cal.radiometric[c.id] / true_f - 1).ravel().tolist())
         ratio = (cal.radiometric[c.id][:, None, :] * shade[0][:, :, None]) / (true_f[:, None, :] * shade[1][:, :, None])
         read_err.extend(np.abs(ratio - 1).max(axis=1).ravel().tolist())
