@@ -370,3 +370,22 @@ def test_effects_are_set_by_name_and_refused_when_unknown():
     for bad in ("beam=3", "beam_exponent", "beam_exponent=x", "beam_exponent=-1"):
         with pytest.raises(TvbtfError, match="--effect"):
             apply_effects(SimConfig(), [bad])
+
+
+def test_ground_truth_written_before_the_effects_reads_as_without_them(sim_footage, tmp_path):
+    """truth.json from before the effects lacks their fields: it loads with each effect off
+    (even flashes, the model's holder), and the evaluation's true beams are all ones."""
+    import json
+    import shutil
+
+    from tvbtf.quality.evaluate import true_beams
+
+    copy = tmp_path / "footage"
+    shutil.copytree(sim_footage / "ground_truth", copy / "ground_truth")
+    doc = json.loads((copy / "ground_truth" / "truth.json").read_text())
+    for key in ("flash_axis", "beam_exponent", "target_albedo", "print_contrast", "print_blur_mm"):
+        doc.pop(key)
+    (copy / "ground_truth" / "truth.json").write_text(json.dumps(doc))
+    truth = load_ground_truth(copy).truth
+    assert truth.flash_axis == [] and truth.beam_exponent == 0 and truth.print_blur_mm == 0
+    assert (true_beams(truth, load_ground_truth(copy).geometry(0), np.zeros((3, 2))) == 1).all()
