@@ -15,15 +15,11 @@ from tvbtf.format.errors import TvbtfError
 from tvbtf.common.images import read_rgba
 from tvbtf.acquisition.rectify import image_name, load_rectified, rectify, register_steps
 
+import acquisition_bounds as bounds
 
-# Bounds from the spread over seeds: the fixture's configuration (tiny dome, 16 texels, one
-# step) calibrated with seeds 0-9, with the simulator's effects on (issue 18, item 3;
-# bench/bench_error_budget.py --effects --groups all); each bound is the worst value plus the
-# spread (worst - best), docs/calibration-format.md. Measured over the seeds:
-#   focal 0.20-0.47 %, principal point 6.3-9.3 px (the drift between zoom steps, not
-#   calibrated), rotation 0.25-0.38 deg, camera position 1.3-3.0 mm, flash position 3.0-4.4 mm,
-#   Lambertian on the sample 0.58-1.11 % worst and 0.18-0.63 % median, bare factors 1.2-3.1 %
-#   worst (they carry each flash's distance error and the targets' albedo errors)
+
+# The bounds (worst of seeds 0-9 plus the spread, with the simulator's effects on) and the
+# ranges they come from: tests/acquisition_bounds.py.
 
 
 def test_geometric_calibration_meets_its_accuracy(processed_footage):
@@ -33,10 +29,8 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
     assert s["calibrated"] == 25 and not s["refused"]
     assert s["reprojection_rms_px_mean"] < 0.3
     g = calibration_vs_truth(cal, footage)
-    assert g["focal_rel_err_max"] < 0.0075
-    assert g["principal_point_err_px_max"] < 12.4
-    assert g["rotation_err_deg_max"] < 0.5
-    assert g["position_err_mm_max"] < 4.7
+    geometric = ("focal_rel_err_max", "principal_point_err_px_max", "rotation_err_deg_max", "position_err_mm_max")
+    assert not {k: v for k, v in bounds.calibration_outside(g).items() if k in geometric}, g
 
 
 def test_radiometric_calibration(processed_footage):
@@ -52,10 +46,7 @@ def test_radiometric_calibration(processed_footage):
     s = calibration_summary(cal)
     g = calibration_vs_truth(cal, footage)
     assert s["radiometric_model"] == "separable"
-    assert g["radiometric_rel_err_max"] < 0.0165, g
-    assert g["radiometric_rel_err_median"] < 0.011, g
-    assert g["radiometric_factor_rel_err_max"] < 0.05, g
-    assert g["flash_position_err_mm_max"] < 5.9, g
+    assert not bounds.calibration_outside(g), g
     centres = np.array([c.centre() for c in cal.cameras])
     assert (np.linalg.norm(cal.flash_positions_m - centres, axis=1) * 1000 > 35).all()
     assert cal.flash_beam is not None and np.isfinite(cal.flash_beam).all()
@@ -67,11 +58,8 @@ def test_rectified_hdr_meets_its_accuracy(processed_footage):
     footage, rect = processed_footage
     r = rectified_vs_truth(rect, footage)
     assert r["images_compared"] == 3 * 25 * 25
-    # seeds 0-9 with the simulator's effects (above), one step: PSNR 35.1-36.9 dB, rel_err
-    # 1.24-1.42 %, marker corners 0.042-0.067 px (0.236 with ECC alone, before the marker fit)
-    assert r["psnr_db_median"] >= 33.2, r
-    assert r["rel_err_median"] < 0.016, r
-    assert r["marker_err_px_max"] < 0.091, r
+    # marker corners 0.042-0.067 px over the seeds (0.236 with ECC alone, before the marker fit)
+    assert not bounds.rectified_outside(r), r
     assert r["registration_err_px_max"] < 0.25, r
     # the frontal views are the sharpest; grazing ones lose resolution along one axis
     by_theta = r["psnr_db_median_by_view_theta"]
@@ -354,4 +342,4 @@ def test_cameras_that_see_the_holder_are_placed(seed, cameras, tmp_path):
         assert pose["holder_ecc"] >= 0.9, (seed, cam, pose["holder_ecc"])
         R, R_true = np.array(pose["R"]), np.array(truth.cameras[cam].R)
         angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_true) - 1) / 2, -1, 1)))
-        assert angle < 0.5, (seed, cam, angle)  # the bound every calibrated camera meets above
+        assert angle < bounds.CALIBRATION["rotation_err_deg_max"], (seed, cam, angle)  # every calibrated camera meets it

@@ -108,9 +108,10 @@ def test_a_bggr_dome_calibrates_and_rectifies_like_an_rggb_one(tmp_path):
                             sample_shift_mm=0.0, sample_rotation_deg=0.0))
     assert load_footage(out).sensor.cfa == "BGGR"
     cal = calibrate(out)
+    import acquisition_bounds as bounds
+
     truth = calibration_vs_truth(cal, out)
-    assert truth["radiometric_rel_err_max"] < 0.01 and truth["radiometric_factor_rel_err_max"] < 0.0125, truth
-    assert truth["principal_point_err_px_max"] < 1.2 and truth["rotation_err_deg_max"] < 0.12, truth
+    assert not bounds.calibration_outside(truth), truth
     rectify(out, tmp_path / "rect", resolution=16, register=False)
     r = rectified_vs_truth(tmp_path / "rect", out)
-    assert r["psnr_db_median"] >= 35.0 and r["rel_err_median"] < 0.02, r
+    assert not bounds.rectified_outside(r), r
