@@ -34,13 +34,12 @@ def test_geometric_calibration_meets_its_accuracy(processed_footage):
 
 
 def test_radiometric_calibration(processed_footage):
-    """What the factors promise, a Lambertian of albedo a on the sample reading a, within
-    1.65 % for every camera, flash and channel and 1.1 % in the median (seeds 0-9: 0.58-1.11 %
-    and 0.18-0.63 %; most of it is the targets' albedo errors, which the footage cannot show),
-    and the bare factors within 5 % (1.2-3.1 %). Each flash sits 40 mm beside its lens:
+    """What the factors promise, a Lambertian of albedo a on the sample reading a, and the bare
+    factors, within tests/acquisition_bounds.py's bounds (most of the error is the targets'
+    albedo errors, which the footage cannot show). Each flash sits 40 mm beside its lens:
     calibrate places it by footage.json's mount on the calibrated pose, within 5.9 mm (3.0-4.4
-    mm: the camera's own position error and the mount's 1 mm per axis), where the camera
-    centre would be 40 mm off."""
+    mm over the seeds: the camera's own position error and the mount's 1 mm per axis), where
+    the camera centre would be 40 mm off."""
     footage, _ = processed_footage
     cal = load_calibration(footage / "calibration.json")
     s = calibration_summary(cal)
