@@ -66,7 +66,7 @@ def sources(args) -> dict:
 
 
 def effects(args) -> dict:
-    dome, res = ("micro", 16) if args.quick else ("tiny", 16)
+    dome, res = ("micro", 8) if args.quick else ("tiny", 16)
     seeds = [int(s) for s in args.seeds.split(",")]
     groups = {"none": ()} | ({} if args.quick else EFFECT_GROUPS) | {"all": None}
     if args.groups:
