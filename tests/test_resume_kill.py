@@ -110,6 +110,12 @@ def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, r
             break
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
+        if out.exists():
+            # the kill landed after the package's final rename, while the run was exiting (seen
+            # on a loaded machine): the package is whole, which the comparison below checks
+            proc.stdout.close()
+            proc.stderr.close()
+            break
         kills.append(target)
         # the workers it left stop by themselves (their parent is gone), promptly
         deadline = time.monotonic() + 60
