@@ -105,17 +105,19 @@ def test_sigkill_at_ten_moments_resumes_to_an_identical_package(small_footage, r
             time.sleep(0.01)
         if proc.poll() is None:
             time.sleep(rng.uniform(0.0, 0.8) * max(seconds[target], 0.05))
-        if proc.poll() is not None:  # the last stage was quicker this time: the run is complete
-            assert proc.returncode == 0, proc.stderr.read()[-2000:]
-            break
-        os.kill(proc.pid, signal.SIGKILL)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         if out.exists():
-            # the kill landed after the package's final rename, while the run was exiting (seen
-            # on a loaded machine): the package is whole, which the comparison below checks
+            # the last stage was quicker this time (or the kill landed after the package's final
+            # rename, as the run exited): the package must be whole; remove it so that the next
+            # planned kills land in the reruns of that stage, which resume from the work folder
+            assert proc.returncode in (0, -signal.SIGKILL), proc.stderr.read()[-2000:]
+            assert out.read_bytes() == reference.read_bytes()
+            out.unlink()
             proc.stdout.close()
             proc.stderr.close()
-            break
+            continue
         kills.append(target)
         # the workers it left stop by themselves (their parent is gone), promptly
         deadline = time.monotonic() + 60
