@@ -116,7 +116,7 @@ def test_beam_fit_recovers_a_flash_beam_from_the_bare_frame():
     reads 20 % off on one side from pulling it. Over 200 noise draws the worst error was
     0.18 % for one camera's fit (median 0.06 %) and 0.10 % pooled (median 0.03 %); the bounds
     add half that again. Without noise the model is exact to 0.01 %."""
-    from tvbtf.acquisition.calibrate import _shade_at, beam_pattern, fit_beam, flash_beams
+    from tvbtf.acquisition.calibrate import beam_pattern, fit_beam, flash_beams, shading_function
     from tvbtf.acquisition.footage import Footage, Holder
 
     holder = Holder()
@@ -133,7 +133,7 @@ def test_beam_fit_recovers_a_flash_beam_from_the_bare_frame():
 
     footage = Footage.__new__(Footage)
     footage.holder, footage.dome_radius_m, footage.flashes = holder, 0.65, [None]
-    shade = _shade_at(footage, flash, tiles)
+    shade = shading_function(flash, np.eye(3), np.zeros(3), 0.65)(tiles[:, 0], tiles[:, 1])
     rng = np.random.default_rng(4)
     readings = {}
     for cam in range(5):

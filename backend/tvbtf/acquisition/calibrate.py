@@ -393,11 +393,9 @@ def radiometric_readings(footage: Footage, cam: int, cal: CameraCalibration, ste
     return targets, frame
 
 
-def _shade_at(footage: Footage, flash_pos: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
-    """cos(theta_light) * falloff at dome-frame holder points (N, 2) mm."""
-    v = flash_pos - np.concatenate([points_mm / 1000.0, np.zeros((len(points_mm), 1))], 1)
-    d2 = np.sum(v * v, axis=1)
-    return np.clip(v[:, 2] / np.sqrt(d2), 0, None) * footage.dome_radius_m ** 2 / d2
+def _dome_shading(footage: Footage, flash_pos: np.ndarray):
+    """shading_function over the holder at step 0, which defines the dome frame."""
+    return shading_function(flash_pos, np.eye(3), np.zeros(3), footage.dome_radius_m)
 
 
 def flash_beams(footage: Footage, frame: dict, flash_positions: np.ndarray) -> np.ndarray:
@@ -409,7 +407,7 @@ def flash_beams(footage: Footage, frame: dict, flash_positions: np.ndarray) -> n
         return np.zeros((len(footage.flashes), 3))
     beams = np.zeros((len(footage.flashes), 3))
     for light in range(len(footage.flashes)):
-        shade = _shade_at(footage, flash_positions[light], tiles)
+        shade = _dome_shading(footage, flash_positions[light])(tiles[:, 0], tiles[:, 1])
         fits = np.array([fit_beam(readings[light], tiles, shade) for readings in frame.values()])
         fits = fits[np.isfinite(fits).all(axis=1)]
         beams[light] = np.median(fits, axis=0) if len(fits) else 0.0
@@ -424,7 +422,7 @@ def radiometric_factors(footage: Footage, targets: np.ndarray, flash_positions: 
     centres = np.array([tg.centre_mm for tg in footage.holder.targets], dtype=np.float64)
     out = np.zeros((len(footage.flashes), 3))
     for light in range(len(footage.flashes)):
-        g = albedo * _shade_at(footage, flash_positions[light], centres)
+        g = albedo * _dome_shading(footage, flash_positions[light])(centres[:, 0], centres[:, 1])
         if beams is not None:
             g = g * beam_pattern(beams[light], centres)
         readings = targets[light]

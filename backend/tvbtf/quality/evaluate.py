@@ -210,13 +210,15 @@ def calibration_from_truth(footage_dir) -> "Calibration":
 def true_beams(t, geo, points_mm: np.ndarray) -> np.ndarray:
     """(flashes, N) the true flashes' relative output toward dome-frame holder points (N, 2) mm
     (cos^n off each flash's axis; ones where the simulator had no beam pattern)."""
+    from ..simulation.simulate import flash_beam
+
     true_flash = (np.asarray(t.flash_position_m) - np.asarray(geo.holder_t)) @ np.asarray(geo.holder_R)
     out = np.ones((len(true_flash), len(points_mm)))
     if t.flash_axis and t.beam_exponent > 0:
         points = np.concatenate([points_mm / 1000.0, np.zeros((len(points_mm), 1))], 1)
         for light, (p, axis) in enumerate(zip(true_flash, np.asarray(t.flash_axis) @ np.asarray(geo.holder_R))):
             to_flash = p - points
-            out[light] = np.clip(-(to_flash @ axis) / np.linalg.norm(to_flash, axis=1), 0, 1) ** t.beam_exponent
+            out[light] = flash_beam(to_flash, np.linalg.norm(to_flash, axis=1), axis, t.beam_exponent)
     return out
 
 
@@ -250,7 +252,9 @@ def calibration_vs_truth(cal: "Calibration", footage_dir) -> dict:
                        for p in positions] for positions in (cal.flash_positions_m, true_flash)])
     grid = np.stack([gx.ravel(), gy.ravel()], 1)
     shade[0] *= np.array([cal.beam_at(light, grid) for light in range(len(true_flash))])
-    shade[1] *= true_beams(t, geo, grid) / (centre_beam := true_beams(t, geo, np.zeros((1, 2))))
+    beams = true_beams(t, geo, np.vstack([[0.0, 0.0], grid]))  # the sample centre first
+    centre_beam = beams[:, :1]
+    shade[1] *= beams[:, 1:] / centre_beam
     flash_err = np.linalg.norm(np.asarray(cal.flash_positions_m) - true_flash, axis=1) * 1000
     for c in cal.cameras:
         if c.refused:

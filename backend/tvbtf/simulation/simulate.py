@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -113,8 +113,6 @@ class SimConfig:
 
     def without_effects(self, keep: tuple[str, ...] = ()) -> "SimConfig":
         """This configuration with every effect the pipeline does not share turned off, except `keep`."""
-        from dataclasses import replace
-
         return replace(self, **{k: v for k, v in EFFECTS_OFF.items() if k not in keep})
 
     def image_size(self) -> tuple[int, int]:
@@ -126,8 +124,6 @@ class SimConfig:
 def apply_effects(config: SimConfig, settings: list[str], none: bool = False) -> SimConfig:
     """`config` with every effect off (`none`, the CLI's --no-effects), then each NAME=VALUE of
     `settings` (--effect) applied."""
-    from dataclasses import replace
-
     if none:
         config = config.without_effects()
     for item in settings:
@@ -426,6 +422,13 @@ def step_geometry(truth: Truth, step: int) -> StepGeometry:
                         np.array(truth.sample_shift_mm[step]))
 
 
+def flash_beam(to_flash: np.ndarray, distance: np.ndarray, axis, exponent: float) -> np.ndarray:
+    """(N,) a flash's output toward points, relative to its axis: cos^exponent of the angle
+    between its axis (a unit vector) and the direction to each point, from the vectors (N, 3)
+    from the points to the flash and their lengths (N,)."""
+    return np.clip(-(to_flash @ np.asarray(axis)) / distance, 0.0, 1.0) ** exponent
+
+
 class CameraView:
     """What one camera sees of the holder at one step: per-pixel holder points, albedo, and the
     sparse map from the sample's texel image to the (supersample-averaged) pixels."""
@@ -484,7 +487,7 @@ class CameraView:
         d2 = np.einsum("ij,ij->i", to_flash, to_flash)
         falloff = (0.65 ** 2) / d2
         if axis is not None and beam_exponent > 0:
-            falloff = falloff * np.clip(-(to_flash @ np.asarray(axis)) / np.sqrt(d2), 0.0, 1.0) ** beam_exponent
+            falloff = falloff * flash_beam(to_flash, np.sqrt(d2), axis, beam_exponent)
         cos_l = np.clip(to_flash @ self.normal / np.sqrt(d2), 0.0, None)
         lambert = (self.albedo * cos_l * falloff)[:, None]
         btf = self.sample_map @ texel_image.reshape(-1, 3)
@@ -494,8 +497,6 @@ class CameraView:
 def printed_holder(holder: Holder, truth: Truth) -> HolderScene:
     """The holder as made, not as modelled: its targets at their true albedos, its markers
     printed at the truth's contrast and blur."""
-    from dataclasses import replace
-
     made = replace(holder, targets=[replace(t, albedo=a) for t, a in zip(holder.targets, truth.target_albedo)]
                    if truth.target_albedo else holder.targets)
     if truth.print_contrast != 1.0:
