@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from tvbtf.acquisition.footage import CFA_PATTERNS, Sensor, demosaic, load_footage, raw_metadata, read_raw, write_raw
-from tvbtf.acquisition.hdr import bayer_masks, demosaic_float
+from tvbtf.acquisition.hdr import bayer_masks, demosaic_float, demosaic_gradient_corrected
 from tvbtf.format.errors import TvbtfError
 from tvbtf.simulation.simulate import mosaic_rgb
 
@@ -50,17 +50,58 @@ def test_each_bayer_pattern_round_trips_through_a_dng(pattern, tmp_path):
     other = next(p for p in CFA_PATTERNS if p != pattern)
     with pytest.raises(TvbtfError, match=f"has CFA pattern {pattern}, expected {other}"):
         read_raw(path, Sensor(48, 32, cfa=other))
-    # the sites each pattern puts each colour on, and both demosaicings give back the patches
+    # the sites each pattern puts each colour on, and every demosaicing gives back the patches
     masks = bayer_masks(32, 48, pattern)
     assert np.array_equal(masks.sum(axis=0), np.ones((32, 48)))
     assert [masks[c][:2, :2].sum() for c in range(3)] == [1, 2, 1]
     assert "RGB"[int(np.argmax(masks[:, 0, 0]))] == pattern[0]
     want = rgb * 0.8 * span
-    for got in (demosaic(back, sensor), demosaic_float(back - sensor.black_level, pattern=pattern)[0]):
-        for k in range(4):  # quadrant interiors (bilinear demosaicing mixes only at the edges)
+    for got in (demosaic(back, sensor), demosaic_float(back - sensor.black_level, pattern=pattern)[0],
+                demosaic_gradient_corrected(back - sensor.black_level, pattern=pattern)[0]):
+        for k in range(4):  # quadrant interiors (each demosaicing mixes only within 2 px of an edge)
             y0, x0 = (k // 2) * 16 + 3, (k % 2) * 24 + 3
             assert np.allclose(got[y0:y0 + 10, x0:x0 + 18], want[y0:y0 + 10, x0:x0 + 18], rtol=0, atol=1.0), (pattern, k)
 
+
+
+def _grey_detail(fx, fy, h=64, w=64):
+    """A fine sinusoidal pattern, the same in every channel up to gain and offset: the
+    correlated detail (a highlight, a scratch) that gradient correction is for."""
+    y, x = np.mgrid[0:h, 0:w]
+    base = np.sin(x / fx) * np.cos(y / fy) + 2
+    return np.stack([0.8 * base, base, 1.2 * base + 0.1], -1).astype(np.float32)
+
+
+@pytest.mark.parametrize("pattern", CFA_PATTERNS)
+def test_gradient_corrected_demosaicing_is_sharper_than_bilinear(pattern):
+    # measured RMS error ratio 0.56-0.64 over five frequencies (1.5-6 px periods / 2 pi) and the
+    # four patterns, borders included; 0.75 leaves the margin
+    for fx, fy in ((1.5, 2.5), (2.0, 3.0), (4.0, 6.0)):
+        img = _grey_detail(fx, fy)
+        mosaic = (img * np.moveaxis(bayer_masks(64, 64, pattern), 0, -1)).sum(-1).astype(np.float32)
+        bilinear = demosaic_float(mosaic, pattern=pattern)[0]
+        sharp = demosaic_gradient_corrected(mosaic, pattern=pattern)[0]
+        ratio = np.sqrt(np.mean((sharp - img) ** 2) / np.mean((bilinear - img) ** 2))
+        assert ratio < 0.75, (pattern, fx, fy, ratio)
+
+
+def test_gradient_corrected_demosaicing_keeps_clipped_pixels_out():
+    # an unusable (clipped) pixel holding a huge value: within its 5 x 5 neighbourhood the
+    # result is the weighted bilinear one, which never reads it; farther away it is untouched
+    img = _grey_detail(2.0, 3.0, 32, 32)
+    mosaic = (img * np.moveaxis(bayer_masks(32, 32), 0, -1)).sum(-1).astype(np.float32)
+    clean, _ = demosaic_gradient_corrected(mosaic.copy(), np.ones((32, 32), np.float32))
+    mosaic[16, 15] = 1e6
+    weights = np.ones((32, 32), np.float32)
+    weights[16, 15] = 0
+    got, valid = demosaic_gradient_corrected(mosaic, weights)
+    bilinear, bilinear_valid = demosaic_float(mosaic, weights)
+    assert np.array_equal(valid, bilinear_valid)
+    assert got.max() < 10
+    near = np.zeros((32, 32), bool)
+    near[14:19, 13:18] = True
+    assert np.array_equal(got[near], bilinear[near])
+    assert np.array_equal(got[~near], clean[~near])
 
 def _footage_without(tmp_path, src, keys):
     dst = tmp_path / "footage"

@@ -1,7 +1,8 @@
 """Linear raw decoding and exposure-bracket merging (HDR) in the Bayer domain.
 
 Merging happens per raw pixel, before demosaicing, so that clipping is judged on the values
-the sensor actually recorded; the merged mosaic is then demosaiced once (bilinear, float).
+the sensor actually recorded; the merged mosaic is then demosaiced once (float): bilinear for
+calibration, gradient-corrected (Malvar, He and Cutler 2004) for the rectified images.
 Units: digital numbers above black at nominal exposure factor 1, i.e. at the reference level
 (footage.reference_level; level 0 of a ladder that starts at factor 1): "reference DN".
 """
@@ -59,6 +60,58 @@ def demosaic_float(mosaic: np.ndarray, weights: np.ndarray | None = None,
     return out, valid
 
 
+# Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of
+# Bayer-patterned colour images": the bilinear estimate corrected by the Laplacian of the
+# colour the site did record (all /8). A 75-degree view's mirror highlight on scratched car
+# paint is sharp detail in every channel at once, which bilinear blurs across two pixels.
+_G_AT_RB = np.array([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0],
+                     [0, 0, -1, 0, 0]], np.float32) / 8
+# red (blue) at a green site whose row holds red (blue): its colour neighbours are left and right
+_RB_AT_G_IN_ROW = np.array([[0, 0, 0.5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1], [0, -1, 0, -1, 0],
+                            [0, 0, 0.5, 0, 0]], np.float32) / 8
+_RB_AT_G_IN_COLUMN = np.ascontiguousarray(_RB_AT_G_IN_ROW.T)
+_RB_AT_BR = np.array([[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5], [0, 2, 0, 2, 0],
+                      [0, 0, -1.5, 0, 0]], np.float32) / 8
+
+
+def demosaic_gradient_corrected(mosaic: np.ndarray, weights: np.ndarray | None = None,
+                                pattern: str = "RGGB") -> tuple[np.ndarray, np.ndarray]:
+    """Malvar-He-Cutler demosaicing of a float Bayer mosaic: (H, W, 3) image and validity as
+    demosaic_float's. Linear (noise stays unbiased, HDR values stay in their units); where a
+    5 x 5 neighbourhood holds an unusable pixel (clipped at every level) the value is
+    demosaic_float's normalised bilinear one, so clipped pixels never enter."""
+    h, w = mosaic.shape
+    usable = None if weights is None else np.asarray(weights) >= 1
+    if usable is not None and not usable.all():
+        bilinear, valid = demosaic_float(mosaic, weights, pattern)
+    else:  # nothing clipped: demosaic_float's validity would be 1 everywhere
+        bilinear, valid = None, np.ones((h, w, 3), np.float32)
+    m = np.ascontiguousarray(mosaic, np.float32)
+
+    def filtered(kernel):
+        # reflect about the edge pixel (gfedcb|abcdefgh): the mirrored sites keep their colours
+        return cv2.filter2D(m, -1, kernel, borderType=cv2.BORDER_REFLECT_101)
+
+    g_at_rb, in_row, in_column, at_br = (filtered(k) for k in (_G_AT_RB, _RB_AT_G_IN_ROW, _RB_AT_G_IN_COLUMN, _RB_AT_BR))
+    out = np.empty((h, w, 3), np.float32)
+    for k, colour in enumerate(pattern):  # the four sites of the 2 x 2 cell, as strided views
+        site = (slice(k // 2, None, 2), slice(k % 2, None, 2))
+        if colour == "G":
+            in_this_row = "RGB".index(pattern[(k // 2) * 2 + 1 - k % 2])  # the other site of the row
+            out[site + (1,)] = m[site]
+            out[site + (in_this_row,)] = in_row[site]
+            out[site + (2 - in_this_row,)] = in_column[site]
+        else:
+            c = "RGB".index(colour)
+            out[site + (c,)] = m[site]
+            out[site + (1,)] = g_at_rb[site]
+            out[site + (2 - c,)] = at_br[site]
+    if bilinear is not None:
+        whole = cv2.erode(usable.astype(np.uint8), np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REFLECT) > 0
+        out = np.where(whole[:, :, None], out, bilinear)
+    return out, valid
+
+
 @dataclass
 class MergedShot:
     """One shot's HDR mosaic in reference DN above black, and which raw pixels had any usable level."""
@@ -68,7 +121,10 @@ class MergedShot:
     factors: np.ndarray  # (E,) exposure factors used (the reference level's is its nominal factor)
     pattern: str = "RGGB"  # the sensor's CFA
 
-    def demosaic(self) -> tuple[np.ndarray, np.ndarray]:
+    def demosaic(self, sharp: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear, or gradient-corrected with `sharp` (the rectified images)."""
+        if sharp:
+            return demosaic_gradient_corrected(self.mosaic, self.usable, self.pattern)
         return demosaic_float(self.mosaic, self.usable, self.pattern)
 
 

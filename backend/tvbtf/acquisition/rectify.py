@@ -7,7 +7,8 @@ Per (step, camera):
   the holder plane to the undistorted image for every shot of that camera and step (the
   holder does not move between flashes);
 - per flash: the exposure bracket is measured on the reflectance targets and merged to HDR
-  in the Bayer domain, demosaiced, and sampled at the texel centres through
+  in the Bayer domain, demosaiced (gradient-corrected), and sampled (bilinear) at 4 x 4 points
+  per texel, averaged, through
   texel -> (registration) -> holder mm -> homography -> lens distortion -> raw pixel, in one
   resampling; values are divided by the calibration's radiometric factor and the flash's
   falloff at each texel: a reflectance factor, as packages store.
@@ -161,7 +162,7 @@ class StepCamera:
         nominal = np.array([e.nominal_factor for e in f.exposures])
         factors = measure_exposure_factors(levels, f.sensor, self.exposure_pixels, nominal)
         merged = merge_bracket(levels, f.sensor, factors, f.isos())
-        rgb, valid = merged.demosaic()
+        rgb, valid = merged.demosaic(sharp=True)
         if (merged.usable < 1).any():
             # where every level clipped, the darkest level's value (what the sensor saturated
             # at) is a lower bound: the A = 0 texels carry it, not the usable neighbours' mean
