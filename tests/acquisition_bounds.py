@@ -6,8 +6,9 @@ ranges measured over the 20 seeds:
   focal 0.19-0.47 %, principal point 6.3-9.9 px (the drift between zoom steps, not
   calibrated), rotation 0.25-0.39 deg, camera position 1.3-3.0 mm, flash position 3.0-4.4 mm,
   Lambertian on the sample 0.58-1.41 % worst and 0.18-0.87 % median, bare factors 1.2-3.1 %
-  worst (they carry each flash's distance error and the targets' albedo errors); rectified
-  PSNR 34.7-36.9 dB, rel_err 1.23-1.50 %, marker corners 0.042-0.103 px.
+  worst (they carry each flash's distance error and the targets' albedo errors); marker
+  corners 0.042-0.103 px. Rectified, since the gradient-corrected demosaicing (2026-12-20):
+  PSNR 36.5-38.0 dB, rel_err 1.09-1.41 % (with bilinear demosaicing: 34.7-36.9 dB, 1.23-1.50 %).
 """
 
 CALIBRATION = {
@@ -20,8 +21,8 @@ CALIBRATION = {
     "radiometric_rel_err_median": 0.0157,
     "radiometric_factor_rel_err_max": 0.05,
 }
-RECTIFIED_PSNR_DB_MIN = 32.4
-RECTIFIED = {"rel_err_median": 0.0177, "marker_err_px_max": 0.164}
+RECTIFIED_PSNR_DB_MIN = 34.9
+RECTIFIED = {"rel_err_median": 0.0172, "marker_err_px_max": 0.164}
 
 
 def calibration_outside(figures: dict) -> dict:
