@@ -85,23 +85,69 @@ def test_gradient_corrected_demosaicing_is_sharper_than_bilinear(pattern):
         assert ratio < 0.75, (pattern, fx, fy, ratio)
 
 
-def test_gradient_corrected_demosaicing_keeps_clipped_pixels_out():
+# Malvar, He & Cutler (2004), Fig. 2, as (dy, dx): weight (x 1/8) offsets about the site: the
+# value of `want` at a site that recorded `have`. "row" is a green site whose row holds `want`.
+_MHC_TAPS = {
+    "G at R/B": {(0, 0): 4, (0, 1): 2, (0, -1): 2, (1, 0): 2, (-1, 0): 2, (0, 2): -1, (0, -2): -1, (2, 0): -1, (-2, 0): -1},
+    "R/B at G, row": {(0, 0): 5, (0, 1): 4, (0, -1): 4, (0, 2): -1, (0, -2): -1, (1, 1): -1, (1, -1): -1, (-1, 1): -1,
+                      (-1, -1): -1, (2, 0): 0.5, (-2, 0): 0.5},
+    "R/B at B/R": {(0, 0): 6, (1, 1): 2, (1, -1): 2, (-1, 1): 2, (-1, -1): 2, (0, 2): -1.5, (0, -2): -1.5, (2, 0): -1.5,
+                   (-2, 0): -1.5},
+}
+
+
+def _mhc_by_hand(mosaic, pattern):
+    """The published filters applied pixel by pixel (interior only: 2 px borders are left 0)."""
+    h, w = mosaic.shape
+    colour_at = lambda y, x: pattern[(y % 2) * 2 + x % 2]  # noqa: E731
+    out = np.zeros((h, w, 3))
+    for y in range(2, h - 2):
+        for x in range(2, w - 2):
+            have = colour_at(y, x)
+            for c, want in enumerate("RGB"):
+                if want == have:
+                    out[y, x, c] = mosaic[y, x]
+                    continue
+                if want == "G":
+                    taps = _MHC_TAPS["G at R/B"]
+                elif have != "G":
+                    taps = _MHC_TAPS["R/B at B/R"]
+                else:
+                    taps = dict(_MHC_TAPS["R/B at G, row"])
+                    if colour_at(y, x + 1) != want:  # `want` lies above and below: the column filter
+                        taps = {(dx, dy): v for (dy, dx), v in taps.items()}
+                out[y, x, c] = sum(v * mosaic[y + dy, x + dx] for (dy, dx), v in taps.items()) / 8
+    return out
+
+
+@pytest.mark.parametrize("pattern", CFA_PATTERNS)
+def test_gradient_corrected_demosaicing_applies_the_published_filters(pattern):
+    mosaic = np.random.default_rng(3).random((12, 14)).astype(np.float32)
+    got, valid = demosaic_gradient_corrected(mosaic, pattern=pattern)
+    assert np.allclose(got[2:-2, 2:-2], _mhc_by_hand(mosaic, pattern)[2:-2, 2:-2], rtol=0, atol=1e-5)
+    assert (valid == 1).all()
+
+
+@pytest.mark.parametrize("pattern", CFA_PATTERNS)
+def test_gradient_corrected_demosaicing_keeps_clipped_pixels_out(pattern):
     # an unusable (clipped) pixel holding a huge value: within its 5 x 5 neighbourhood the
     # result is the weighted bilinear one, which never reads it; farther away it is untouched
     img = _grey_detail(2.0, 3.0, 32, 32)
-    mosaic = (img * np.moveaxis(bayer_masks(32, 32), 0, -1)).sum(-1).astype(np.float32)
-    clean, _ = demosaic_gradient_corrected(mosaic.copy(), np.ones((32, 32), np.float32))
-    mosaic[16, 15] = 1e6
-    weights = np.ones((32, 32), np.float32)
-    weights[16, 15] = 0
-    got, valid = demosaic_gradient_corrected(mosaic, weights)
-    bilinear, bilinear_valid = demosaic_float(mosaic, weights)
-    assert np.array_equal(valid, bilinear_valid)
-    assert got.max() < 10
-    near = np.zeros((32, 32), bool)
-    near[14:19, 13:18] = True
-    assert np.array_equal(got[near], bilinear[near])
-    assert np.array_equal(got[~near], clean[~near])
+    mosaic = (img * np.moveaxis(bayer_masks(32, 32, pattern), 0, -1)).sum(-1).astype(np.float32)
+    clean, _ = demosaic_gradient_corrected(mosaic.copy(), np.ones((32, 32), np.float32), pattern)
+    for y, x in ((16, 15), (0, 0), (31, 1)):  # inside, and at the borders
+        hot = mosaic.copy()
+        hot[y, x] = 1e6
+        weights = np.ones((32, 32), np.float32)
+        weights[y, x] = 0
+        got, valid = demosaic_gradient_corrected(hot, weights, pattern)
+        bilinear, bilinear_valid = demosaic_float(hot, weights, pattern)
+        assert np.array_equal(valid, bilinear_valid)
+        assert got.max() < 10
+        near = np.zeros((32, 32), bool)
+        near[max(y - 2, 0):y + 3, max(x - 2, 0):x + 3] = True
+        assert np.array_equal(got[near], bilinear[near])
+        assert np.array_equal(got[~near], clean[~near])
 
 def _footage_without(tmp_path, src, keys):
     dst = tmp_path / "footage"
