@@ -63,7 +63,6 @@ def test_each_bayer_pattern_round_trips_through_a_dng(pattern, tmp_path):
             assert np.allclose(got[y0:y0 + 10, x0:x0 + 18], want[y0:y0 + 10, x0:x0 + 18], rtol=0, atol=1.0), (pattern, k)
 
 
-
 def _grey_detail(fx, fy, h=64, w=64):
     """A fine sinusoidal pattern, the same in every channel up to gain and offset: the
     correlated detail (a highlight, a scratch) that gradient correction is for."""
@@ -148,6 +147,7 @@ def test_gradient_corrected_demosaicing_keeps_clipped_pixels_out(pattern):
         near[max(y - 2, 0):y + 3, max(x - 2, 0):x + 3] = True
         assert np.array_equal(got[near], bilinear[near])
         assert np.array_equal(got[~near], clean[~near])
+
 
 def _footage_without(tmp_path, src, keys):
     dst = tmp_path / "footage"
