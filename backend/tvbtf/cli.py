@@ -263,6 +263,8 @@ def simulate(
     no_effects: bool = typer.Option(False, "--no-effects", help="Turn every such effect off (then --effect "
                                                                "turns single ones on)."),
     workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786); "
+                                                     "its workers must see the folders at the same paths."),
     overwrite: bool = typer.Option(False, help="Replace finished footage in OUT."),
 ):
     """Simulate dome footage of an aging material, with ground truth (see docs/footage-format.md).
@@ -312,7 +314,7 @@ def simulate(
     with Progress(*columns, console=_console(), transient=True) as progress:
         task = progress.add_task("simulate", total=None)
         footage = run(out, config, progress=lambda done, total: progress.update(task, completed=done, total=total),
-                      overwrite=overwrite)
+                      overwrite=overwrite, scheduler=scheduler)
     _console().print(f"wrote {out}: {len(footage.cameras)} cameras, {len(footage.steps)} steps, "
                      f"{footage.shots_per_step()} shots per step")
 
@@ -344,6 +346,8 @@ def calibrate(
     skip_bad: bool = typer.Option(False, help="Record cameras that cannot be calibrated instead of stopping."),
     per_pair_factors: bool = typer.Option(False, help="Keep each (camera, flash) radiometric factor as its shot's "
                                           "targets give it, instead of fitting camera gain x flash output."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786); "
+                                                     "its workers must see the folders at the same paths."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (against ground truth when present)."),
 ):
     """Calibrate the dome: intrinsics (Zhang, zoom carry), extrinsics (holder markers), radiometry (targets)."""
@@ -356,7 +360,7 @@ def calibrate(
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("calibrating cameras", total=2 * n)
         cal = run(footage, out, workers=workers, skip_bad=skip_bad, progress=lambda k: progress.advance(task, k),
-                  per_pair=per_pair_factors)
+                  per_pair=per_pair_factors, scheduler=scheduler)
     summary = calibration_summary(cal)
     if (footage / "ground_truth" / "truth.json").is_file() and summary["calibrated"]:
         from .quality.evaluate import calibration_vs_truth
@@ -378,12 +382,15 @@ def register(
     resolution: int = typer.Option(64, min=4, max=4096, help="Texels per side (the registration works at twice this)."),
     calibration: Optional[Path] = typer.Option(None, help="calibration.json (default: FOOTAGE/calibration.json)."),
     out: Optional[Path] = typer.Option(None, help="Where to write registration.json (default: FOOTAGE/)."),
+    workers: int = typer.Option(0, min=0, help="Worker processes for the frontal views (default 0: all cores)."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786); "
+                                                     "its workers must see the folders at the same paths."),
     as_json: bool = typer.Option(False, "--json", help="Print the transforms (and errors against ground truth)."),
 ):
     """Align every aging step's sample to step 0 (the sample moves in the holder between steps)."""
     from .acquisition.rectify import register_steps
 
-    doc = register_steps(footage, calibration, resolution, out)
+    doc = register_steps(footage, calibration, resolution, out, workers=workers, scheduler=scheduler)
     summary = {"steps": doc["steps"]}
     truth = footage / "ground_truth" / "truth.json"
     if truth.is_file():
@@ -491,7 +498,10 @@ def _memory(text: str, option: str) -> int:
 def assemble(
     rectified: Path = typer.Argument(..., help="Rectified dataset folder (tvbtf rectify)."),
     out: Path = typer.Argument(..., help="Output folder of matrices (zarr); an unfinished one is resumed."),
-    memory_budget: str = typer.Option("2G", help="Peak memory of this process, e.g. 512M, 4G (sets the image blocks)."),
+    memory_budget: str = typer.Option("2G", help="Peak memory of this process, e.g. 512M, 4G (sets the image blocks; "
+                                                 "with --scheduler, of each worker thread)."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786); "
+                                                     "its workers must see the folders at the same paths."),
 ):
     """Build the (texels x views*lights) matrix of every step and channel, reading each image once."""
     from rich.progress import Progress
@@ -502,7 +512,7 @@ def assemble(
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("assembling column blocks", total=None)
         doc = run(rectified, out, budget, progress=lambda d, t: progress.update(task, completed=d, total=t),
-                  budget_scope="process")
+                  budget_scope="process", scheduler=scheduler)
     _console().print(f"wrote {out}: {len(doc['matrices'])} steps x 3 channels of {doc['rows']} x {doc['columns']}")
 
 

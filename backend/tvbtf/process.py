@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 from .common.atomic import remove_partials, write_text_atomic
+from .common.parallel import cluster_client
 from .format.errors import TvbtfError
 
 STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
@@ -78,11 +79,7 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process")."""
     import time
 
-    from .compression.assemble import MATRICES_NAME, assemble
-    from .acquisition.calibrate import calibrate
-    from .compression.compress import compress_matrices
     from .acquisition.footage import load_footage
-    from .acquisition.rectify import RECTIFIED_NAME, rectify, register_steps
 
     out = Path(out)
     footage = load_footage(footage_dir)
@@ -113,27 +110,45 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         t0 = time.perf_counter()
         if stage_progress:
             stage_progress(name, "skipped" if done else "running", None)
-        if not done:
-            fn(**kw)
+        result = None if done else fn(**kw)
         timings[name] = 0.0 if done else time.perf_counter() - t0
         if stage_progress:
             stage_progress(name, "done", None)
+        return result
 
     def progress_for(name):
         return (lambda d, t: stage_progress(name, "progress", (d, t))) if stage_progress else None
 
+    with cluster_client(scheduler) as client:  # one connection for every stage
+        report = _stages(footage_dir, footage, out, work, components, resolution, workers, memory_budget, method,
+                         device, skip_bad, material, overwrite, register, stage, progress_for, client, budget_scope)
+    report["stage_seconds"] = timings
+    report["work"] = str(work)
+    return report
+
+
+def _stages(footage_dir, footage, out, work, components, resolution, workers, memory_budget, method, device, skip_bad,
+            material, overwrite, register, stage, progress_for, scheduler, budget_scope) -> dict:
+    from .compression.assemble import MATRICES_NAME, assemble
+    from .acquisition.calibrate import calibrate
+    from .compression.compress import compress_matrices
+    from .acquisition.rectify import RECTIFIED_NAME, rectify, register_steps
+
     cal = work / "calibration.json"
-    stage("calibrate", cal.exists(), lambda: calibrate(footage_dir, cal, workers=workers, skip_bad=skip_bad))
+    stage("calibrate", cal.exists(),
+          lambda: calibrate(footage_dir, cal, workers=workers, skip_bad=skip_bad, scheduler=scheduler))
     reg = work / "registration.json"
     stage("register", reg.exists() or not register,
-          lambda: register_steps(footage_dir, cal, resolution=resolution, out=reg))
+          lambda: register_steps(footage_dir, cal, resolution=resolution, out=reg, workers=workers,
+                                 scheduler=scheduler))
     rect = work / "rectified"
     stage("rectify", (rect / RECTIFIED_NAME).exists(),
           lambda: rectify(footage_dir, rect, resolution, cal, reg, register, workers, skip_bad,
                           progress=progress_for("rectify"), scheduler=scheduler))
     mats = work / "matrices"
     stage("assemble", (mats / MATRICES_NAME).exists(),
-          lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope))
+          lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope,
+                           scheduler=scheduler))
     # read before the package exists: once it is written, process only returns
     # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
     # samples clipped at every exposure level, rectify's A = 0: rectified.json)
@@ -142,16 +157,10 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
     if clipped is not None:
         extra.update(clipped_share=clipped["share"], clipped_worst=clipped["worst"])
-    t0 = time.perf_counter()
-    if stage_progress:
-        stage_progress("compress", "running", None)
-    report = compress_matrices(mats, out, components, method, device, material=material or Path(footage_dir).name,
-                               description=footage.generator, overwrite=overwrite, scheduler=scheduler,
-                               memory_budget=memory_budget, budget_scope=budget_scope)
-    timings["compress"] = time.perf_counter() - t0
-    if stage_progress:
-        stage_progress("compress", "done", None)
-    report["stage_seconds"] = timings
-    report["work"] = str(work)
+    report = stage("compress", False,
+                   lambda: compress_matrices(mats, out, components, method, device,
+                                             material=material or Path(footage_dir).name,
+                                             description=footage.generator, overwrite=overwrite, scheduler=scheduler,
+                                             memory_budget=memory_budget, budget_scope=budget_scope))
     report.update(extra)
     return report

@@ -498,9 +498,9 @@ def _radiometric_task(args):
     return cam, radiometric_readings(_FOOTAGE, cam, CameraCalibration(**cal_dict))
 
 
-def _map(fn, items, workers: int, root: str, progress=None):
+def _map(fn, items, workers: int, root: str, progress=None, scheduler=None):
     results = []
-    for r in run_tasks(fn, items, workers, _init, (root,)):
+    for r in run_tasks(fn, items, workers, _init, (root,), scheduler=scheduler):
         results.append(r)
         if progress:
             progress()
@@ -529,19 +529,20 @@ def check_refused_share(refused: list[tuple[int, str]], cameras: int, where, wha
 
 
 def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = None, workers: int = 0,
-              skip_bad: bool = False, progress=None, per_pair: bool = False) -> Calibration:
+              skip_bad: bool = False, progress=None, per_pair: bool = False, scheduler=None) -> Calibration:
     """Calibrate the dome from its footage and write calibration.json (default: into the footage folder).
 
     per_pair keeps each (camera, flash) factor as its shot's targets give it, for a dome whose
     flashes differ in spectrum so much that gain x output does not describe it (the separable
-    fit's residual, in calibration.json, says whether it does)."""
+    fit's residual, in calibration.json, says whether it does). scheduler: a dask.distributed
+    address or Client whose workers see the footage at the same path."""
     footage = load_footage(footage_dir)
-    root = str(footage.root)
+    root = str(footage.root.resolve())
     out = Path(out) if out else footage.root / CALIBRATION_NAME
     workers = worker_count(workers)
     n = len(footage.cameras)
     step = (lambda: progress(1)) if progress else None
-    cams = _map(_geometric_task, list(range(n)), workers, root, step)
+    cams = _map(_geometric_task, list(range(n)), workers, root, step, scheduler)
     check_refused_share([(c.id, c.refused) for c in cams if c.refused], n, footage.root / "footage.json",
                         "could not be calibrated", skip_bad)
     flash_positions = np.array([f.position_m for f in footage.flashes], dtype=np.float64)
@@ -550,7 +551,7 @@ def calibrate(footage_dir: str | os.PathLike, out: str | os.PathLike | None = No
             flash_positions[footage.cameras[cam.id].flash] = mounted_flash_position(footage, cam, flash_positions)
     radiometric = np.full((n, len(footage.flashes), 3), np.nan)
     good = [c for c in cams if not c.refused]
-    readings = dict(_map(_radiometric_task, [(c.id, c.__dict__) for c in good], workers, root, step))
+    readings = dict(_map(_radiometric_task, [(c.id, c.__dict__) for c in good], workers, root, step, scheduler))
     beams = flash_beams(footage, {cam: frame for cam, (_, frame) in readings.items()}, flash_positions)
     for cam, (targets, _) in readings.items():
         radiometric[cam] = radiometric_factors(footage, targets, flash_positions, beams)

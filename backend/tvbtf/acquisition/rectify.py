@@ -273,16 +273,34 @@ def _ecc_euclidean(ref: np.ndarray, img: np.ndarray, mask: np.ndarray):
     return rho, W
 
 
+_FRONTAL: dict = {}
+
+
+def _frontal_init(footage_dir: str, calibration_path: str, resolution: int) -> None:
+    footage = load_footage(footage_dir)
+    _FRONTAL.update(footage=footage, calibration=load_calibration_of(footage, calibration_path), resolution=resolution)
+
+
+def _frontal_task(step: int) -> np.ndarray:
+    return frontal_views(_FRONTAL["footage"], _FRONTAL["calibration"], step, _FRONTAL["resolution"])
+
+
 def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolution: int = 64,
-                   out: str | os.PathLike | None = None) -> dict:
+                   out: str | os.PathLike | None = None, workers: int = 0, scheduler=None) -> dict:
     """Align every step's sample to step 0 (rotation + shift in the holder plane); writes registration.json.
 
     Neighbouring steps look most alike, so each step is aligned to the one before and the
-    transforms are chained back to step 0."""
+    transforms are chained back to step 0. The frontal views (the frontal camera's shots under
+    every flash, the costly part) are made one step per task, in `workers` processes or on the
+    dask.distributed `scheduler`; the alignment itself runs here."""
     footage = load_footage(footage_dir)
-    calibration = load_calibration_of(footage, calibration_path or footage.root / CALIBRATION_NAME)
+    calibration_path = Path(calibration_path or footage.root / CALIBRATION_NAME)
+    load_calibration_of(footage, calibration_path)  # a bad file is named before any task starts
     size = footage.holder.sample_mm[0]
-    views = [frontal_views(footage, calibration, 0, resolution)]
+    per_step = run_tasks(_frontal_task, range(len(footage.steps)), min(worker_count(workers), len(footage.steps)),
+                         _frontal_init, (str(footage.root.resolve()), str(calibration_path.resolve()), resolution),
+                         scheduler=scheduler)
+    views = [next(per_step)]
     n = views[0].shape[1]
     mm_per_px = size / n
     # pixel (x, y) <-> holder mm (x * d + m0x, -y * d + m0y): the pixel-to-mm map M, m0
@@ -294,7 +312,7 @@ def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolu
     steps = [{"step": 0, "angle_deg": 0.0, "shift_mm": [0.0, 0.0], "ecc": 1.0}]
     chain = np.eye(3)  # step-0 pixels -> step-s pixels
     for s in range(1, len(footage.steps)):
-        views.append(frontal_views(footage, calibration, s, resolution))
+        views.append(next(per_step))
         ref, img, lights, scores = _combined_reference(views[s - 1], views[s], mask)
         identity = float(np.corrcoef(ref[mask > 0], img[mask > 0])[0, 1])
         try:
@@ -318,6 +336,7 @@ def register_steps(footage_dir: str | os.PathLike, calibration_path=None, resolu
         steps.append({"step": s, "angle_deg": angle, "shift_mm": shift.tolist(), "ecc": rho,
                       "ecc_at_identity": identity, "image_alignment_used": bool(accepted),
                       "lights": lights, "light_agreement": scores})
+    per_step.close()  # ends the worker pool (every step's views are in)
     doc = {"format": "tvbtf-registration", "format_version": 1, "generator": f"tvbtf {__version__} register",
            "reference": "step 0", "frontal_camera": frontal_camera(footage),
            "meaning": "per step: holder-mm position of a step-0 sample point = rotate(point, angle_deg) + shift_mm",

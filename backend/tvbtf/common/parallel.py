@@ -7,6 +7,7 @@ disk, so memory stays bounded by the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -64,6 +65,18 @@ def dask_client(scheduler):
     from distributed import Client
 
     return Client(scheduler)
+
+
+@contextlib.contextmanager
+def cluster_client(scheduler):
+    """The Client to hand to every stage of one run: the one given, or one opened on the address
+    (and closed after the run), or None for local processes."""
+    client = dask_client(scheduler)
+    try:
+        yield client
+    finally:
+        if client is not None and isinstance(scheduler, str):
+            client.close()
 
 
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, initializer: Callable | None = None,

@@ -26,6 +26,7 @@ from ..common.atomic import atomic_file, fsync_dir, read_dataset_index, write_te
 from ..format.errors import TvbtfError
 from ..common.images import read_rgba
 from .memory import buffer_bytes
+from ..common.parallel import run_tasks
 from ..acquisition.rectify import image_name, load_rectified
 
 MATRICES_NAME = "matrices.json"
@@ -125,8 +126,12 @@ class _ImageReader:
 
 
 def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_budget: int = 2 << 30,
-             progress=None, budget_scope: str = "buffers") -> dict:
+             progress=None, budget_scope: str = "buffers", scheduler=None) -> dict:
     """Build the matrices of every step and channel into `out` (resumable); returns matrices.json.
+
+    scheduler: a dask.distributed address or Client; each column block is then a task on a
+    worker that sees `rectified_dir` and `out` at the same paths (a shared filesystem), and
+    holds one block per thread (the budget's block size).
 
     memory_budget: in the "buffers" scope, 60 % of it holds the block of images; in the
     "process" scope (the CLI's), it bounds the whole process (tvbtf.compression.memory)."""
@@ -175,70 +180,37 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
     blocks = [(j0, min(columns, j0 + cols)) for j0 in range(0, columns, cols)]
     total = steps * len(blocks)
     done_count = 0
+    todo = []
     for s in range(steps):
-        arrays = {}
         # a step with a finished block has complete array metadata; otherwise a kill may have
         # torn its creation, so it is created afresh
         started = any((out / PROGRESS_DIR).glob(f"S{s:02d}_B*.json"))
         for ch in CHANNELS:
             path = out / matrix_name(s, ch)
-            if started:
-                arrays[ch] = zarr.open_array(str(path), mode="r+")
-            else:
-                arrays[ch] = zarr.create_array(store=str(path), shape=(texels, columns), chunks=(rows, cols),
-                                               dtype="float32", compressors=None, fill_value=0.0, overwrite=True)
+            if not started:
+                zarr.create_array(store=str(path), shape=(texels, columns), chunks=(rows, cols),
+                                  dtype="float32", compressors=None, fill_value=0.0, overwrite=True)
                 _fsync_files(path, ["zarr.json"])
         # every sample clipped at every exposure level (its image's A = 0) is not a measurement:
         # compress treats it as missing, bounded below by its value (docs/compression.md)
         mask_path = out / clipped_name(s)
-        if started:
-            masks = zarr.open_array(str(mask_path), mode="r+")
-        else:
-            masks = zarr.create_array(store=str(mask_path), shape=(texels, columns), chunks=(rows, cols),
-                                      dtype="bool", fill_value=False, compressors=None, overwrite=True)
+        if not started:
+            zarr.create_array(store=str(mask_path), shape=(texels, columns), chunks=(rows, cols),
+                              dtype="bool", fill_value=False, compressors=None, overwrite=True)
             _fsync_files(mask_path, ["zarr.json"])
         for b, (j0, j1) in enumerate(blocks):
-            record = out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json"
-            if record.exists():
+            if (out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json").exists():
                 done_count += 1
-                if progress:
-                    progress(done_count, total)
-                continue
-            buffer = np.empty((len(CHANNELS), texels, j1 - j0), np.float32)
-            clipped = np.zeros((texels, j1 - j0), bool)  # samples clipped at every exposure level
-            # each column is its own image, or, for a refused camera's view, the barycentric
-            # blend of its neighbours' images of the same light
-            reads = [(j - j0, view, w) for j in range(j0, j1) for view, w in sources[j // n_l]]
-            paths = [root / image_name(s, view, (j0 + k) % n_l) for k, view, _ in reads]
-            buffer[...] = 0.0
-            with _ImageReader(paths, root) as images:
-                for (k, _, w), (path, item) in zip(reads, images):
-                    if item.shape != (r, r, 4):
-                        raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
-                    if not np.isfinite(item).all():
-                        raise TvbtfError(path, "holds NaN or Inf values")
-                    if w == 1.0:
-                        buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
-                    else:
-                        buffer[:, :, k] += np.float32(w) * item[:, :, :3].reshape(texels, 3).T
-                    clipped[:, k] |= item[:, :, 3].reshape(texels) < 0.5
-            for c, ch in enumerate(CHANNELS):
-                arrays[ch][:, j0:j1] = buffer[c]
-                # the block is recorded as done only once its chunks are on disk
-                encode = arrays[ch].metadata.chunk_key_encoding.encode_chunk_key
-                _fsync_files(out / matrix_name(s, ch), [encode((i, b)) for i in range(-(-texels // rows))])
-            saturated = clipped.sum(axis=0)
-            masks[:, j0:j1] = clipped
-            _fsync_files(out / clipped_name(s), [masks.metadata.chunk_key_encoding.encode_chunk_key((i, b))
-                                                 for i in range(-(-texels // rows))])
-            stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
-                     "energy": _column_energy(buffer).tolist(),
-                     "saturated": saturated.tolist()}
-            with atomic_file(record, overwrite=True) as tmp:
-                tmp.write_text(json.dumps(stats))
-            done_count += 1
-            if progress:
-                progress(done_count, total)
+            else:
+                todo.append((s, b, j0, j1))
+    # every step's arrays exist: the blocks open them themselves (on whichever worker they run)
+    if progress:
+        progress(done_count, total)
+    for _ in run_tasks(_assemble_block, todo, 1, _assemble_init,
+                       (str(root.resolve()), str(out.resolve()), r, n_l, sources, rows), scheduler=scheduler):
+        done_count += 1
+        if progress:
+            progress(done_count, total)
     # gather the folded statistics
     sums = np.zeros((steps, len(CHANNELS), columns))
     energy = np.zeros((steps, len(CHANNELS), columns))
@@ -277,6 +249,57 @@ def assemble(rectified_dir: str | os.PathLike, out: str | os.PathLike, memory_bu
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     shutil.rmtree(out / PROGRESS_DIR, ignore_errors=True)
     return doc
+
+
+_BLOCK: dict = {}
+
+
+def _assemble_init(root: str, out: str, r: int, n_l: int, sources: list, rows: int) -> None:
+    _BLOCK.update(root=Path(root), out=Path(out), r=r, n_l=n_l, sources=sources, rows=rows)
+
+
+def _assemble_block(task: tuple) -> tuple:
+    """Read one block of columns of step s (each image once) and write its chunks of the three
+    channels' matrices and of the clipped mask; recorded as done only once they are on disk, so
+    a block cut short is simply done again (on any worker: blocks write disjoint chunks)."""
+    import zarr
+
+    s, b, j0, j1 = task
+    root, out, r, n_l, sources, rows = (_BLOCK[k] for k in ("root", "out", "r", "n_l", "sources", "rows"))
+    texels = r * r
+    buffer = np.zeros((len(CHANNELS), texels, j1 - j0), np.float32)
+    clipped = np.zeros((texels, j1 - j0), bool)  # samples clipped at every exposure level
+    # each column is its own image, or, for a refused camera's view, the barycentric
+    # blend of its neighbours' images of the same light
+    reads = [(j - j0, view, w) for j in range(j0, j1) for view, w in sources[j // n_l]]
+    paths = [root / image_name(s, view, (j0 + k) % n_l) for k, view, _ in reads]
+    with _ImageReader(paths, root) as images:
+        for (k, _, w), (path, item) in zip(reads, images):
+            if item.shape != (r, r, 4):
+                raise TvbtfError(path, f"is {item.shape[1]} x {item.shape[0]}, the index says {r} x {r}")
+            if not np.isfinite(item).all():
+                raise TvbtfError(path, "holds NaN or Inf values")
+            if w == 1.0:
+                buffer[:, :, k] = item[:, :, :3].reshape(texels, 3).T
+            else:
+                buffer[:, :, k] += np.float32(w) * item[:, :, :3].reshape(texels, 3).T
+            clipped[:, k] |= item[:, :, 3].reshape(texels) < 0.5
+    chunks = range(-(-texels // rows))
+    for c, ch in enumerate(CHANNELS):
+        array = zarr.open_array(str(out / matrix_name(s, ch)), mode="r+")
+        array[:, j0:j1] = buffer[c]
+        # the block is recorded as done only once its chunks are on disk
+        encode = array.metadata.chunk_key_encoding.encode_chunk_key
+        _fsync_files(out / matrix_name(s, ch), [encode((i, b)) for i in chunks])
+    masks = zarr.open_array(str(out / clipped_name(s)), mode="r+")
+    masks[:, j0:j1] = clipped
+    _fsync_files(out / clipped_name(s), [masks.metadata.chunk_key_encoding.encode_chunk_key((i, b)) for i in chunks])
+    stats = {"sums": buffer.sum(axis=1, dtype=np.float64).tolist(),
+             "energy": _column_energy(buffer).tolist(),
+             "saturated": clipped.sum(axis=0).tolist()}
+    with atomic_file(out / PROGRESS_DIR / f"S{s:02d}_B{b:04d}.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(stats))
+    return s, b
 
 
 def _column_sources(index: dict, root: Path) -> list[list[tuple[int, float]]]:

@@ -707,8 +707,13 @@ def _task_name(task: tuple) -> str:
 # ----------------------------------------------------------------------------- driver
 
 
-def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite: bool = False) -> Footage:
+def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite: bool = False,
+             scheduler=None) -> Footage:
     """Write footage (and ground truth) for `config` into the folder `out`.
+
+    scheduler: a dask.distributed address or Client; its workers write the shots straight into
+    `out`, which must be on a filesystem they share (the ground truth's arrays are written in
+    place, each task its own camera's slice).
 
     Resumable: finished (step, camera) tasks are recorded under `.simulation/` and skipped on
     a rerun with the same configuration; `footage.json` is written last, so a folder without
@@ -752,7 +757,8 @@ def simulate(out: str | os.PathLike, config: SimConfig, progress=None, overwrite
     done = len(tasks) - len(todo)
     if progress:
         progress(done, len(tasks))
-    for _ in run_tasks(_run_task, todo, worker_count(config.workers), _init_worker, (config, str(out))):
+    for _ in run_tasks(_run_task, todo, worker_count(config.workers), _init_worker, (config, str(out.resolve())),
+                       scheduler=scheduler):
         done += 1
         if progress:
             progress(done, len(tasks))

@@ -1,0 +1,128 @@
+"""Every heavy stage on a dask.distributed cluster (issue 21): a LocalCluster of two worker
+processes, one of which is killed (SIGKILL) while it runs one of the stage's tasks. The stage
+must still finish, and its output must be byte for byte the local run's.
+
+The stages are run as `tvbtf.process` runs them, on footage of the micro dome: simulate
+(its shots and ground truth), calibrate (calibration.json), register (registration.json),
+rectify (every image and rectified.json) and assemble (the matrices, their sums and
+energies). Compress on a cluster is held to the local package in test_compression.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tvbtf.acquisition.calibrate import calibrate
+from tvbtf.acquisition.rectify import rectify, register_steps
+from tvbtf.compression.assemble import assemble
+from tvbtf.simulation.simulate import SimConfig, simulate
+
+CONFIG = SimConfig(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=5, workers=2)
+
+
+@pytest.fixture(scope="module")
+def client():
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+class WorkerKiller:
+    """Kill one worker process the first time the scheduler has a task running on it. The
+    worker's nanny starts a new one; the scheduler hands the killed task to a live worker."""
+
+    def __init__(self, client):
+        self.client = client
+        self.killed = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set() and self.killed is None:
+            busy = [w for w, keys in self.client.processing().items() if keys]
+            if busy:
+                pid = self.client.run(os.getpid, workers=[busy[0]])[busy[0]]
+                os.kill(pid, signal.SIGKILL)
+                self.killed = (busy[0], pid)
+            time.sleep(0.01)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        # wait for the nanny's replacement, so the next stage starts with two workers
+        deadline = time.monotonic() + 60
+        while len(self.client.scheduler_info()["workers"]) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+
+def files_of(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def assert_same_files(local: Path, on_cluster: Path):
+    a, b = files_of(local), files_of(on_cluster)
+    assert sorted(a) == sorted(b)
+    different = [name for name in a if a[name] != b[name]]
+    assert not different, f"{len(different)} of {len(a)} files differ: {different[:5]}"
+
+
+@pytest.fixture(scope="module")
+def stages_local(tmp_path_factory):
+    """Every stage run locally (two worker processes), the reference for the cluster runs."""
+    root = tmp_path_factory.mktemp("local")
+    footage = root / "footage"
+    simulate(footage, CONFIG)
+    calibrate(footage, root / "calibration.json", workers=2)
+    register_steps(footage, root / "calibration.json", resolution=8, out=root / "registration.json", workers=2)
+    rectify(footage, root / "rectified", 8, root / "calibration.json", root / "registration.json", workers=2)
+    # a budget of a few images per block: many blocks, so a killed worker leaves work to others
+    assemble(root / "rectified", root / "matrices", memory_budget=20 * 8 * 8 * 3 * 4)
+    return root
+
+
+def test_simulate_on_a_cluster_with_a_worker_killed(client, stages_local, tmp_path):
+    with WorkerKiller(client) as killer:
+        simulate(tmp_path / "footage", CONFIG, scheduler=client)
+    assert killer.killed, "no worker was killed: the test proved nothing"
+    assert_same_files(stages_local / "footage", tmp_path / "footage")
+
+
+def test_calibrate_and_register_on_a_cluster_with_a_worker_killed(client, stages_local, tmp_path):
+    footage = stages_local / "footage"
+    with WorkerKiller(client) as killer:
+        calibrate(footage, tmp_path / "calibration.json", scheduler=client)
+    assert killer.killed
+    assert (tmp_path / "calibration.json").read_bytes() == (stages_local / "calibration.json").read_bytes()
+    with WorkerKiller(client) as killer:
+        register_steps(footage, stages_local / "calibration.json", resolution=8, out=tmp_path / "registration.json",
+                       scheduler=client)
+    assert killer.killed
+    assert (tmp_path / "registration.json").read_bytes() == (stages_local / "registration.json").read_bytes()
+
+
+def test_rectify_and_assemble_on_a_cluster_with_a_worker_killed(client, stages_local, tmp_path):
+    footage = stages_local / "footage"
+    with WorkerKiller(client) as killer:
+        rectify(footage, tmp_path / "rectified", 8, stages_local / "calibration.json",
+                stages_local / "registration.json", scheduler=client)
+    assert killer.killed
+    assert_same_files(stages_local / "rectified", tmp_path / "rectified")
+    with WorkerKiller(client) as killer:
+        # the local run's rectified images, so the matrices record the same source folder
+        doc = assemble(stages_local / "rectified", tmp_path / "matrices", memory_budget=20 * 8 * 8 * 3 * 4,
+                       scheduler=client)
+    assert killer.killed
+    assert doc["block_columns"] < doc["columns"] / 4  # many blocks: the kill left work for the other worker
+    assert_same_files(stages_local / "matrices", tmp_path / "matrices")
