@@ -126,3 +126,67 @@ def test_rectify_and_assemble_on_a_cluster_with_a_worker_killed(client, stages_l
     assert killer.killed
     assert doc["block_columns"] < doc["columns"] / 4  # many blocks: the kill left work for the other worker
     assert_same_files(stages_local / "matrices", tmp_path / "matrices")
+
+
+@pytest.fixture(scope="module")
+def real_cluster(tmp_path_factory):
+    """`dask scheduler` and `dask worker` as an operator starts them (two one-thread workers)."""
+    import json
+    import subprocess
+    import sys
+
+    from distributed import Client
+
+    folder = tmp_path_factory.mktemp("cluster")
+    file = folder / "scheduler.json"
+    dask = str(Path(sys.executable).parent / "dask")
+    procs = [subprocess.Popen([dask, "scheduler", "--scheduler-file", str(file), "--port", "0",
+                               "--dashboard-address", ":0"], cwd=folder, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 60
+        while not file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(file), "--nworkers", "2",
+                                       "--nthreads", "1", "--no-dashboard"], cwd=folder, stderr=subprocess.DEVNULL))
+        with Client(scheduler_file=str(file)) as c:
+            c.wait_for_workers(2, timeout=120)
+        yield json.loads(file.read_text())["address"]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_process_on_a_real_scheduler_and_workers(real_cluster, stages_local, tmp_path, tvbtf_cli):
+    """`tvbtf process --scheduler` against `dask scheduler` + `dask worker` processes: every stage's
+    output is the local run's (the matrices by value: process's budget blocks them otherwise), and
+    the package is the one a local compress makes of the same matrices."""
+    import numpy as np
+    import zarr
+
+    from tvbtf.acquisition.footage import load_footage
+    from tvbtf.compression.compress import compress_matrices
+
+    footage = stages_local / "footage"
+    out = tmp_path / "footage.tvbtf"
+    tvbtf_cli("process", footage, out, "--resolution", "8", "--components", "8", "--scheduler", real_cluster,
+              "--json", check=True)
+    work = tmp_path / "footage.tvbtf.work"
+    for name in ("calibration.json", "registration.json"):
+        assert (work / name).read_bytes() == (stages_local / name).read_bytes(), name
+    assert_same_files(stages_local / "rectified", work / "rectified")
+    # the matrices as a local assemble lays them out under process's budget (the column
+    # energies' float sums follow the block layout, so the layout must be the same)
+    assemble(work / "rectified", tmp_path / "matrices", memory_budget=2 << 30, budget_scope="process")
+    assert_same_files(tmp_path / "matrices", work / "matrices")
+    for s in range(CONFIG.steps):
+        for name in (f"S{s:02d}_R.zarr", f"S{s:02d}_clipped.zarr"):  # and the values are the small-block ones
+            np.testing.assert_array_equal(zarr.open_array(str(work / "matrices" / name), mode="r")[:],
+                                          zarr.open_array(str(stages_local / "matrices" / name), mode="r")[:])
+    compress_matrices(work / "matrices", tmp_path / "local.tvbtf", 8, material="footage",
+                      description=load_footage(footage).generator, memory_budget=2 << 30, budget_scope="process")
+    assert out.read_bytes() == (tmp_path / "local.tvbtf").read_bytes()

@@ -566,7 +566,8 @@ def process(
     no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
     material: Optional[str] = typer.Option(None, help="Material name (default: the footage folder's name)."),
-    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (rectify and PCA)."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786) for "
+                                                     "every stage; its workers must see the folders at the same paths."),
     overwrite: bool = typer.Option(False, help="Replace an existing package."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):

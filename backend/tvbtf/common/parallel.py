@@ -3,6 +3,11 @@
 Workers start from a fork server, not a plain fork: LibRaw (rawpy) and OpenCV keep OpenMP
 thread pools that a forked child can deadlock on. Tasks return small results; images go to
 disk, so memory stays bounded by the number of workers.
+
+Every task computes with one BLAS / OpenMP thread, wherever it runs (inline, a local worker
+process, a dask worker): OpenBLAS rounds some products differently with another thread count
+(a camera's pose moved in its 16th digit), and the same footage must give the same bytes on
+every machine and cluster. The parallelism is the processes'.
 """
 
 from __future__ import annotations
@@ -21,13 +26,21 @@ def worker_count(requested: int = 0) -> int:
 _INITIALISED: dict = {}
 
 
+def one_thread():
+    """A context in which BLAS and OpenMP pools run one thread (see the module's docstring)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1)
+
+
 def _with_init(task, fn, initializer, initargs):
     """Run on a dask worker: initialise this worker process once per (initializer, args)."""
     key = (getattr(initializer, "__qualname__", None), repr(initargs))
-    if initializer is not None and _INITIALISED.get("key") != key:
-        initializer(*initargs)
-        _INITIALISED["key"] = key
-    return fn(task)
+    with one_thread():
+        if initializer is not None and _INITIALISED.get("key") != key:
+            initializer(*initargs)
+            _INITIALISED["key"] = key
+        return fn(task)
 
 
 def _watch_parent(pid: int) -> None:
@@ -54,6 +67,7 @@ def _worker_start(parent: int, initializer, initargs) -> None:
     import threading
 
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="watch-parent").start()
+    _INITIALISED["limits"] = one_thread()  # for the pool's life
     if initializer is not None:
         initializer(*initargs)
 
@@ -96,9 +110,12 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, initializer: Callable
         return
     if workers <= 1 or len(tasks) <= 1:
         if initializer:
-            initializer(*initargs)
+            with one_thread():
+                initializer(*initargs)
         for t in tasks:
-            yield fn(t)
+            with one_thread():
+                result = fn(t)
+            yield result  # the caller's own work between tasks keeps its threads
         return
     ctx = multiprocessing.get_context("forkserver")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start,
