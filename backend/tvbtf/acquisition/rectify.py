@@ -463,7 +463,8 @@ def rectify(footage_dir: str | os.PathLike, out: str | os.PathLike, resolution: 
     if progress:
         progress(len(records), len(tasks))
     for rec in run_tasks(_task, todo, worker_count(workers), _init,
-                         (str(footage.root), str(calibration_path), registration, str(out), resolution, skip_bad),
+                         (str(footage.root.resolve()), str(calibration_path.resolve()), registration, str(out.resolve()),
+                          resolution, skip_bad),
                          scheduler=scheduler):
         records[(rec["step"], rec["camera"])] = rec
         if progress:

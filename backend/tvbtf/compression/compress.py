@@ -83,7 +83,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
 
     set_threads()
     doc = load_matrices(matrices_dir)
-    root = Path(doc["root"])
+    root = Path(doc["root"]).resolve()  # dask workers open the arrays by this path
     r = doc["resolution"][0]
     n_v, n_l = len(doc["views"]), len(doc["lights"])
     if device.startswith("cuda") and not torch.cuda.is_available():
