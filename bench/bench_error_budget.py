@@ -26,13 +26,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
-from tvbtf.acquisition.calibrate import calibrate  # noqa: E402
+from tvbtf.acquisition.calibrate import calibrate, calibration_summary  # noqa: E402
 from tvbtf.quality.evaluate import calibration_from_truth, calibration_vs_truth, rectified_vs_truth  # noqa: E402
 from tvbtf.acquisition.rectify import rectify  # noqa: E402
 from tvbtf.simulation.simulate import SimConfig, simulate  # noqa: E402
 
 RECTIFIED_KEYS = ("psnr_db_median", "psnr_db_p10", "rel_err_median", "rel_err_p90", "marker_err_px_max")
-CALIBRATION_KEYS = ("focal_rel_err_max", "principal_point_err_px_max", "rotation_err_deg_max", "position_err_mm_max",
+CALIBRATION_KEYS = ("reprojection_rms_px_max", "focal_rel_err_max", "principal_point_err_px_max", "rotation_err_deg_max", "position_err_mm_max",
                     "flash_position_err_mm_max", "radiometric_rel_err_median", "radiometric_rel_err_max",
                     "radiometric_factor_rel_err_median", "radiometric_factor_rel_err_max")
 # the effects in groups that describe one cause each (SimConfig's fields)
@@ -86,7 +86,8 @@ def effects(args) -> dict:
                 cal = calibrate(footage, footage / "calibration.json")
                 out = Path(tmp) / f"rectified-{name}-{seed}"
                 rectify(footage, out, resolution=res, register=False)
-                figures = {k: v for k, v in calibration_vs_truth(cal, footage).items() if k in CALIBRATION_KEYS}
+                figures = {"reprojection_rms_px_max": calibration_summary(cal)["reprojection_rms_px_max"]}
+                figures |= {k: v for k, v in calibration_vs_truth(cal, footage).items() if k in CALIBRATION_KEYS}
                 figures |= {k: v for k, v in rectified_vs_truth(out, footage).items() if k in RECTIFIED_KEYS}
                 per_run.setdefault(name, {})[seed] = figures
                 print(f"{name}, seed {seed}: " + ", ".join(f"{k} {v:.4g}" for k, v in figures.items()),
