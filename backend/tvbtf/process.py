@@ -79,7 +79,11 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process")."""
     import time
 
+    from .compression.assemble import MATRICES_NAME, assemble
+    from .acquisition.calibrate import calibrate
+    from .compression.compress import compress_matrices
     from .acquisition.footage import load_footage
+    from .acquisition.rectify import RECTIFIED_NAME, rectify, register_steps
 
     out = Path(out)
     footage = load_footage(footage_dir)
@@ -119,48 +123,36 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
     def progress_for(name):
         return (lambda d, t: stage_progress(name, "progress", (d, t))) if stage_progress else None
 
-    with cluster_client(scheduler) as client:  # one connection for every stage
-        report = _stages(footage_dir, footage, out, work, components, resolution, workers, memory_budget, method,
-                         device, skip_bad, material, overwrite, register, stage, progress_for, client, budget_scope)
+    with cluster_client(scheduler) as scheduler:  # one connection for every stage
+        cal = work / "calibration.json"
+        stage("calibrate", cal.exists(),
+              lambda: calibrate(footage_dir, cal, workers=workers, skip_bad=skip_bad, scheduler=scheduler))
+        reg = work / "registration.json"
+        stage("register", reg.exists() or not register,
+              lambda: register_steps(footage_dir, cal, resolution=resolution, out=reg, workers=workers,
+                                     scheduler=scheduler))
+        rect = work / "rectified"
+        stage("rectify", (rect / RECTIFIED_NAME).exists(),
+              lambda: rectify(footage_dir, rect, resolution, cal, reg, register, workers, skip_bad,
+                              progress=progress_for("rectify"), scheduler=scheduler))
+        mats = work / "matrices"
+        stage("assemble", (mats / MATRICES_NAME).exists(),
+              lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope,
+                               scheduler=scheduler))
+        # read before the package exists: once it is written, process only returns
+        # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
+        # samples clipped at every exposure level, rectify's A = 0: rectified.json)
+        matrices = json.loads((mats / MATRICES_NAME).read_text())
+        extra = {"cameras": len(matrices["views"]), "refused_cameras": matrices.get("refused_cameras", [])}
+        clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
+        if clipped is not None:
+            extra.update(clipped_share=clipped["share"], clipped_worst=clipped["worst"])
+        report = stage("compress", False,
+                       lambda: compress_matrices(mats, out, components, method, device,
+                                                 material=material or Path(footage_dir).name,
+                                                 description=footage.generator, overwrite=overwrite, scheduler=scheduler,
+                                                 memory_budget=memory_budget, budget_scope=budget_scope))
+        report.update(extra)
     report["stage_seconds"] = timings
     report["work"] = str(work)
-    return report
-
-
-def _stages(footage_dir, footage, out, work, components, resolution, workers, memory_budget, method, device, skip_bad,
-            material, overwrite, register, stage, progress_for, scheduler, budget_scope) -> dict:
-    from .compression.assemble import MATRICES_NAME, assemble
-    from .acquisition.calibrate import calibrate
-    from .compression.compress import compress_matrices
-    from .acquisition.rectify import RECTIFIED_NAME, rectify, register_steps
-
-    cal = work / "calibration.json"
-    stage("calibrate", cal.exists(),
-          lambda: calibrate(footage_dir, cal, workers=workers, skip_bad=skip_bad, scheduler=scheduler))
-    reg = work / "registration.json"
-    stage("register", reg.exists() or not register,
-          lambda: register_steps(footage_dir, cal, resolution=resolution, out=reg, workers=workers,
-                                 scheduler=scheduler))
-    rect = work / "rectified"
-    stage("rectify", (rect / RECTIFIED_NAME).exists(),
-          lambda: rectify(footage_dir, rect, resolution, cal, reg, register, workers, skip_bad,
-                          progress=progress_for("rectify"), scheduler=scheduler))
-    mats = work / "matrices"
-    stage("assemble", (mats / MATRICES_NAME).exists(),
-          lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope,
-                           scheduler=scheduler))
-    # read before the package exists: once it is written, process only returns
-    # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
-    # samples clipped at every exposure level, rectify's A = 0: rectified.json)
-    matrices = json.loads((mats / MATRICES_NAME).read_text())
-    extra = {"cameras": len(matrices["views"]), "refused_cameras": matrices.get("refused_cameras", [])}
-    clipped = json.loads((rect / RECTIFIED_NAME).read_text()).get("clipped")
-    if clipped is not None:
-        extra.update(clipped_share=clipped["share"], clipped_worst=clipped["worst"])
-    report = stage("compress", False,
-                   lambda: compress_matrices(mats, out, components, method, device,
-                                             material=material or Path(footage_dir).name,
-                                             description=footage.generator, overwrite=overwrite, scheduler=scheduler,
-                                             memory_budget=memory_budget, budget_scope=budget_scope))
-    report.update(extra)
     return report

@@ -99,14 +99,10 @@ def run_tasks(fn: Callable, tasks: Iterable, workers: int, initializer: Callable
     is given (its address or a Client), else in `workers` local processes, or inline for one."""
     tasks = list(tasks)
     if scheduler is not None:
-        client = dask_client(scheduler)
-        futures = client.map(_with_init, tasks, fn=fn, initializer=initializer, initargs=initargs, pure=False)
-        try:
+        with cluster_client(scheduler) as client:
+            futures = client.map(_with_init, tasks, fn=fn, initializer=initializer, initargs=initargs, pure=False)
             for fut in futures:
                 yield fut.result()
-        finally:
-            if isinstance(scheduler, str):
-                client.close()
         return
     if workers <= 1 or len(tasks) <= 1:
         if initializer:
