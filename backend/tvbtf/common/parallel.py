@@ -78,7 +78,12 @@ def dask_client(scheduler):
         return scheduler
     from distributed import Client
 
-    return Client(scheduler)
+    from ..format.errors import TvbtfError
+
+    try:
+        return Client(scheduler)
+    except (OSError, ValueError) as e:  # unreachable (timed out) or not an address
+        raise TvbtfError("--scheduler", f"cannot reach the dask scheduler at {scheduler!r}: {e}") from None
 
 
 @contextlib.contextmanager
