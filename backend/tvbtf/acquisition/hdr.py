@@ -185,25 +185,35 @@ def merge_bracket(levels: list[np.ndarray], sensor: Sensor, factors: np.ndarray,
     sets the signal at which the levels are then weighted by their inverse variance. A pixel
     clipped at every level keeps the darkest level's (clipped) value and is marked unusable.
     """
-    clip = clip_threshold(sensor)
-    floor = NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level)
-    num = np.zeros(levels[0].shape, np.float64)
-    den = np.zeros(levels[0].shape, np.float64)
+    clip = np.float32(clip_threshold(sensor))
+    floor = np.float32(NOISE_FLOOR_FRACTION * (sensor.white_level - sensor.black_level))
+    # float32 throughout (a merged value has 24 bits; the raws have at most 16) and in place:
+    # the merge runs on every pixel of every shot, and float64 temporaries made it cost more
+    # than decoding the raws (bench/bench_rectify.py)
+    levels = [np.asarray(lv, dtype=np.float32) for lv in levels]
+    shape = levels[0].shape
+    num = np.zeros(shape, np.float32)
+    den = np.zeros(shape, np.float32)
     unclipped = [lv < clip for lv in levels]
-    longer_ok = np.zeros(levels[0].shape, bool)
+    longer_ok = np.zeros(shape, bool)
+    use = np.empty(shape, bool)
     for k in range(len(levels) - 1, -1, -1):
-        weight = np.where(unclipped[k], factors[k], 0.0)
-        weight = np.where((levels[k] < floor) & longer_ok, 0.0, weight)
-        num += weight * levels[k] / factors[k]
-        den += weight
+        # weighted by its factor, a level adds factor * (value / factor) = value to the sum
+        np.less(levels[k], floor, out=use)
+        use &= longer_ok
+        np.logical_not(use, out=use)
+        use &= unclipped[k]
+        np.add(num, levels[k], out=num, where=use)
+        np.add(den, np.float32(factors[k]), out=den, where=use)
         longer_ok |= unclipped[k]
     usable = den > 0
-    merged = np.where(usable, num / np.where(usable, den, 1.0), levels[0] / factors[0])
+    np.divide(num, den, out=num, where=usable)
+    merged = np.where(usable, num, levels[0] / np.float32(factors[0]))
     if iso is not None and sensor.dn_per_electron is not None and usable.any():
         merged = _inverse_variance(levels, sensor, np.asarray(factors, float), np.asarray(iso, float), merged,
                                    unclipped, usable)
-    return MergedShot(merged.astype(np.float32), usable.astype(np.float32), np.asarray(factors, dtype=np.float64),
-                      sensor.cfa)
+    return MergedShot(merged.astype(np.float32, copy=False), usable.astype(np.float32),
+                      np.asarray(factors, dtype=np.float64), sensor.cfa)
 
 
 def _inverse_variance(levels, sensor: Sensor, factors, iso, first, unclipped, usable) -> np.ndarray:
@@ -212,13 +222,22 @@ def _inverse_variance(levels, sensor: Sensor, factors, iso, first, unclipped, us
     would bias the weights): shot noise g * DN, read noise (g * R)^2 and ADC noise A^2 in DN at
     the level's gain g. A dark pixel then takes its short levels too, each by how little it
     knows, instead of only the longest one above the noise floor."""
-    x = np.maximum(first.astype(np.float64), 0.0)
-    num = np.zeros(x.shape)
-    den = np.zeros(x.shape)
+    x = np.maximum(first, np.float32(0.0))
+    num = np.zeros(x.shape, np.float32)
+    den = np.zeros(x.shape, np.float32)
+    w = np.empty(x.shape, np.float32)
+    term = np.empty(x.shape, np.float32)
     for k, level in enumerate(levels):
         g = sensor.dn_per_electron * iso[k] / 100.0
-        var = g * factors[k] * x + (g * sensor.read_noise_e) ** 2 + sensor.adc_noise_dn ** 2
-        weight = np.where(unclipped[k], factors[k] ** 2 / var, 0.0)
-        num += weight * levels[k] / factors[k]
-        den += weight
-    return np.where(usable, num / np.where(den > 0, den, 1.0), first)
+        f = np.float32(factors[k])
+        # weight f^2 / var on the value level / f: the sums take (f / var) * level and (f / var) * f
+        np.multiply(x, np.float32(g * factors[k]), out=w)
+        w += np.float32((g * sensor.read_noise_e) ** 2 + sensor.adc_noise_dn ** 2)
+        np.divide(f, w, out=w)
+        w *= unclipped[k]
+        np.multiply(w, level, out=term)
+        num += term
+        w *= f
+        den += w
+    np.divide(num, den, out=num, where=den > 0)
+    return np.where(usable, num, first)

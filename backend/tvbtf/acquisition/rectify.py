@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from .. import __version__
-from ..common.atomic import atomic_file, read_dataset_index, write_text_atomic
+from ..common.atomic import atomic_file, fsync_dir, read_dataset_index, write_text_atomic
 from .calibrate import (
     CALIBRATION_NAME, Calibration, CameraUnusable, check_refused_share, distort_pixels, exposure_regions, load_calibration, load_calibration_of, locate_holder,
     read_bracket, target_mask,
@@ -409,11 +409,14 @@ def _task(task: tuple) -> dict:
         path = out / image_name(step, cam, light)
         path.parent.mkdir(parents=True, exist_ok=True)
         # a unique temporary name: a worker orphaned by a killed run may still write this shot
-        with atomic_file(path, overwrite=True) as tmp:
+        with atomic_file(path, overwrite=True, sync_dir=False) as tmp:
             write_rgba(tmp, np.concatenate([value, usable[..., None]], -1))
         record["factors"][light] = factors.tolist()
         record.setdefault("clipped", {})[light] = int((usable < 0.5).sum())  # texels clipped at every level
         record["done"] += 1
+    # the images' renames are made durable together (one folder per step and camera), before
+    # the record that tells a resumed run they are done
+    fsync_dir((out / image_name(step, cam, 0)).parent)
     return _save_record(out, record)
 
 

@@ -51,14 +51,15 @@ def check_destination(dest: Path, overwrite: bool) -> None:
         raise TvbtfError(parent, "output folder is not writable")
 
 
-def _replace(tmp: Path, dest: Path) -> None:
+def _replace(tmp: Path, dest: Path, sync_dir: bool = True) -> None:
     """Move tmp onto dest, replacing a previous dest (file or folder)."""
     old = None
     if dest.is_dir() and not dest.is_symlink():
         old = dest.with_name(f".{dest.name}.{os.getpid()}.old")
         os.replace(dest, old)
     os.replace(tmp, dest)
-    fsync_dir(dest.parent)
+    if sync_dir:
+        fsync_dir(dest.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -93,8 +94,11 @@ def atomic_dir(dest: str | os.PathLike, overwrite: bool = False) -> Iterator[Pat
 
 
 @contextlib.contextmanager
-def atomic_file(dest: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary file path next to `dest`; on success it is fsynced and becomes `dest`."""
+def atomic_file(dest: str | os.PathLike, overwrite: bool = False, sync_dir: bool = True) -> Iterator[Path]:
+    """Yield a temporary file path next to `dest`; on success it is fsynced and becomes `dest`.
+
+    sync_dir=False leaves the folder's fsync (which makes the rename durable) to the caller,
+    who writes many files into one folder and fsyncs it once after the last."""
     dest = Path(dest)
     check_destination(dest, overwrite)
     try:
@@ -108,7 +112,7 @@ def atomic_file(dest: str | os.PathLike, overwrite: bool = False) -> Iterator[Pa
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
-        _replace(tmp, dest)
+        _replace(tmp, dest, sync_dir)
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise os_error(dest, e) from None

@@ -96,7 +96,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
             check_matrix(root / name, rows, n_v * n_l)
     if memory_budget is not None:
         block_rows = plan_row_blocks(rows, n_v * n_l, len(doc["matrices"]), components, method, device,
-                                     memory_budget, budget_scope, filling=any(doc.get("clipped_samples", ())))
+                                     memory_budget, budget_scope, filling=any(doc.get("clipped_samples", ())),
+                                     chunk_rows=doc.get("chunk_rows"))
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
@@ -241,16 +242,19 @@ def check_mask(path, rows: int, cols: int) -> None:
 
 
 def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: str, device: str,
-                    memory_budget: int, budget_scope: str, filling: bool = False) -> int:
+                    memory_budget: int, budget_scope: str, filling: bool = False, chunk_rows: int | None = None) -> int:
     """Rows per block so that compression stays within the budget (see compress_matrices).
 
     Counted: the factors of every step and channel, held until the package is written; the
     method's own matrices (for subspace iteration the basis, its update and QR workspace on
     the columns, and the projection Y = C Q with its float64 copies on the rows; for the Gram
     method the Gram matrix, its eigenvectors and workspace); per block row the block as read
-    and centred (two float32 copies), and the chunk zarr decodes on the way. When clipped
-    samples are filled (`filling`): the previous round's factors, and per block row the filled
-    copy and the mask."""
+    (centred in place) and the chunk zarr decodes on the way. When clipped samples are filled
+    (`filling`): the previous round's factors, and per block row the filled copy and the mask.
+
+    A block is a whole number of the matrices' chunk rows where the budget allows one: zarr
+    reads whole chunks, so a block of a quarter of a chunk's rows read every chunk four times
+    per pass."""
     from .assemble import CHUNK_BYTES
     from .memory import buffer_bytes
     from .pca import choose_method
@@ -267,7 +271,7 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
         factors = 4 * cols * cols * 8 + rows * c * (4 + 8)
     else:
         factors = 6 * cols * k * 8 + rows * k * (4 + 8 + 8) + rows * c * 8
-    per_row = cols * 4 * 2 + k * 8
+    per_row = cols * 4 + k * 8
     if filling:
         factors += (rows + cols) * c * 4 + cols * 4
         per_row += cols * (4 + 1)
@@ -277,6 +281,8 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
     # a power of two: the blocks (hence the float sums, hence the package's bytes) stay the
     # same when a rerun's process holds a little more or less memory
     fit = max(64, free // per_row)
+    if chunk_rows and fit >= chunk_rows:
+        return int(min(rows, chunk_rows * (1 << (int(fit // chunk_rows).bit_length() - 1))))
     return int(min(rows, 1 << (int(fit).bit_length() - 1)))
 
 

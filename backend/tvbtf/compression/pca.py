@@ -23,6 +23,8 @@ import math
 import os
 from dataclasses import dataclass
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -41,11 +43,85 @@ def _open(source):
     return source
 
 
+def _rows(source, r0: int, r1: int) -> np.ndarray:
+    """Rows r0:r1 of a matrix: of an uncompressed zarr path (what assemble writes) straight
+    from its chunk files, else through zarr or the array itself."""
+    if isinstance(source, str):
+        layout = _raw_layout(source)
+        if layout is not None:
+            return _read_raw_rows(source, layout, r0, r1)
+    return np.asarray(_open(source)[r0:r1])
+
+
 def _block(source, r0: int, r1: int, combine) -> np.ndarray:
     if combine is None:
-        return np.asarray(_open(source)[r0:r1])
+        return _rows(source, r0, r1)
     # a linear combination of several arrays (a colour transform of the channel matrices)
-    return sum(w * np.asarray(_open(src)[r0:r1]) for w, src in zip(combine, source))
+    return sum(w * _rows(src, r0, r1) for w, src in zip(combine, source))
+
+
+# Reading a row block through zarr (3.1) ran at about half the speed of reading its chunk files
+# (bench/full_dome.py: 1.1-1.7 against 2.6 GB/s from the page cache), and zarr reads a chunk
+# whole, so a block of a quarter of a chunk's rows read each chunk four times per pass. The
+# matrices are stored uncompressed (assemble, check_matrix), so rows r0:r1 of a chunk are one
+# contiguous byte range of its file: read just those.
+_LAYOUTS: dict = {}
+
+
+def _raw_layout(path: str):
+    """(shape, chunk shape, dtype, fill value, chunk path function) of a plain uncompressed
+    zarr v3 array in C order, or None for any other layout (read through zarr)."""
+    if path in _LAYOUTS:
+        return _LAYOUTS[path]
+    import json
+
+    layout = None
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+        codecs = meta.get("codecs", [])
+        grid = meta["chunk_grid"]
+        keys = meta["chunk_key_encoding"]
+        if (meta.get("zarr_format") == 3 and grid.get("name") == "regular" and len(codecs) == 1
+                and codecs[0]["name"] == "bytes" and codecs[0].get("configuration", {}).get("endian", "little") == "little"
+                and keys.get("name") == "default" and not meta.get("storage_transformers")
+                and meta["data_type"] in ("float32", "bool") and len(meta["shape"]) == 2):
+            sep = keys.get("configuration", {}).get("separator", "/")
+            dtype = np.dtype("<f4") if meta["data_type"] == "float32" else np.dtype(bool)
+            layout = (tuple(meta["shape"]), tuple(grid["configuration"]["chunk_shape"]), dtype,
+                      meta.get("fill_value", 0), sep)
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        layout = None
+    _LAYOUTS[path] = layout
+    return layout
+
+
+def _read_raw_rows(path: str, layout, r0: int, r1: int) -> np.ndarray:
+    (rows, cols), (chunk_rows, chunk_cols), dtype, fill, sep = layout
+    r1 = min(r1, rows)
+    out = np.empty((r1 - r0, cols), dtype)
+    row_bytes = chunk_cols * dtype.itemsize
+    buf = np.empty(min(r1 - r0, chunk_rows) * chunk_cols, dtype)
+    for i in range(r0 // chunk_rows, -(-r1 // chunk_rows)):
+        a, b = max(r0, i * chunk_rows), min(r1, (i + 1) * chunk_rows)  # rows of chunk row i wanted
+        part = buf[:(b - a) * chunk_cols].reshape(b - a, chunk_cols)
+        for j in range(-(-cols // chunk_cols)):
+            c0, c1 = j * chunk_cols, min(cols, (j + 1) * chunk_cols)
+            name = os.path.join(path, "c", f"{i}{sep}{j}") if sep == "/" else os.path.join(path, f"c{sep}{i}{sep}{j}")
+            try:
+                f = open(name, "rb", buffering=0)
+            except FileNotFoundError:  # a chunk never written reads as the fill value
+                out[a - r0:b - r0, c0:c1] = fill
+                continue
+            with f:
+                f.seek((a - i * chunk_rows) * row_bytes)
+                want = (b - a) * row_bytes
+                got = f.readinto(memoryview(part).cast("B"))
+            if got != want:
+                from ..format.errors import TvbtfError
+
+                raise TvbtfError(name, f"holds {got} of the {want} bytes wanted at row {a} (a torn chunk)")
+            out[a - r0:b - r0, c0:c1] = part[:, :c1 - c0]
+    return out
 
 
 FILL_ROWS = 64
@@ -70,7 +146,7 @@ class Fill:
 def _apply_fill(data: np.ndarray, part, r0: int, r1: int) -> tuple[np.ndarray, np.ndarray]:
     """(filled block, its mask); `data` is not changed."""
     mask_path, U_b, SVt, mean = part
-    mask = np.asarray(_open(mask_path)[r0:r1], dtype=bool)
+    mask = np.asarray(_rows(mask_path, r0, r1), dtype=bool)
     if U_b is None or not mask.any():
         return data, mask
     out = data.copy()
@@ -84,12 +160,18 @@ def _apply_fill(data: np.ndarray, part, r0: int, r1: int) -> tuple[np.ndarray, n
 
 
 def _run_kernel(kernel, source, combine, mean, r0, r1, device, args, fill=None):
-    data = np.ascontiguousarray(_block(source, r0, r1, combine), dtype=np.float32)
+    raw = _block(source, r0, r1, combine)
+    data = np.ascontiguousarray(raw, dtype=np.float32)
     if fill is not None:
         data = _apply_fill(data, fill, r0, r1)[0]
-    # not in place: the block may be a view of the caller's array
-    block = torch.as_tensor(data, device=device)
-    block = block - torch.as_tensor(mean, device=device)
+    if torch.device(device).type == "cpu" and (data is not raw or isinstance(source, str) or combine is not None):
+        # a block read for this pass alone is centred in place: one copy of it in memory, not
+        # two (a row block of the caller's own array is a view, and is copied instead)
+        block = torch.from_numpy(data)
+        block -= torch.from_numpy(np.asarray(mean, dtype=np.float32))
+    else:
+        block = torch.as_tensor(data, device=device)
+        block = block - torch.as_tensor(mean, device=device)
     args = [torch.as_tensor(a, device=device) if isinstance(a, np.ndarray) else a for a in args]
     return [o.cpu().numpy() if torch.is_tensor(o) else o for o in kernel(block, *args)]
 
