@@ -33,9 +33,10 @@ demo: $(STAMP)
 	$(BIN)/tvbtf export-btf $(DEMO)/rust.tvbtf $(DEMO)/rust-step2.btf --step 2 --overwrite
 	@echo "demo output in $(DEMO)/ (contact_sheet.png: both materials across their ages)"
 
-# The whole test suite, then the Blender extension validated and zipped.
+# The whole test suite (two pytest-xdist workers: the Blender renders beside the rest, see
+# tests/conftest.py), then the Blender extension validated and zipped.
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 	$(BIN)/python tools/build_extension.py
 
 extension: $(STAMP)

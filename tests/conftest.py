@@ -69,6 +69,21 @@ def tvbtf_cli():
     return run
 
 
+# The 13-direction dome, two aging steps, two exposure levels, 8 x 8 texels: the smallest
+# footage every stage runs on (the kill and cluster tests, which run whole pipelines many times)
+MICRO_FOOTAGE = dict(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=0)
+
+
+@pytest.fixture(scope="session")
+def micro_footage(tmp_path_factory) -> Path:
+    """MICRO_FOOTAGE simulated with two worker processes (read only: tests copy what they change)."""
+    from tvbtf.simulation.simulate import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("micro") / "footage"
+    simulate(out, SimConfig(**MICRO_FOOTAGE, workers=2))
+    return out
+
+
 @pytest.fixture(scope="session")
 def sim_footage(tmp_path_factory) -> Path:
     """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws; the
@@ -117,3 +132,13 @@ def clone_tree(src: Path, dst: Path) -> Path:
 
 # Worker processes (dask LocalCluster, fork server) import tvbtf from the source tree too.
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT / "backend"), os.environ.get("PYTHONPATH")]))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Two groups for pytest-xdist (`make test` runs `-n 2 --dist loadgroup`): the Blender
+    renders, which spend most of their time compiling shaders on one thread, run beside the
+    backend tests on the second worker, and each group builds its session fixtures once."""
+    for item in items:
+        group = "blender" if item.path.name.startswith("test_blender_") else "backend"
+        item.add_marker(pytest.mark.xdist_group(group))
+

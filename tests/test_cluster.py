@@ -23,7 +23,9 @@ from tvbtf.acquisition.rectify import rectify, register_steps
 from tvbtf.compression.assemble import assemble
 from tvbtf.simulation.simulate import SimConfig, simulate
 
-CONFIG = SimConfig(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=5, workers=2)
+from conftest import MICRO_FOOTAGE
+
+CONFIG = SimConfig(**MICRO_FOOTAGE, workers=2)
 
 
 @pytest.fixture(scope="module")
@@ -79,11 +81,12 @@ def assert_same_files(local: Path, on_cluster: Path):
 
 
 @pytest.fixture(scope="module")
-def stages_local(tmp_path_factory):
-    """Every stage run locally (two worker processes), the reference for the cluster runs."""
+def stages_local(tmp_path_factory, micro_footage):
+    """Every stage run locally (two worker processes), the reference for the cluster runs; the
+    footage is conftest's micro footage, simulated locally with CONFIG."""
     root = tmp_path_factory.mktemp("local")
-    footage = root / "footage"
-    simulate(footage, CONFIG)
+    footage = micro_footage
+    (root / "footage").symlink_to(footage)
     calibrate(footage, root / "calibration.json", workers=2)
     register_steps(footage, root / "calibration.json", resolution=8, out=root / "registration.json", workers=2)
     rectify(footage, root / "rectified", 8, root / "calibration.json", root / "registration.json", workers=2)
@@ -140,25 +143,27 @@ def real_cluster(tmp_path_factory):
     folder = tmp_path_factory.mktemp("cluster")
     file = folder / "scheduler.json"
     dask = str(Path(sys.executable).parent / "dask")
+    # each in its own process group, so that its children (the workers under their nanny) end with it
     procs = [subprocess.Popen([dask, "scheduler", "--scheduler-file", str(file), "--port", "0",
-                               "--dashboard-address", ":0"], cwd=folder, stderr=subprocess.DEVNULL)]
+                               "--dashboard-address", ":0"], cwd=folder, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
     try:
         deadline = time.monotonic() + 60
         while not file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         procs.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(file), "--nworkers", "2",
-                                       "--nthreads", "1", "--no-dashboard"], cwd=folder, stderr=subprocess.DEVNULL))
+                                       "--nthreads", "1", "--no-dashboard"], cwd=folder, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
         with Client(scheduler_file=str(file)) as c:
             c.wait_for_workers(2, timeout=120)
         yield json.loads(file.read_text())["address"]
     finally:
+        # killed, not terminated: the outputs are checked already, and a graceful close of the
+        # workers and their nanny took 8 s of the suite
         for p in reversed(procs):
-            p.terminate()
+            os.killpg(p.pid, signal.SIGKILL)
         for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            p.wait(timeout=30)
 
 
 def test_process_on_a_real_scheduler_and_workers(real_cluster, stages_local, tmp_path, tvbtf_cli):

@@ -29,14 +29,11 @@ OPTIONS = ["--resolution", "8", "--components", "4", "--workers", "2"]
 
 
 @pytest.fixture(scope="module")
-def small_footage(tmp_path_factory) -> Path:
-    """The 13-direction dome, two aging steps, two exposure levels, 8 x 8 texels: a whole
-    `process` in about a minute (12 process runs in all)."""
-    from tvbtf.simulation.simulate import SimConfig, simulate
-
-    out = tmp_path_factory.mktemp("killsim") / "footage"
-    simulate(out, SimConfig(material="rust", dome="micro", steps=2, exposures=2, resolution=8, seed=0))
-    return out
+def small_footage(micro_footage) -> Path:
+    """The 13-direction dome, two aging steps, two exposure levels, 8 x 8 texels (conftest's
+    micro footage, shared with test_cluster): a whole `process` in about a minute (12 process
+    runs in all). The test that touches a shot's time stamp restores it."""
+    return micro_footage
 
 
 ENV = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}

@@ -329,20 +329,25 @@ def calibrate_extrinsics(footage: Footage, cam: int, K: np.ndarray, dist: np.nda
 # ----------------------------------------------------------------------------- radiometry
 
 
-def target_readings(footage: Footage, levels: list[np.ndarray], masks: list[np.ndarray], regions: list[np.ndarray]):
-    """Per target (T, 3) mean reference DN of the HDR-merged shot, and the exposure factors used,
-    measured on `regions` (exposure_regions)."""
+def target_readings(footage: Footage, levels: list[np.ndarray], regions: list[np.ndarray]):
+    """Per region (N, 3) mean reference DN of the HDR-merged shot over its usable pixels of each
+    colour (NaN where it has none), and the exposure factors used; `regions` are flat pixel
+    indices (exposure_regions), where the exposure levels are also compared."""
     nominal = np.array([e.nominal_factor for e in footage.exposures])
     factors = measure_exposure_factors(levels, footage.sensor, regions, nominal)
     merged = merge_bracket(levels, footage.sensor, factors, footage.isos())
     h, w = merged.mosaic.shape
     from .hdr import bayer_masks
-    sites = bayer_masks(h, w, footage.sensor.cfa).astype(bool)
-    out = np.zeros((len(masks), 3))
-    for i, m in enumerate(masks):
-        for c in range(3):
-            sel = m & sites[c] & (merged.usable > 0)
-            out[i, c] = merged.mosaic[sel].mean() if sel.any() else np.nan
+    colour = np.argmax(bayer_masks(h, w, footage.sensor.cfa), axis=0).ravel()
+    values, usable = merged.mosaic.ravel(), merged.usable.ravel() > 0
+    out = np.full((len(regions), 3), np.nan)
+    for i, idx in enumerate(regions):
+        # gathered once per region, split by colour (52 regions x 3 colours of whole-image
+        # masks cost more than merging the shot)
+        keep = idx[usable[idx]]
+        counts = np.bincount(colour[keep], minlength=3)
+        sums = np.bincount(colour[keep], weights=values[keep].astype(np.float64), minlength=3)
+        out[i] = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
     return out, factors
 
 
@@ -386,7 +391,7 @@ def radiometric_readings(footage: Footage, cam: int, cal: CameraCalibration, ste
     targets = np.zeros((len(footage.flashes), len(masks), 3))
     frame = np.zeros((len(footage.flashes), len(tiles), 3))
     for light in range(len(footage.flashes)):
-        readings, _ = target_readings(footage, read_bracket(footage, step, light, cam), masks + tiles, regions)
+        readings, _ = target_readings(footage, read_bracket(footage, step, light, cam), regions)
         targets[light], frame[light] = readings[:len(masks)], readings[len(masks):]
         if np.isfinite(targets[light]).all(axis=1).sum() < 2:
             raise TvbtfError(footage.shot_path(step, light, cam, 0), "fewer than two reflectance targets are readable")

@@ -241,6 +241,9 @@ def check_mask(path, rows: int, cols: int) -> None:
             raise TvbtfError(chunk, f"holds {chunk.stat().st_size} bytes, a chunk of this mask holds {size}")
 
 
+MAX_BLOCK_BYTES = 256 << 20
+
+
 def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: str, device: str,
                     memory_budget: int, budget_scope: str, filling: bool = False, chunk_rows: int | None = None) -> int:
     """Rows per block so that compression stays within the budget (see compress_matrices).
@@ -280,7 +283,10 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
                         f"compressing {steps} x 3 matrices of {rows} x {cols} into {c} components ({method})")
     # a power of two: the blocks (hence the float sums, hence the package's bytes) stay the
     # same when a rerun's process holds a little more or less memory
-    fit = max(64, free // per_row)
+    # at most MAX_BLOCK_BYTES of data per block, whatever the budget: past a few hundred MB a
+    # block only costs page faults and cache misses (full dome, 128 x 128 texels: 1.5 GB
+    # blocks took 25 s where 187 MB ones took 19 s, bench/full_dome.py)
+    fit = max(64, min(free // per_row, MAX_BLOCK_BYTES // (cols * 4)))
     if chunk_rows and fit >= chunk_rows:
         return int(min(rows, chunk_rows * (1 << (int(fit // chunk_rows).bit_length() - 1))))
     return int(min(rows, 1 << (int(fit).bit_length() - 1)))
