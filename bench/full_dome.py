@@ -138,6 +138,20 @@ def exr_decode_floor(rect: Path, n_v: int, n_l: int, sample: int = 400) -> dict:
             "file_mb_mean": sum(len(d) for d in data) / sample / 1e6}
 
 
+def decode_floor(footage: Path, raws: list[Path], sample: int = 1500) -> dict:
+    """Seconds per raw file to decode it with tvbtf's reader (LibRaw), one thread, on a sample."""
+    from tvbtf.acquisition.footage import load_footage, read_raw
+
+    sensor = load_footage(footage).sensor
+    picks = [raws[i] for i in np.random.default_rng(2).choice(len(raws), min(sample, len(raws)), replace=False)]
+    for p in picks[:20]:  # the first reads load LibRaw
+        read_raw(p, sensor)
+    t0 = time.perf_counter()
+    for p in picks:
+        read_raw(p, sensor)
+    return {"sample": len(picks), "s_per_raw": (time.perf_counter() - t0) / len(picks)}
+
+
 def matmul_rate(block_rows: int, cols: int, k: int, repeats: int = 3) -> dict:
     """GFLOP/s of the subspace pass's two products on one row block, float32, compress's threads."""
     import torch
@@ -253,7 +267,8 @@ def run_footage(args) -> dict:
         stages = {}
         stages["simulate"] = timed(["simulate", str(foot), "--material", "rust", "--dome", dome, "--resolution", str(r),
                                     "--exposures", "2", "--steps", "1", "--seed", str(args.seed)])
-        raws = list((foot / "steps").rglob("*.dng"))
+        raws = sorted((foot / "steps").rglob("*.dng"))
+        decode = decode_floor(foot, raws)
         stages["calibrate"] = timed(["calibrate", str(foot)])
         stages["register"] = timed(["register", str(foot), "--resolution", str(r)])
         stages["rectify"] = timed(["rectify", str(foot), str(rect), "--resolution", str(r)])
@@ -268,7 +283,11 @@ def run_footage(args) -> dict:
                 "resolution": r, "exposures": "2 + 1 dark level", "shots": shots, "raw_files_of_the_step": len(raws),
                 "raw_gb": sum(p.stat().st_size for p in raws) / 1e9, "cpu_count": os.cpu_count(),
                 "stages": stages, "total_s": sum(s["seconds"] for s in stages.values()),
-                "rectify_shots_per_s": shots / stages["rectify"]["seconds"]}
+                "rectify_shots_per_s": shots / stages["rectify"]["seconds"], "decode": decode,
+                "rectify_time_over_decode_only": stages["rectify"]["seconds"]
+                / (decode["s_per_raw"] * len(raws) / max(1, os.cpu_count() or 1)),
+                "rectify_time_over_decode_note": "rectify's wall time (all cores) over decoding every raw of the "
+                                                 "step on all cores at the sampled one-thread rate"}
     finally:
         if args.keep:
             shutil.move(str(tmp), str(args.keep))
