@@ -134,11 +134,16 @@ def clone_tree(src: Path, dst: Path) -> Path:
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT / "backend"), os.environ.get("PYTHONPATH")]))
 
 
+# With pytest-xdist, the files of one group run on one worker, in order.
+WITH_THE_RENDERS = ("test_blender_render.py", "test_blender_workflows.py", "test_cluster.py", "test_resume_kill.py")
+
+
 def pytest_collection_modifyitems(config, items):
     """Two groups for pytest-xdist (`make test` runs `-n 2 --dist loadgroup`): the Blender
-    renders, which spend most of their time compiling shaders on one thread, run beside the
-    backend tests on the second worker, and each group builds its session fixtures once."""
+    renders, which spend most of their time compiling shaders on one thread, and the cluster
+    and kill tests (which alone use the micro footage) on one worker, everything else on the
+    other, so that each session fixture is built once and the two take about as long."""
     for item in items:
-        group = "blender" if item.path.name.startswith("test_blender_") else "backend"
+        group = "renders-and-clusters" if item.path.name in WITH_THE_RENDERS else "pipeline"
         item.add_marker(pytest.mark.xdist_group(group))
 
