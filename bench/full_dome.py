@@ -72,13 +72,20 @@ def write_rectified(folder: Path, dome: str, r: int) -> int:
     return n
 
 
+class Refused(Exception):
+    """A tvbtf command exited with its usage status (2): refused input, e.g. a budget too small."""
+
+
 def timed(args: list[str]) -> dict:
-    """Run a tvbtf command in its own process: wall time, peak RSS, and its --json output if any."""
+    """Run a tvbtf command in its own process: wall time, peak RSS, and its --json output if any.
+    A refusal (exit status 2, such as a --memory-budget too small) raises Refused with its message."""
     code = ("import sys, time; from tvbtf.cli import main; from tvbtf.compression.memory import peak_resident_bytes; "
             "t = time.perf_counter(); rc = main(sys.argv[1:]); "
             "print('FIGURES', time.perf_counter() - t, peak_resident_bytes() / 2 ** 20); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
                           env={**os.environ, "PYTHONPATH": str(ROOT / "backend")})
+    if proc.returncode == 2:
+        raise Refused(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "exit status 2")
     if proc.returncode != 0:
         raise SystemExit(f"tvbtf {' '.join(args)} failed:\n{proc.stderr}")
     lines = proc.stdout.strip().splitlines()
@@ -214,8 +221,12 @@ def run_matrices(args) -> dict:
         compress_runs = []
         rate = None
         for budget in args.budgets:
-            c = timed(["compress", str(tmp / "m"), str(tmp / f"p{budget}.tvbtf"), "--components", str(args.components),
-                       "--device", args.device, "--memory-budget", budget, "--json"])
+            try:
+                c = timed(["compress", str(tmp / "m"), str(tmp / f"p{budget}.tvbtf"), "--components",
+                           str(args.components), "--device", args.device, "--memory-budget", budget, "--json"])
+            except Refused as e:  # recorded, and the other budgets' figures kept
+                compress_runs.append({"memory_budget": budget, "refused": str(e)})
+                continue
             report = c.pop("report")
             if rate is None:
                 k = args.components + args.components // 2 + 10
@@ -243,7 +254,8 @@ def run_matrices(args) -> dict:
                 "note": "an extrapolation, not a measurement: time scales with rows (texels) at fixed columns, "
                         "t768 = t_R * (768^2 / R^2); assemble reads 768^2 * 22801 * 16 B of EXR and writes "
                         "13 B per sample, compress makes the same passes over 3 * 768^2 * 22801 * 4 B",
-                "assemble_s": a["seconds"] * scale, "compress_s": [c["seconds"] * scale for c in compress_runs],
+                "assemble_s": a["seconds"] * scale,
+                "compress_s": [c["seconds"] * scale for c in compress_runs if "seconds" in c],
                 "matrix_gb_3_channels": 768 * 768 * cols * 4 * 3 / 1e9,
                 "compress_peak_rss_mb_note": "compress holds every step's factors (texels x c) and Y = C Q (texels x 1.5c + 10) "
                                              "besides its row blocks: at 768^2 texels plan for ~"
