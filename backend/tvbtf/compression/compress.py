@@ -255,9 +255,8 @@ def plan_row_blocks(rows: int, cols: int, steps: int, components: int, method: s
     (centred in place) and the chunk zarr decodes on the way. When clipped samples are filled
     (`filling`): the previous round's factors, and per block row the filled copy and the mask.
 
-    A block is a whole number of the matrices' chunk rows where the budget allows one: zarr
-    reads whole chunks, so a block of a quarter of a chunk's rows read every chunk four times
-    per pass."""
+    A block is a whole number of the matrices' chunk rows where the budget allows one, so
+    that its rows come from whole chunk rows (one read per chunk file)."""
     from .assemble import CHUNK_BYTES
     from .memory import buffer_bytes
     from .pca import choose_method

@@ -65,14 +65,10 @@ def _block(source, r0: int, r1: int, combine) -> np.ndarray:
 # whole, so a block of a quarter of a chunk's rows read each chunk four times per pass. The
 # matrices are stored uncompressed (assemble, check_matrix), so rows r0:r1 of a chunk are one
 # contiguous byte range of its file: read just those.
-_LAYOUTS: dict = {}
-
-
 def _raw_layout(path: str):
-    """(shape, chunk shape, dtype, fill value, chunk path function) of a plain uncompressed
-    zarr v3 array in C order, or None for any other layout (read through zarr)."""
-    if path in _LAYOUTS:
-        return _LAYOUTS[path]
+    """(shape, chunk shape, dtype, fill value, chunk key separator) of a plain uncompressed
+    zarr v3 array in C order, or None for any other layout (read through zarr). Read afresh
+    for every block (a small file): a long-lived dask worker may see the folder reassembled."""
     import json
 
     layout = None
@@ -91,7 +87,6 @@ def _raw_layout(path: str):
                       meta.get("fill_value", 0), sep)
     except (OSError, ValueError, KeyError, TypeError, IndexError):
         layout = None
-    _LAYOUTS[path] = layout
     return layout
 
 
