@@ -136,14 +136,17 @@ os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT / "backend"), 
 
 # With pytest-xdist, the files of one group run on one worker, in order.
 WITH_THE_RENDERS = ("test_blender_render.py", "test_blender_workflows.py", "test_cluster.py", "test_resume_kill.py")
+# ... and the two tests of the moving-sample footage, which no other test uses (its fixture and
+# the two took ~225 s of the pipeline worker's ~1,210 s in stop 29's CI, against ~755 s here)
+WITH_THE_RENDERS_TOO = ("test_registration_recovers_a_sample_that_moved_in_its_holder", "test_process_end_to_end")
 
 
 def pytest_collection_modifyitems(config, items):
     """Two groups for pytest-xdist (`make test` runs `-n 2 --dist loadgroup`): the Blender
-    renders, which spend most of their time compiling shaders on one thread, and the cluster
-    and kill tests (which alone use the micro footage) on one worker, everything else on the
-    other, so that each session fixture is built once and the two take about as long."""
+    renders, which spend most of their time compiling shaders on one thread, the cluster and
+    kill tests (which alone use the micro footage) and the moving-sample tests on one worker,
+    everything else on the other, so that each session fixture is built once and the two take
+    about as long."""
     for item in items:
-        group = "renders-and-clusters" if item.path.name in WITH_THE_RENDERS else "pipeline"
-        item.add_marker(pytest.mark.xdist_group(group))
-
+        renders = item.path.name in WITH_THE_RENDERS or item.originalname in WITH_THE_RENDERS_TOO
+        item.add_marker(pytest.mark.xdist_group("renders-and-clusters" if renders else "pipeline"))

@@ -198,19 +198,41 @@ def test_holdout_warped_beats_linear_on_carpaint(carpaint_synth, tvbtf_cli):
     """Car paint at 25, 50 and 75 washes, each predicted from its neighbours: the scratches made
     in between appear one by one, the most weathered first. A guessed order would lose to
     linear's half-way blend (an expected square error of d^2 / 2 against d^2 / 4), so winning
-    on average means the weathering order is mostly right. Over validation seeds 10-15 (18
-    hold-outs) warped lost once, by 0.83 dB (seed 11, 75 washes; with onsets spread at an even
-    pace alone it lost there by 0.28 dB), its SSIM was never below linear's, and its mean gain per seed was 3.6-7.0 dB in PSNR and
-    0.30-0.54 in state accuracy (seed 10: +9.8 / +5.4 / +5.7 dB)."""
+    on average means the weathering order is mostly right; the ramps widen with how few
+    scratches the interval has (scratch_width), so an uneven pace costs little. Over validation
+    seeds 10-15 (18 hold-outs) warped never lost (least +0.13 dB, seed 11 at 75 washes, where
+    the fixed-width ramps lost 0.82 dB), its SSIM was never below linear's (least +0.0016),
+    and its mean gain per seed was 4.1-5.9 dB in PSNR and 0.30-0.54 in state accuracy (seed
+    10: +7.5 / +4.9 / +5.3 dB)."""
     margins = []
     for k in (1, 2, 3):
         report = json.loads(tvbtf_cli("eval", carpaint_synth, "--holdout", str(k), "--json", check=True).stdout)
         lin, war = report["linear"], report["warped"]
         assert report["regions"]["scratch"] >= 3
-        assert war["psnr_db"] > lin["psnr_db"] - 1.5 and war["ssim"] > lin["ssim"] - 0.002, (k, lin, war)
+        assert war["psnr_db"] > lin["psnr_db"] - 0.5 and war["ssim"] > lin["ssim"] - 0.001, (k, lin, war)
         margins.append((war["psnr_db"] - lin["psnr_db"], war["state_accuracy"] - lin["state_accuracy"]))
     psnr, state = np.mean(margins, axis=0)
-    assert psnr > 2.5 and state > 0.2, margins
+    assert psnr > 3.0 and state > 0.2, margins
+
+
+def test_scratch_ramps_widen_as_the_scratches_get_fewer():
+    """The pace's share of a scratch ramp: n equal scratches give sqrt(2 pi / (4 n)) added to
+    SCRATCH_WIDTH in quadrature; one scratch that carries nearly all the change counts as one
+    (the ramp spans the interval)."""
+    from tvbtf.compression.warp import SCRATCH_WIDTH, scratch_width
+
+    change = np.zeros((40, 40))
+    labels = np.zeros((40, 40), int)
+    for i in range(8):  # eight equal scratches, rows 0, 5, ..., 35
+        change[5 * i, 5:25] = 1.0
+        labels[5 * i, 5:25] = i + 1
+    width = scratch_width(change, labels, np.arange(1, 9))
+    assert width == pytest.approx(np.hypot(SCRATCH_WIDTH, np.sqrt(2 * np.pi / 32)))
+    assert scratch_width(change, labels, np.arange(1, 3)) > width  # two of them: wider
+    change[0, 5:25] = 20.0  # one scratch dominates the change
+    assert scratch_width(change, labels, np.arange(1, 9)) == 1.0
+    np.testing.assert_allclose(scratch_width(np.ones((4, 4)), np.ones((4, 4), int), np.array([1])), 1.0)
+    assert scratch_width(np.zeros((4, 4)), np.ones((4, 4), int), np.array([1])) == 1.0  # nothing changed
 
 
 def test_holdout_refuses_the_first_and_last_steps(rust_synth, tvbtf_cli):

@@ -729,7 +729,8 @@ def fidelity(
 ):
     """Self-check of the renderer on this install: a Lambertian package vs a Diffuse BSDF
     (lambert_rel_err), a flat sample vs the reference decoder (decoder_rel_rmse) and, with
-    OSL, that sample in the shadow of a box (shadow_rel_rmse)."""
+    OSL, that sample in the shadow of a box (shadow_rel_rmse); with Cycles and OSL, the numpy
+    Principled BSDF against Blender's on a plane under a point light (principled_rel_rmse)."""
     import tempfile
 
     from .render.blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
@@ -744,8 +745,10 @@ def fidelity(
     else:
         shadow = (f", with a box's shadow {100 * report['shadow_rel_rmse']:.3f} %" if "shadow_rel_rmse" in report
                   else "")
+        principled = (f", Principled BSDF vs numpy {100 * report['principled_rel_rmse']:.3f} %"
+                      if "principled_rel_rmse" in report else "")
         _console().print(f"{engine}: Lambertian vs Diffuse BSDF {100 * report['lambert_rel_err']:.2f} %, "
-                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case){shadow}; "
+                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case){shadow}{principled}; "
                          f"renders in {folder}")
 
 

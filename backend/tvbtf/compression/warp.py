@@ -37,8 +37,9 @@ Estimated from the two steps alone, from how aging spreads:
 - each region's support (its cues' agreement, or a scratch order's split-half reliability)
   moves its ramps toward linear where it falls below FULL_SUPPORT.
 Widths: fronts and nuclei the time they take to cross the edge blur of a texel (EDGE_TEXELS),
-but at least FRONT_WIDTH of the interval, scratches SCRATCH_WIDTH (both hedge where the
-estimate is least sure); `sharpness` divides them.
+but at least FRONT_WIDTH of the interval; scratches SCRATCH_WIDTH widened by how uncertain the
+interval's pace is, given how few scratches it has (scratch_width). Both hedge where the estimate
+is least sure; `sharpness` divides them.
 """
 
 from __future__ import annotations
@@ -79,7 +80,8 @@ DEEP_SHARE = 0.1  # share of a thin region's texels that may lie deeper (where s
 # A scratch's ramp, as a share of the interval: the weathering order is right for about four
 # texels in five (state accuracy 75-94 % on the simulator), and where it is wrong an abrupt
 # change costs the whole difference squared against linear's quarter; a ramp over 30 % of the
-# interval hedges the middle of the order. Sharpness 7.5 makes them abrupt (MIN_WIDTH).
+# interval hedges the middle of the order (the least width: scratch_width adds the pace's
+# uncertainty). Sharpness 7.5 makes the narrowest abrupt (MIN_WIDTH).
 SCRATCH_WIDTH = 0.3
 COHERENT_SHARE = 0.5  # of a change without two clear groups that must be solid regions to count
 MIN_SEPARATION = 0.8  # Otsu's between-class share of variance needed to call a change distinct (a
@@ -304,7 +306,7 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
         lo, hi = np.percentile(smooth, [5, 95])
         by_value = np.clip((hi - smooth) / max(hi - lo, 1e-12), 0.0, 1.0)
         onset[m] = 0.5 * ((rank + 0.5) / len(smooth) + by_value)
-        width[m] = SCRATCH_WIDTH
+        width[m] = scratch_width(change, labels, thin + 1)
         # the order's split-half reliability: the same order from the even and from the odd
         # samples (Spearman-Brown of their rank correlation); an order that noise sets is no order
         halves = [_ranks(-_scratch_broadness(a, b, strips, changed, change, m, half)) for half in (0, 1)]
@@ -324,6 +326,29 @@ def estimate_interval(a: np.ndarray, b: np.ndarray) -> IntervalWarp:
     onset = trust * onset + (1 - trust) * 0.5
     width = trust * width + (1 - trust) * 1.0
     return IntervalWarp(onset, width, changed, kinds, support)
+
+
+def scratch_width(change: np.ndarray, labels: np.ndarray, scratch_labels: np.ndarray) -> float:
+    """The ramp width of an interval's scratches: the order's hedge (SCRATCH_WIDTH) and the
+    pace's, added as the spreads of two independent timing errors.
+
+    Two steps show which scratches appeared between them, not when: if the interval's scratch
+    regions are independent events at uniform random times, the share of their squared change
+    in place by interval fraction tau has variance tau (1 - tau) / n, where n is the number of
+    regions, weighted by their squared change ((sum E)^2 / sum E^2, E a region's summed squared
+    change). A texel at rank r in the order has turned by tau with probability
+    Phi((tau - r) / sigma), sigma = sqrt(tau (1 - tau) / n), at most at tau = 1/2; the ramp with
+    that slope at its middle is sigma sqrt(2 pi) wide. Few scratches (or one long one among short
+    ones) give wide ramps, many give SCRATCH_WIDTH. Regions where scratches cross count as one,
+    which hedges more. Derived, not tuned: no width or count in it was chosen on a hold-out."""
+    from scipy import ndimage
+
+    energy = np.asarray(ndimage.sum(change**2, labels, scratch_labels), np.float64)
+    if energy.sum() <= 0:
+        return 1.0
+    regions = float(energy.sum() ** 2 / np.sum(energy**2))
+    pace = np.sqrt(2 * np.pi * 0.25 / regions)
+    return float(min(1.0, np.hypot(SCRATCH_WIDTH, pace)))
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
