@@ -58,6 +58,18 @@ def test_fidelity_lambert_and_decoder(engine):
         assert report["shadow_rel_rmse"] < 0.01, shadow
     else:
         assert "shadow" not in report
+    if engine != "eevee":
+        # the numpy Principled BSDF (tvbtf.shading.principled) against Blender's own: within the
+        # issue's 1 % everywhere; cases whose sharpest lobe has alpha >= 0.04 measured at most
+        # 1.0e-4 (both engines), so 1e-3 there; the coat of roughness 0.1 measured 1.6e-3, which
+        # is Cycles' float32 arithmetic (a float32 GGX D alone is 1.1e-3 off the exact one)
+        principled = report["principled"]
+        assert len(principled["cases"]) == 8 and all(c["pixels"] > 5000 for c in principled["cases"])
+        assert report["principled_rel_rmse"] < 0.01, principled
+        sharp = {"clear coat over paint"}
+        assert all(c["rel_rmse"] < 1e-3 for c in principled["cases"] if c["case"] not in sharp), principled
+    else:
+        assert "principled" not in report
 
 
 @needs_bpy

@@ -618,6 +618,13 @@ def fidelity(engine: str, workdir: Path) -> dict:
     report = {"engine": engine, "lambert_rel_err": max(lam["lambert_rel_err"], lam_world["lambert_rel_err"]),
               "decoder_rel_rmse": dec["decoder_rel_rmse"], "lambert": lam, "lambert_world": lam_world,
               "decoder": dec}
+    if engine in ("cycles", "osl"):
+        # the numpy Principled BSDF the analytic layer is fitted with, against Cycles' own (EEVEE
+        # approximates the Principled BSDF: 4-38 % off Cycles, docs/principled.md; not checked here)
+        from .principled_check import principled_check
+
+        report["principled"] = principled_check(workdir, engine)
+        report["principled_rel_rmse"] = report["principled"]["principled_rel_rmse"]
     if engine == "osl":  # only the OSL shader traces shadow rays; the node path has none
         report["shadow"] = shadow_check(workdir, engine)
         report["shadow_rel_rmse"] = report["shadow"]["shadow_rel_rmse"]

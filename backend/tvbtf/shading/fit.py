@@ -1,0 +1,197 @@
+"""Per-texel fit of a Principled BSDF (tvbtf.shading.principled) to measured reflectance.
+
+Each texel's row of reflectance factors (pi f cos) over the measured (view, light) pairs is
+fitted by the node's inputs that a texel's appearance needs: Base Color, Metallic, Roughness,
+Specular IOR Level, Anisotropic, Anisotropic Rotation, Coat Weight and Coat Roughness. IOR and
+Coat IOR stay 1.5 and the tints white, since Specular IOR Level and the weights already
+scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart.
+
+- The error is logarithmic, log(model + eps) - log(data + eps), eps a small share of the
+  texel's mean: a highlight 100 x the diffuse level and a dark texel's shading both count,
+  where a squared error would fit the highlight alone.
+- Columns a texel was not measured at (clipped at every exposure: `measured` False) are
+  left out.
+- The problem is not convex (a coat's highlight or a metal's, broad or sharp): every texel
+  starts from STARTS and keeps its best fit.
+- Levenberg-Marquardt per texel on unconstrained parameters (logistic maps onto each input's
+  range), the Jacobian by finite differences, batched over texels on `device` (torch).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import principled_torch
+
+FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotropic", "anisotropic_rotation",
+          "coat_weight", "coat_roughness")
+ROUGHNESS_MIN = 0.03  # below it Cycles' float32 eval is itself noisy (docs/principled.md)
+EPS_SHARE = 0.02  # of the texel's mean reflectance: the log error's floor
+EPS_FLOOR = 1e-4
+# starting points (roughness, metallic, coat weight, coat roughness, anisotropic, rotation): an
+# anisotropic lobe along x is a saddle point for data stretched along y (the rotation's gradient
+# is zero by symmetry), so the anisotropic starts come in two orientations
+STARTS = ((0.25, 0.05, 0.05, 0.3, 0.05, 0.0), (0.6, 0.05, 0.05, 0.3, 0.05, 0.0), (0.4, 0.05, 0.8, 0.15, 0.05, 0.0),
+          (0.4, 0.9, 0.05, 0.3, 0.6, 0.0), (0.4, 0.9, 0.05, 0.3, 0.6, 0.25))
+
+
+@dataclass
+class PrincipledFit:
+    """Fitted inputs per texel: base_color (N, 3), the others (N,); loss (N,) the mean
+    squared log error over its measured columns; rel_rmse (N,) of the fitted values."""
+
+    params: dict[str, np.ndarray]
+    loss: np.ndarray
+    rel_rmse: np.ndarray
+
+
+def _logit(p):
+    p = min(max(p, 1e-4), 1 - 1e-4)
+    return math.log(p / (1 - p))
+
+
+def _inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
+    """raw (..., 10) unconstrained -> the node's inputs, (...,) or (..., 3)."""
+    sig = torch.sigmoid
+    return {"base_color": sig(raw[..., 0:3]), "metallic": sig(raw[..., 3]),
+            "roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 4]),
+            "specular_ior_level": sig(raw[..., 5]), "anisotropic": sig(raw[..., 6]),
+            "anisotropic_rotation": raw[..., 7] / (2 * math.pi),
+            "coat_weight": sig(raw[..., 8]),
+            "coat_roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 9])}
+
+
+def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor) -> torch.Tensor:
+    """Reflectance factors (B, C, 3) of raw parameters (B, 10) at the columns' views and
+    lights (C, 3)."""
+    p = _inputs(raw)
+    colour = lambda x: x[:, None, :]  # noqa: E731
+    scalar = lambda x: x[:, None]  # noqa: E731
+    return math.pi * principled_torch.evaluate(
+        views[None], lights[None], base_color=colour(p["base_color"]),
+        metallic=scalar(p["metallic"]), roughness=scalar(p["roughness"]),
+        specular_ior_level=scalar(p["specular_ior_level"]), anisotropic=scalar(p["anisotropic"]),
+        anisotropic_rotation=scalar(p["anisotropic_rotation"]), coat_weight=scalar(p["coat_weight"]),
+        coat_roughness=scalar(p["coat_roughness"]))
+
+
+def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
+    """(B, 10) raw parameters: the start's shape, the base colour from the data's diffuse level
+    (the median over columns of value / cos(light))."""
+    rough, metal, coat_w, coat_r, aniso, rotation = start
+    cos_l = lights[:, 2].clamp_min(0.1)
+    level = torch.nanmedian(values / cos_l[None, :, None], dim=1).values  # (B, 3)
+    raw = torch.zeros(values.shape[0], 10, dtype=values.dtype, device=values.device)
+    raw[:, 0:3] = torch.logit(level.clamp(0.02, 0.95))
+    raw[:, 3] = _logit(metal)
+    raw[:, 4] = _logit((rough - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN))
+    raw[:, 5] = _logit(0.5)
+    raw[:, 6] = _logit(aniso)
+    raw[:, 7] = 2 * math.pi * rotation
+    raw[:, 8] = _logit(coat_w)
+    raw[:, 9] = _logit((coat_r - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN))
+    return raw
+
+
+def _residuals(raw, log_data, weight, eps, views, lights):
+    """(B, C 3): the weighted log errors, whose squares' mean is the loss; log_data is
+    log(data + eps), 0-weighted where not measured."""
+    return (weight.sqrt() * (torch.log(model(raw, views, lights) + eps) - log_data)).flatten(1)
+
+
+PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
+FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
+
+
+def _jacobian(raw, log_data, weight, eps, views, lights):
+    """Residuals (B, R) and their Jacobian (B, R, 10) by one-sided finite differences: texels
+    are independent, so one extra evaluation per parameter, that parameter moved in every
+    texel at once, gives a column of every texel's Jacobian (torch's forward-mode AD did the
+    same 7 x slower here)."""
+    r = _residuals(raw, log_data, weight, eps, views, lights)
+    columns = []
+    for k in range(raw.shape[1]):
+        moved = raw.clone()
+        moved[:, k] += FD_STEP
+        columns.append((_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP)
+    return r, torch.stack(columns, dim=-1)
+
+
+def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
+    """Per-texel damped Gauss-Newton on the log residuals: each texel keeps its own damping,
+    takes a step only where it lowers that texel's error."""
+    count = weight.flatten(1).sum(1).clamp_min(1.0)
+    damping = torch.full((raw.shape[0],), 1e-2, dtype=raw.dtype, device=raw.device)
+    r, jac = _jacobian(raw, log_data, weight, eps, views, lights)
+    cost = (r * r).sum(1)
+    eye = torch.eye(raw.shape[1], dtype=raw.dtype, device=raw.device)
+    for _ in range(iterations):
+        jtj = jac.transpose(1, 2) @ jac
+        jtr = (jac.transpose(1, 2) @ r[..., None])[..., 0]
+        diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp_min(1e-9)
+        a = jtj + damping[:, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
+        step = torch.linalg.solve(a, -jtr[..., None])[..., 0]
+        trial = raw + step
+        r_new = _residuals(trial, log_data, weight, eps, views, lights)
+        cost_new = (r_new * r_new).sum(1)
+        better = torch.isfinite(cost_new) & (cost_new < cost)
+        raw = torch.where(better[:, None], trial, raw)
+        damping = torch.where(better, damping / 3.0, damping * 4.0).clamp(1e-7, 1e7)
+        if better.any():
+            r_acc, jac_acc = _jacobian(raw, log_data, weight, eps, views, lights)
+            r = torch.where(better[:, None], r_acc, r)
+            jac = torch.where(better[:, None, None], jac_acc, jac)
+            cost = torch.where(better, cost_new, cost)
+    return raw, cost / count
+
+
+def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
+                   *, iterations: int = 40, batch: int = 128, device: str = "cpu") -> PrincipledFit:
+    """values (N, C, 3) reflectance factors at C columns, each a view and a light (C, 3), unit
+    vectors in the sample frame (x the tangent the anisotropy turns from); measured (C,) or
+    (N, C) bool, False where a value is not a measurement. Deterministic."""
+    dtype = torch.float64
+    dev = torch.device(device)
+    v_t = torch.as_tensor(views, dtype=dtype, device=dev)
+    l_t = torch.as_tensor(lights, dtype=dtype, device=dev)
+    n = values.shape[0]
+    out = {k: [] for k in FITTED}
+    losses, rel = [], []
+    for b0 in range(0, n, batch):
+        vals = torch.as_tensor(values[b0:b0 + batch], dtype=dtype, device=dev)
+        if measured is None:
+            mask = torch.ones(vals.shape[:2], dtype=torch.bool, device=dev)
+        else:
+            m = torch.as_tensor(measured, device=dev)
+            mask = m.expand(vals.shape[:2]) if m.ndim == 1 else m[b0:b0 + batch]
+        mask = mask & torch.isfinite(vals).all(-1) & (l_t[None, :, 2] > 0) & (v_t[None, :, 2] > 0)
+        weight = mask[..., None].to(dtype).expand_as(vals)
+        data = torch.where(mask[..., None], vals, torch.zeros_like(vals))  # unmeasured: weight 0
+        mean = (data * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1.0)
+        eps = (EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
+        log_data = torch.log(data + eps)
+        s = len(STARTS)
+        unmeasured_nan = torch.where(mask[..., None], vals, torch.full_like(vals, float("nan")))
+        raw = torch.cat([_start(unmeasured_nan, l_t, st) for st in STARTS])  # (S B, 10)
+        rep = lambda x: x.repeat(s, *([1] * (x.ndim - 1)))  # noqa: E731
+        with torch.no_grad():
+            # every start for a few iterations, then only each texel's best one
+            early = min(PRUNE_AFTER, iterations)
+            raw, loss = _levenberg_marquardt(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t, early)
+            best = loss.view(s, -1).argmin(0)
+            chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
+            chosen, loss = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early)
+            fitted = model(chosen, v_t, l_t)
+            err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
+            ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
+            rel.append(torch.sqrt(err / ref).cpu().numpy())
+            losses.append(loss.cpu().numpy())
+            for k, x in _inputs(chosen).items():
+                out[k].append(x.cpu().numpy().astype(np.float64))
+    params = {k: np.concatenate(x) for k, x in out.items()}
+    params["anisotropic_rotation"] = np.mod(params["anisotropic_rotation"], 0.5)  # a lobe turned by half is itself
+    return PrincipledFit(params, np.concatenate(losses), np.concatenate(rel))
