@@ -56,6 +56,10 @@ class LoadedPackage:
             self.manifest = read_manifest(source, verify=True)
         finally:
             source.close()
+        if self.manifest.analytic:
+            # its factors hold only the residual: rendering them alone would show the wrong material
+            raise PackageError(path, "has an analytic layer (format version 4, tvbtf synth --analytic), which this "
+                                     "add-on does not render yet; make the package without --analytic")
         if os.path.isdir(path):
             self.folder = path
             self._tmp = None

@@ -58,7 +58,8 @@ def _reconstruct_all(pkg_path, step=0):
 
 @pytest.mark.parametrize("half", [False, True])
 def test_package_to_bonn_and_back(random_package, tmp_path, half):
-    btf = export_btf(open_package(random_package), 1, tmp_path / "x.btf", half=half)
+    btf = tmp_path / "x.btf"
+    assert export_btf(open_package(random_package), 1, btf, half=half) == 0.0  # no analytic layer: exact
     back = import_btf(btf, tmp_path / "back.tvbtf", material="back", age=10.0, unit="min")
     want = _reconstruct_all(random_package, 1)
     got = _reconstruct_all(back)
@@ -75,7 +76,7 @@ def test_bonn_layout_as_other_readers_see_it(random_package):
     """Decode the written bytes by hand, the way btf.hh does: sum_k U[v*L+l] * SxV[y*W+x], y from the bottom."""
     with open_package(random_package) as pkg:
         buf = io.BytesIO()
-        write_bonn(buf, package_to_bonn(pkg, 0), scalar_size=4)
+        write_bonn(buf, package_to_bonn(pkg, 0)[0], scalar_size=4)
         data = buf.getvalue()
         m = pkg.manifest
         truth = np.stack([pkg.factors(0, c).reconstruct() for c in range(3)])

@@ -73,6 +73,8 @@ def info(
                   f"over {m['size_mm'][0]:g} x {m['size_mm'][1]:g} mm, channels {' '.join(m['channels'])}, "
                   f"{m['color_space']} reflectance factor")
     console.print(f"{len(m['views'])} views x {len(m['lights'])} lights ({m['views_name']} / {m['lights_name']})")
+    if m["analytic_layer"]:
+        console.print(f"analytic layer: {m['analytic_layer']} per texel and step; the components hold the residual")
     table = Table("step", "age", "label", "components per channel")
     for i, (age, label, comps) in enumerate(zip(m["ages"], m["labels"], m["components_per_step"])):
         table.add_row(str(i), f"{age:g} {m['age_unit']}", label, " ".join(map(str, comps)))
@@ -83,6 +85,8 @@ def info(
 
 def package_summary(pkg) -> dict:
     """The figures `tvbtf info --json` reports."""
+    from .format.schema import ANALYTIC_MODEL
+
     m = pkg.manifest
     return {
         "path": str(pkg.path),
@@ -105,6 +109,7 @@ def package_summary(pkg) -> dict:
         "bytes": pkg.bytes_on_disk(),
         "hdr_bytes": m.hdr_bytes(),
         "compression_ratio_hdr": m.hdr_bytes() / pkg.bytes_on_disk(),
+        "analytic_layer": ANALYTIC_MODEL if m.analytic else None,
     }
 
 
@@ -143,15 +148,22 @@ def export_btf(
     out: Path = typer.Argument(..., help="Output Bonn UBO2014 .btf file (DFMF)."),
     step: int = typer.Option(0, help="Time step to export (a .btf holds one)."),
     float32: bool = typer.Option(False, "--float32", help="Store float32 instead of half floats."),
+    components: Optional[int] = typer.Option(None, min=1, help="With an analytic layer: components per channel "
+                                                               "of the whole appearance (default: the package's)."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
-    """Write one time step as a Bonn UBO2014 DFMF .btf (see docs/bonn-btf.md)."""
+    """Write one time step as a Bonn UBO2014 DFMF .btf (see docs/bonn-btf.md).
+
+    A package with an analytic layer exports its whole appearance at the measured directions
+    (the layer plus the residual), factorized again by exact PCA."""
     from .package.interop import export_btf as run
     from .package.io import open_package
 
     with open_package(package) as pkg:
-        run(pkg, step, out, half=not float32, overwrite=overwrite)
-    _console().print(f"wrote {out} ({out.stat().st_size:,} bytes)")
+        rel_error = run(pkg, step, out, half=not float32, overwrite=overwrite, components=components)
+        layered = pkg.has_analytic
+    _console().print(f"wrote {out} ({out.stat().st_size:,} bytes)"
+                     + (f"; analytic layer + residual at {100 * rel_error:.3f} % relative error" if layered else ""))
 
 
 @app.command("import-btf")
@@ -203,12 +215,18 @@ def synth(
     roughness: float = typer.Option(0.3, min=0.001, max=1.0, help="GGX roughness (alpha) of ggx."),
     size_mm: float = typer.Option(50.0, min=0.1, help="Physical size of the sample in mm."),
     seed: int = typer.Option(0, help="Random seed of the material's texture and aging."),
+    analytic: bool = typer.Option(False, "--analytic", help="Fit a Principled BSDF per texel and step and "
+                                                            "compress the residual (format version 4)."),
+    fit_columns: int = typer.Option(2000, min=20, help="With --analytic: (view, light) pairs the fit sees "
+                                                       "(at most; half nearest the mirror direction)."),
+    device: str = typer.Option("cpu", help="torch device of the fit: cpu or cuda."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Build a package straight from a material model at the dome's directions (no footage).
 
     A lambert of albedo A reads A * cos(theta_light) exactly; rust and carpaint age over their
-    default steps. Compressed by exact PCA, fine at small sizes.
+    default steps. Compressed by exact PCA, fine at small sizes. With --analytic each step is a
+    fitted Principled BSDF per texel plus the compressed residual (docs/principled.md).
     """
     from rich.progress import Progress
 
@@ -225,11 +243,23 @@ def synth(
     model = make_material(material, resolution, seed=seed, size_mm=size_mm, albedo=albedo, roughness=roughness,
                           ages=ages)
     directions = dome_subset(dome)
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise TvbtfError("--device", f"{device} requested but torch sees no CUDA device")
+    fitted: list = []
     with Progress(console=_console(), transient=True) as progress:
-        task = progress.add_task(f"{material}: BTF and exact PCA per step", total=len(ages))
+        task = progress.add_task(f"{material}: BTF, {'Principled fit, ' if analytic else ''}exact PCA per step",
+                                 total=len(ages))
         content = synth_content(model, ages, directions, directions, components,
-                                progress=lambda: progress.advance(task))
+                                progress=lambda: progress.advance(task), analytic=analytic,
+                                fit_columns=fit_columns, device=device, report=fitted)
     write_package(out, content, overwrite=overwrite)
+    for st in fitted:
+        _console().print(f"  age {st['age']:g}: Principled fit on {st['fit_columns']} pairs, relative RMSE "
+                         f"{100 * st['fit_rel_rmse_median']:.2f} % (median texel), residual "
+                         f"{100 * st['residual_energy_share']:.2f} % of the energy")
     _console().print(f"wrote {out}")
 
 
@@ -613,12 +643,37 @@ def evaluate(
     holdout: Optional[int] = typer.Option(None, help="Leave out this middle step and predict it from its "
                                                      "neighbours, linearly and time-warped."),
     sharpness: float = typer.Option(1.0, min=0.1, max=100.0, help="Transition sharpness of the warped prediction."),
+    novel: Optional[int] = typer.Option(None, min=1, max=100000,
+                                        help="Compare with the material model at N random (view, light) pairs the "
+                                             "dome did not measure (theta <= 75 deg), at the measured ages and "
+                                             "half-way; --reference is simulated footage or model:NAME:SEED."),
+    novel_seed: int = typer.Option(0, help="Seed of the --novel pairs."),
+    interpolation: str = typer.Option("linear", help="With --novel: linear or warped between steps."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ):
     """Quality of a package against a reference: PSNR and relative RMSE per step and channel,
     error as a function of c, compression ratios. With --holdout: how well linear and
-    time-warped interpolation predict a measured step (PSNR, SSIM, state accuracy)."""
+    time-warped interpolation predict a measured step (PSNR, SSIM, state accuracy). With
+    --novel: relative RMSE, its far-field form and CIEDE2000 at unmeasured directions, for
+    the package and its BTF-only decode side by side."""
     from .quality.evaluate import evaluate_package
+
+    if novel is not None:
+        from .quality.novel import novel_eval
+
+        if reference is None:
+            raise TvbtfError("--reference", "is required with --novel (simulated footage or model:NAME:SEED)")
+        report = novel_eval(package, str(reference), novel, novel_seed, interpolation)
+        if as_json:
+            print(json.dumps(report, indent=1))
+            return
+        _console().print(f"{package} vs {reference} at {novel} unmeasured pairs (theta <= {report['max_theta_deg']:g}"
+                         f" deg){'' if report['analytic_layer'] else ', no analytic layer'}:")
+        for r in report["ages"]:
+            _console().print(f"  age {r['age']:g}{'' if r['measured'] else ' (half-way)'}: " + "; ".join(
+                f"{name} rel {100 * r[name]['rel_rmse']:.2f} %, far {100 * r[name]['far_rel_rmse']:.2f} %, "
+                f"dE2000 {r[name]['de2000_mean']:.2f}" for name in ("package", "btf_only")))
+        return
 
     if holdout is not None:
         from .compression.warp import FULL_SUPPORT

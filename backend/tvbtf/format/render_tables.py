@@ -161,14 +161,16 @@ def flip_rows(stack_image: np.ndarray) -> np.ndarray:
 
 
 def build_atlas(manifest, load_factors, components: int, width: int | None = None, id_map_size: int = ID_MAP_SIZE,
-                load_warp=None):
+                load_warp=None, load_analytic=None):
     """Pack what the shader needs into one atlas image.
 
     load_factors(step, channel) -> (mean (V, L), singular values (c,), spatial (H, W, c),
     angular (V, L, c)) as stored in the package; `components` is how many the real-time path
     uses (at most the package's); load_warp(interval) -> (H, W, 3) onset, width, changed of the
     interval between steps `interval` and `interval + 1` (format version 2), or None for a
-    package without time-warp maps. `width`: the atlas's width in texels, or None (the
+    package without time-warp maps. load_analytic(step) -> (H, W, 10) Principled inputs
+    (schema.ANALYTIC_CHANNELS, format version 4), or None for a package without an analytic
+    layer. `width`: the atlas's width in texels, or None (the
     default) for the one that packs it in the fewest texels (choose_width). Returns (image
     (H, W, 4) row 0 at the bottom, layout); layout["size"] is [width, height]: readers take
     the atlas's size from there (or from the image), never from a constant.
@@ -189,6 +191,11 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
       interval from this step to the next (the package's time-warp maps); where there are none
       (the last step, a version 1 package) the identity ramp (0.5, 1, 0), under which warped
       interpolation is linear interpolation. layout["time_warp"] says whether the maps are real.
+    - "analytic"[b], b = 0, 1, 2 (packages with an analytic layer only): (H + 2) x (W + 2)
+      blocks like a spatial one, RGBA = the step's map channels 4b .. 4b + 3 (Base Color and
+      Metallic; Roughness, Specular IOR Level, Anisotropic, Anisotropic Rotation; Coat Weight,
+      Coat Roughness). Read bilinearly at uv, as the decoder reads the maps. The directory
+      does not list them: the OSL shader does not render the layer.
     Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
     (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).
@@ -235,6 +242,12 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
             warp[:, :, :3] = maps
             layout["time_warp"] = True
         items.append((("warp",), np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap")))
+        if load_analytic is not None:
+            maps = np.zeros((H, W, 12), np.float32)
+            maps[:, :, :10] = load_analytic(s)
+            for b in range(3):
+                tex = flip_rows(maps[:, :, 4 * b:4 * b + 4])
+                items.append((("analytic", b), np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))
         band_items.append(items)
     band_shapes = [blk.shape[:2] for _, blk in band_items[0]]
     if any([blk.shape[:2] for _, blk in items] != band_shapes for items in band_items):
@@ -257,9 +270,13 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
     band_origins, band_h = shelf_pack(band_shapes, width)
     shared_origins, shared_h = shelf_pack(shared_shapes, width)
     entries = {"spatial": [[None] * blocks for _ in range(3)], "angular": [[None] * blocks for _ in range(3)]}
+    if load_analytic is not None:
+        entries["analytic"] = [None] * 3
     for (key, _), pos in zip(band_items[0], band_origins):
         if len(key) == 3:
             entries[key[0]][key[1]][key[2]] = pos
+        elif len(key) == 2:
+            entries[key[0]][key[1]] = pos
         else:
             entries[key[0]] = pos
     layout.update(entries)

@@ -16,11 +16,13 @@ import numpy as np
 from .errors import PackageError
 
 FORMAT_NAME = "tvbtf"
-FORMAT_VERSION = 3  # the newest this reader understands; writers use the oldest that holds the content
+FORMAT_VERSION = 4  # the newest this reader understands; writers use the oldest that holds the content
 # Version 2 adds the optional `time_warp` (per-texel onsets between steps); a package without
 # one is still written as version 1, which every reader since the first understands. Version 3
 # adds `time_warp.unmeasured_columns` (columns clipped at every exposure for part of the sample,
-# left out of warp estimation); a package without any is still written as version 2.
+# left out of warp estimation); a package without any is still written as version 2. Version 4
+# adds the optional `analytic` layer (a Principled BSDF per texel and step; the factors then
+# hold the residual); a package without one is still written as version 3 or older.
 TIME_WARP_MODEL = "per-texel-ramp"
 TIME_WARP_DEFINITION = (
     "between steps i and i+1, at fraction tau = (age - age_i) / (age_i+1 - age_i): "
@@ -130,6 +132,42 @@ class WarpEntry:
     file: FileRef
 
 
+@dataclass(frozen=True)
+class AnalyticEntry:
+    """The analytic layer's map of one time step: ANALYTIC_CHANNELS packed as RGBA blocks."""
+
+    step: int
+    file: FileRef
+
+
+ANALYTIC_MODEL = "principled-ggx-reflection-1"
+ANALYTIC_DEFINITION = (
+    "Blender's Principled BSDF per texel (distribution GGX, reflection only: no transmission, subsurface, "
+    "sheen, emission or thin film; Diffuse Roughness 0; IOR 1.5, Coat IOR 1.5, Specular Tint and Coat Tint "
+    "white; normal the surface's; tangent the frame's x axis, turned by Anisotropic Rotation), its inputs "
+    "read bilinearly at uv from the step's map; value = pi * f * cos(theta_light) of that BSDF + the "
+    "factors' value (the residual), interpolated between steps with the same weights")
+# the map's channels in order (pack_components blocks of 4: Base Color and Metallic, Roughness to
+# Anisotropic Rotation, the coat's two and two unused)
+ANALYTIC_CHANNELS = ("base_color_r", "base_color_g", "base_color_b", "metallic", "roughness", "specular_ior_level",
+                     "anisotropic", "anisotropic_rotation", "coat_weight", "coat_roughness")
+
+
+def analytic_map_problem(maps: np.ndarray, hw) -> str | None:
+    """What is wrong with an analytic map, if anything: (H, W, 10) of ANALYTIC_CHANNELS, finite,
+    every input in [0, 1] (the node's ranges) and Anisotropic Rotation in [0, 0.5] (a lobe
+    turned by half a turn is itself)."""
+    if maps.shape != (*hw, len(ANALYTIC_CHANNELS)):
+        return f"has shape {maps.shape}, expected {(*hw, len(ANALYTIC_CHANNELS))}"
+    if not np.isfinite(maps).all():
+        return "holds NaN or Inf"
+    for k, name in enumerate(ANALYTIC_CHANNELS):
+        hi = 0.5 if name == "anisotropic_rotation" else 1.0
+        if maps[..., k].min() < 0 or maps[..., k].max() > hi:
+            return f"has {name} outside [0, {hi:g}]"
+    return None
+
+
 @dataclass(frozen=True, eq=False)
 class Manifest:
     material_name: str
@@ -148,6 +186,7 @@ class Manifest:
     # flat (view * L + light) columns whose values were not measured everywhere (clipped at
     # every exposure for some texels in some step): the compression filled them in
     unmeasured_columns: tuple[int, ...] = ()
+    analytic: tuple[AnalyticEntry, ...] = ()  # one per step (format version 4), or none
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -170,7 +209,8 @@ class Manifest:
         return self._index[(step, channel)]
 
     def files(self) -> list[FileRef]:
-        return [ref for entry in self.factors for ref in entry.files()] + [w.file for w in self.time_warp]
+        return ([ref for entry in self.factors for ref in entry.files()] + [w.file for w in self.time_warp]
+                + [a.file for a in self.analytic])
 
     def hdr_bytes(self) -> int:
         """Bytes of the float32 HDR data the package encodes (all texels, directions, channels, steps)."""
@@ -332,7 +372,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
                                  f"understands ({FORMAT_VERSION}); update tvbtf")
     top = {"format", "format_version", "generator", "material", "sample", "color_space", "value",
            "frame", "views", "lights", "time", "channels", "model", "factors"}
-    f.obj(data, "", top, optional={"time_warp"} if version >= 2 else set())
+    f.obj(data, "", top, optional=({"time_warp"} if version >= 2 else set()) | ({"analytic"} if version >= 4 else set()))
     generator = f.text(data["generator"], "generator", allow_empty=True)
 
     material = f.obj(data["material"], "material", {"name", "description"})
@@ -441,11 +481,34 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
             if list(unmeasured) != sorted(set(unmeasured)):
                 f.fail("time_warp.unmeasured_columns", "must be increasing column indices, each once")
 
+    analytic = []
+    if "analytic" in data:
+        layer = f.obj(data["analytic"], "analytic", {"model", "definition", "channels", "steps"})
+        f.const(layer["model"], "analytic.model", ANALYTIC_MODEL)
+        f.text(layer["definition"], "analytic.definition")
+        if layer["channels"] != list(ANALYTIC_CHANNELS):
+            f.fail("analytic.channels", f"must be {list(ANALYTIC_CHANNELS)}")
+        if tuple(channels) != ("R", "G", "B"):
+            f.fail("analytic", f"needs the channels R, G, B, the package has {list(channels)}")
+        raw = f.array(layer["steps"], "analytic.steps", MAX_STEPS)
+        if len(raw) != len(steps):
+            f.fail("analytic.steps", f"has {len(raw)} entries, expected one per step ({len(steps)})")
+        for i, entry in enumerate(raw):
+            where = f"analytic.steps[{i}]"
+            f.obj(entry, where, {"step", "file"})
+            if entry["step"] != i:
+                f.fail(f"{where}.step", f"must be {i} (steps in order), found {_show(entry['step'])}")
+            ref = _parse_file(f, entry["file"], f"{where}.file")
+            other = seen_paths.setdefault(ref.path, f"{where}.file")
+            if other != f"{where}.file":
+                f.fail(f"{where}.file.path", f"{_show(ref.path)} is already used by {other}")
+            analytic.append(AnalyticEntry(i, ref))
+
     return Manifest(
         material_name=name, material_description=description, size_mm=size_mm, resolution=resolution,
         views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
         factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
-        unmeasured_columns=unmeasured,
+        unmeasured_columns=unmeasured, analytic=tuple(analytic),
     )
 
 
@@ -577,7 +640,7 @@ def manifest_to_dict(m: Manifest) -> dict:
 
     doc = {
         "format": FORMAT_NAME,
-        "format_version": 3 if m.unmeasured_columns else (2 if m.time_warp else 1),
+        "format_version": 4 if m.analytic else (3 if m.unmeasured_columns else (2 if m.time_warp else 1)),
         "generator": m.generator,
         "material": {"name": m.material_name, "description": m.material_description},
         "sample": {"size_mm": [float(s) for s in m.size_mm], "resolution": [int(r) for r in m.resolution]},
@@ -601,4 +664,8 @@ def manifest_to_dict(m: Manifest) -> dict:
                             "intervals": [{"from_step": w.interval, "file": ref(w.file)} for w in m.time_warp]}
         if m.unmeasured_columns:
             doc["time_warp"]["unmeasured_columns"] = [int(c) for c in m.unmeasured_columns]
+    if m.analytic:
+        doc["analytic"] = {"model": ANALYTIC_MODEL, "definition": ANALYTIC_DEFINITION,
+                           "channels": list(ANALYTIC_CHANNELS),
+                           "steps": [{"step": a.step, "file": ref(a.file)} for a in m.analytic]}
     return doc

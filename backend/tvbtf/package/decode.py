@@ -6,6 +6,13 @@ interpolation, all weights from tvbtf.format.interp: `linear` (every texel at th
 or `warped` (per-texel onsets and widths stored in the package, format version 2; the maps
 are sampled bilinearly at uv like the spatial factors, then tvbtf.format.interp.ramp_weight). The
 Blender shaders must agree with this function; tests hold them to it.
+
+A package with an analytic layer (format version 4, tvbtf.shading.layer) decodes to that
+layer's Principled BSDF at the query's directions (its inputs read bilinearly at uv) plus the
+factors' value, which is then the residual; both interpolated between steps with the same
+weights. `analytic="tabulated"` evaluates the layer at the nine angular taps instead and
+interpolates it as the residual is: the package's BTF-only decode, i.e. what the same data
+give without the analytic layer's help between the measured directions.
 """
 
 from __future__ import annotations
@@ -17,13 +24,14 @@ from .io import ChannelFactors, Package
 
 _CHUNK = 65536
 MODES = ("linear", "warped")
+ANALYTIC_MODES = ("exact", "tabulated")
 
 
 class Decoder:
     """Evaluates a package at arbitrary queries; keeps the interpolators and loaded factors."""
 
     def __init__(self, package: Package, components: int | None = None, mode: str = "linear",
-                 sharpness: float = 1.0):
+                 sharpness: float = 1.0, analytic: str = "exact"):
         from ..format.errors import TvbtfError
 
         self.package = package
@@ -37,7 +45,10 @@ class Decoder:
                                            "with them (format version 2, tvbtf compress/process/synth)")
         if not (np.isfinite(sharpness) and sharpness > 0):
             raise TvbtfError("--sharpness", f"{sharpness} is not a positive number")
+        if analytic not in ANALYTIC_MODES:
+            raise TvbtfError("analytic", f"{analytic!r} is not one of {', '.join(ANALYTIC_MODES)}")
         self.mode = mode
+        self.analytic = analytic
         self.sharpness = float(sharpness)
         self.views = SphericalInterpolator(m.views.vectors, m.views.triangles)
         self.lights = (self.views if m.lights.vectors.shape == m.views.vectors.shape
@@ -90,7 +101,25 @@ class Decoder:
                 f = self._factors(int(step), ch)
                 value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
                 out[rows, ch] += weight[rows] * value
+            if self.package.has_analytic:
+                layer = self._layer(int(step), sp_idx[rows], sp_w[rows], view_dir[rows], light_dir[rows],
+                                    ang_idx[rows], ang_w[rows])
+                out[rows] += weight[rows, None] * layer
         return out.astype(np.float32)
+
+    def _layer(self, step, sp_idx, sp_w, view_dir, light_dir, ang_idx, ang_w) -> np.ndarray:
+        """(n, 3) the analytic layer of `step`: its inputs bilinear at the texels' taps, the BSDF at
+        the query's directions (exact) or at the angular taps, interpolated (tabulated)."""
+        from ..shading.layer import evaluate_maps
+
+        maps = self.package.analytic(step)
+        inputs = np.einsum("nt,ntk->nk", sp_w, maps.reshape(-1, maps.shape[-1])[sp_idx])
+        if self.analytic == "exact":
+            return evaluate_maps(inputs, _unit(view_dir), _unit(light_dir))
+        m = self.manifest
+        n_l = len(m.lights)
+        view_at, light_at = m.views.vectors[ang_idx // n_l], m.lights.vectors[ang_idx % n_l]  # (n, 9, 3)
+        return np.einsum("nt,ntc->nc", ang_w, evaluate_maps(inputs[:, None], view_at, light_at))
 
     def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
         """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""
@@ -124,7 +153,18 @@ class Decoder:
                 mean, angular = _angular_interp(f, ang_idx[0], ang_w[0])
                 coeff = f.singular_values * angular
                 image[:, :, ch] += weight * (mean + f.spatial.astype(np.float64) @ coeff)
+            if self.package.has_analytic:
+                texels = m.height * m.width
+                layer = self._layer(step, np.arange(texels)[:, None], np.ones((texels, 1)),
+                                    np.broadcast_to(np.reshape(view_dir, (1, 3)), (texels, 3)),
+                                    np.broadcast_to(np.reshape(light_dir, (1, 3)), (texels, 3)),
+                                    np.broadcast_to(ang_idx, (texels, 9)), np.broadcast_to(ang_w, (texels, 9)))
+                image += np.asarray(weight)[..., None] * layer.reshape(m.height, m.width, 3)
         return image.astype(np.float32)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def _angular_interp(f: ChannelFactors, idx: np.ndarray, w: np.ndarray):
@@ -144,6 +184,6 @@ def _evaluate(f: ChannelFactors, sp_idx, sp_w, ang_idx, ang_w) -> np.ndarray:
 
 
 def decode(package: Package, uv, view_dir, light_dir, age, components: int | None = None, mode: str = "linear",
-           sharpness: float = 1.0) -> np.ndarray:
+           sharpness: float = 1.0, analytic: str = "exact") -> np.ndarray:
     """Linear RGB (N, channels) float32 reflectance factor of `package` at N queries (see Decoder.decode)."""
-    return Decoder(package, components, mode, sharpness).decode(uv, view_dir, light_dir, age)
+    return Decoder(package, components, mode, sharpness, analytic).decode(uv, view_dir, light_dir, age)

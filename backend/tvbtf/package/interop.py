@@ -5,6 +5,11 @@ factor = mean, spatial factor = 1), so the Bonn reconstruction sum_k U * SxV equ
 package's exactly (up to the scalar precision). Import folds the file's linear colour
 model and, where needed, the light cosine into the factors and re-orthogonalises them
 (QR + a small SVD), which is exact: no component is dropped unless asked for.
+
+A package with an analytic layer (format version 4) exports its whole appearance at the
+measured directions, the layer tabulated there plus the residual. That sum is not of low
+rank, so it is factorized again by exact PCA (`components` per channel, by default the
+package's own) and the export's relative error against the sum is reported.
 """
 
 from __future__ import annotations
@@ -25,15 +30,42 @@ from .io import ChannelFactors, Package, PackageContent, write_package
 HALF_MAX = 65504.0
 
 
-def package_to_bonn(package: Package, step: int) -> BonnBTF:
+def whole_appearance(package: Package, step: int, components: int | None = None) -> tuple[list, float]:
+    """Per channel the factors of step `step`'s appearance at the measured directions, and the
+    relative error of those factors against it: the package's own factors and 0 without an
+    analytic layer; with one, exact PCA at `components` of layer + residual."""
+    m = package.manifest
+    if not package.has_analytic:
+        return [package.factors(step, ch) for ch in range(len(m.channels))], 0.0
+    from ..compression.compress import factorize_dense
+    from ..shading.layer import tabulate
+
+    layer = tabulate(package.analytic(step).reshape(-1, 10), m.views.vectors, m.lights.vectors)  # (N, V, L, 3)
+    out, err, total = [], 0.0, 0.0
+    for ch in range(3):
+        f = package.factors(step, ch)
+        whole = f.reconstruct().astype(np.float64) + layer[..., ch].reshape(m.height, m.width, len(m.views),
+                                                                            len(m.lights))
+        c = min(components or f.components, whole.shape[0] * whole.shape[1], whole.shape[2] * whole.shape[3])
+        g = factorize_dense(whole, c)
+        err += float(np.sum((g.reconstruct().astype(np.float64) - whole) ** 2))
+        total += float(np.sum(whole ** 2))
+        out.append(g)
+    return out, float(np.sqrt(err / total)) if total > 0 else 0.0
+
+
+def package_to_bonn(package: Package, step: int, components: int | None = None) -> tuple[BonnBTF, float]:
+    """The Bonn file of step `step` and its relative error against the package's appearance at
+    the measured directions (0 unless the package has an analytic layer, see whole_appearance)."""
     m = package.manifest
     if not 0 <= step < len(m.steps):
         raise PackageError(package.path, f"has no step {step} (steps 0 to {len(m.steps) - 1})")
     if tuple(m.channels) != ("R", "G", "B"):
         raise PackageError(package.path, f"has channels {m.channels}; Bonn export needs R, G, B")
+    factors, rel_error = whole_appearance(package, step, components)
     channels = []
     for ch in range(3):
-        f = package.factors(step, ch)
+        f = factors[ch]
         c = f.components
         angular = f.angular.reshape(-1, c)
         # File texel rows count from the bottom of the image (as btf-extractor shows them).
@@ -50,13 +82,14 @@ def package_to_bonn(package: Package, step: int) -> BonnBTF:
         measurement_setup=f"tvbtf: {m.material_name}"[:79],
         light_source=f"step {step}: age {m.steps[step].age:g} {m.time_unit} {m.steps[step].label}"[:79],
         xml="",
-    )
+    ), rel_error
 
 
 def export_btf(package: Package, step: int, dest: str | os.PathLike, half: bool = True,
-               overwrite: bool = False) -> Path:
-    """Write step `step` of `package` as a Bonn DFMF .btf (half floats unless `half` is False)."""
-    btf = package_to_bonn(package, step)
+               overwrite: bool = False, components: int | None = None) -> float:
+    """Write step `step` of `package` as a Bonn DFMF .btf (half floats unless `half` is False);
+    returns the factors' relative error against the package's appearance (see whole_appearance)."""
+    btf, rel_error = package_to_bonn(package, step, components)
     if half:
         peak = max(float(np.abs(a).max()) for ch in btf.channels for a in (ch.U, ch.SxV))
         if peak > HALF_MAX:
@@ -65,7 +98,7 @@ def export_btf(package: Package, step: int, dest: str | os.PathLike, half: bool 
     with atomic_file(dest, overwrite=overwrite) as tmp:
         with open(tmp, "wb") as f:
             write_bonn(f, btf, scalar_size=2 if half else 4)
-    return Path(dest)
+    return rel_error
 
 
 def bonn_to_content(btf: BonnBTF, source: str, material: str, age: float = 0.0, unit: str = "step",

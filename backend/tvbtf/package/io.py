@@ -23,8 +23,8 @@ from ..common.images import read_rgba, write_rgba
 from ..format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
 from ..format.errors import PackageError, TvbtfError
 from ..format.schema import (
-    MANIFEST_NAME, ROLES, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
-    component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
+    ANALYTIC_CHANNELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
+    analytic_map_problem, component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
     unpack_components, warp_map_problem,
 )
 
@@ -76,6 +76,9 @@ class PackageContent:
     time_warp: Sequence[np.ndarray] | None = None
     # flat columns clipped at every exposure for part of the sample (kept with the time warp)
     unmeasured_columns: Sequence[int] = ()
+    # per step, (H, W, 10) Principled inputs (schema.ANALYTIC_CHANNELS, tvbtf.shading.layer); the
+    # factors then hold the residual (format version 4). None: no analytic layer
+    analytic: Sequence[np.ndarray] | None = None
 
 
 def _file_name(step: int, channel: str, role: str) -> str:
@@ -145,6 +148,22 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             path.parent.mkdir(parents=True, exist_ok=True)
             write_rgba(path, np.concatenate([maps, np.ones((height, width, 1), np.float32)], -1))  # float: onsets
             warps.append(WarpEntry(i, FileRef(rel, _sha256_file(path), path.stat().st_size)))
+    layers = []
+    if content.analytic is not None:
+        if len(content.analytic) != len(content.steps):
+            raise ValueError(f"{len(content.analytic)} analytic maps for {len(content.steps)} time steps")
+        if tuple(content.channels) != ("R", "G", "B"):
+            raise ValueError(f"an analytic layer needs the channels R, G, B, not {list(content.channels)}")
+        for s, maps in enumerate(content.analytic):
+            maps = np.asarray(maps, dtype=np.float32)
+            problem = analytic_map_problem(maps, (height, width))
+            if problem:
+                raise ValueError(f"analytic map of step {s} {problem}")
+            rel = f"step{s:03d}/analytic.exr"
+            path = folder / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_rgba(path, pack_components(maps))  # float: the inputs at full precision
+            layers.append(AnalyticEntry(s, FileRef(rel, _sha256_file(path), path.stat().st_size)))
     manifest = Manifest(
         material_name=content.material_name, material_description=content.material_description,
         size_mm=tuple(float(x) for x in content.size_mm), resolution=(width, height),
@@ -152,6 +171,7 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
         steps=tuple(content.steps), channels=tuple(content.channels), factors=tuple(entries),
         generator=f"tvbtf {__version__}", time_warp=tuple(warps),
         unmeasured_columns=tuple(sorted({int(c) for c in content.unmeasured_columns})) if warps else (),
+        analytic=tuple(layers),
     )
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read
@@ -242,6 +262,40 @@ class Package:
             self._load(entry)
         for w in self.manifest.time_warp:
             self._load_warp(w.interval)
+        for a in self.manifest.analytic:
+            self._load_analytic(a.step)
+
+    @property
+    def has_analytic(self) -> bool:
+        return bool(self.manifest.analytic)
+
+    def analytic(self, step: int) -> np.ndarray:
+        """(H, W, 10) float64 Principled inputs of step `step` (schema.ANALYTIC_CHANNELS, format
+        version 4); PackageError if the package has no analytic layer."""
+        key = (step, "analytic")
+        if key not in self._cache:
+            self._cache[key] = self._load_analytic(step)
+        return self._cache[key]
+
+    def _load_analytic(self, step: int) -> np.ndarray:
+        m = self.manifest
+        if not m.analytic:
+            raise PackageError(self.path, "has no analytic layer (format version 3 or older, or written without one)")
+        ref = m.analytic[step].file
+        where = self.source.display(ref.path)
+        data = self.source.read_bytes(ref.path, ref.bytes)
+        if hashlib.sha256(data).hexdigest() != ref.sha256:
+            raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
+        channels = len(ANALYTIC_CHANNELS)
+        try:
+            image = read_rgba(data, where, packed_image_size(m.height, m.width, channels))
+        except TvbtfError as e:
+            raise PackageError(e.source, e.problem) from None
+        maps = unpack_components(image, m.height, channels).astype(np.float64)
+        problem = analytic_map_problem(maps, (m.height, m.width))
+        if problem:
+            raise PackageError(where, problem)
+        return maps
 
     @property
     def has_time_warp(self) -> bool:

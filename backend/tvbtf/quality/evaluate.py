@@ -373,6 +373,12 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
             for v in range(n_v):
                 ref, valid = get(s, v)  # (L, R, R, 3), (L, R, R)
                 ok = (valid > 0.5)[..., None]
+                layer = np.zeros((n_l, m.height, m.width, 3))
+                if pkg.has_analytic:  # the factors are the residual: the appearance is the layer plus them
+                    from ..shading.layer import layer_at_columns
+
+                    layer = layer_at_columns(pkg.analytic(s), m.views.vectors, m.lights.vectors,
+                                             v * n_l + np.arange(n_l)).transpose(2, 0, 1, 3)
                 for ch in range(3):
                     fc = f[ch]
                     r_ch = ref[..., ch]
@@ -380,7 +386,8 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
                     sq_ref[ch] += float(np.sum((r_ch * ok[..., 0]) ** 2))
                     spatial = fc.spatial.astype(np.float64) * fc.singular_values  # (R, R, c)
                     for i, c in enumerate(cs):
-                        decoded = fc.mean[v][:, None, None] + np.einsum("yxk,lk->lyx", spatial[:, :, :c], fc.angular[v, :, :c])
+                        decoded = (fc.mean[v][:, None, None] + layer[..., ch]
+                                   + np.einsum("yxk,lk->lyx", spatial[:, :, :c], fc.angular[v, :, :c]))
                         diff = (decoded - r_ch) * ok[..., 0]
                         sq_err[ch, i] += float(np.sum(diff ** 2))
                         if c == cmax:

@@ -86,7 +86,12 @@ class _Steps:
             btf = self.truth.btf[step]
             cols = [texel_area_average(np.asarray(btf[c // n_l, c % n_l])) for c in self.columns]
             return np.stack(cols, axis=2).astype(np.float64)
-        return step_values([self.package.factors(step, ch) for ch in range(3)], self.columns)
+        values = step_values([self.package.factors(step, ch) for ch in range(3)], self.columns)
+        if self.package.has_analytic:  # the factors are the residual: the step is the layer plus them
+            from ..shading.layer import layer_at_columns
+
+            values = values + layer_at_columns(self.package.analytic(step), self.views, self.lights, self.columns)
+        return values
 
 
 def ssim(x: np.ndarray, y: np.ndarray, data_range: float) -> float:

@@ -1,0 +1,98 @@
+"""The analytic layer of a package (format version 4): per aging step, a Principled BSDF per texel.
+
+A package with an analytic layer stores, per step, the fitted Principled inputs as a map of
+MAP_CHANNELS at the texel grid, and its PCA factors hold the *residual*: the measured
+reflectance factors minus the layer's, at every measured (view, light). The appearance is the
+layer evaluated at the query's directions plus the residual interpolated as before
+(tvbtf.package.decode), which is exact at the measured directions and follows the BSDF
+between them.
+
+The maps are what Blender's Principled BSDF node takes (docs/principled.md gives the
+configuration: GGX, reflection only, IOR and Coat IOR 1.5, white tints, tangent from the UV
+map). Read bilinearly at a uv, as an image texture with Linear interpolation is, the inputs
+are interpolated, not the BSDFs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..format.schema import ANALYTIC_CHANNELS as MAP_CHANNELS
+from .principled import Principled, evaluate
+
+SCALARS = MAP_CHANNELS[3:]
+# a fit sees at most this many (view, light) columns: its cost grows with them, and a full
+# dome's 22,801 add little over a couple of thousand (half of them nearest the mirror
+# direction, where the narrow lobes are, the rest spread over the dome)
+FIT_COLUMNS = 2000
+
+
+def params_to_maps(params: dict[str, np.ndarray], height: int, width: int) -> np.ndarray:
+    """(H, W, 10) float32 map of fitted inputs (tvbtf.shading.fit.PrincipledFit.params, texels row-major)."""
+    columns = [params["base_color"][:, k] for k in range(3)] + [params[name] for name in SCALARS]
+    return np.stack(columns, -1).reshape(height, width, len(MAP_CHANNELS)).astype(np.float32)
+
+
+def maps_to_principled(maps: np.ndarray) -> Principled:
+    """Principled inputs of map values (..., 10); the held inputs keep their defaults (IOR 1.5,
+    Coat IOR 1.5, white tints)."""
+    maps = np.asarray(maps, np.float64)
+    scalars = {name: maps[..., 3 + k] for k, name in enumerate(SCALARS)}
+    return Principled(base_color=maps[..., 0:3], **scalars)
+
+
+def evaluate_maps(maps: np.ndarray, view: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """Reflectance factors pi f cos (..., 3) of map values (..., 10) at unit directions (..., 3)."""
+    return np.pi * evaluate(maps_to_principled(maps), view, light)
+
+
+def tabulate(maps: np.ndarray, views: np.ndarray, lights: np.ndarray) -> np.ndarray:
+    """(N, V, L, 3) float32: the layer of N texels' map values (N, 10) at every (view, light) pair."""
+    maps = np.asarray(maps).reshape(-1, len(MAP_CHANNELS))
+    out = np.empty((len(maps), len(views), len(lights), 3), np.float32)
+    p = maps_to_principled(maps[:, None])
+    for v, view in enumerate(views):  # one view at a time: N x L x 3 float64 temporaries
+        out[:, v] = np.pi * evaluate(p, view, lights[None])
+    return out
+
+
+def fit_columns(views: np.ndarray, lights: np.ndarray, count: int = FIT_COLUMNS, seed: int = 0) -> np.ndarray:
+    """Sorted flat (view * L + light) columns a fit sees: all of them when there are at most
+    `count`, else the half nearest the mirror configuration (half vector closest to the normal)
+    and a seeded random draw of the rest."""
+    n = len(views) * len(lights)
+    if n <= count:
+        return np.arange(n)
+    half = views[:, None, :] + lights[None, :, :]
+    cos_h = (half[..., 2] / np.maximum(np.linalg.norm(half, axis=-1), 1e-12)).reshape(-1)
+    nearest = np.argsort(-cos_h, kind="stable")[:count // 2]
+    rest = np.setdiff1d(np.arange(n), nearest)
+    drawn = np.random.default_rng(seed).choice(rest, count - len(nearest), replace=False)
+    return np.sort(np.concatenate([nearest, drawn]))
+
+
+def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
+              columns: int = FIT_COLUMNS, device: str = "cpu", batch: int = 128) -> tuple[np.ndarray, dict]:
+    """Fit the layer to N texels' reflectance factors values (N, V * L, 3) at the dome's
+    views (V, 3) and lights (L, 3); measured (V * L,) False at columns that are not
+    measurements. Returns the (N, 10) map values and a report (columns seen, median and worst
+    relative RMSE of the fit over those columns)."""
+    from .fit import fit_principled
+
+    cols = fit_columns(views, lights, columns)
+    vi, li = cols // len(lights), cols % len(lights)
+    fit = fit_principled(values[:, cols], views[vi], lights[li], None if measured is None else measured[cols],
+                         batch=batch, device=device)
+    maps = params_to_maps(fit.params, len(values), 1).reshape(len(values), -1)
+    return maps, {"fit_columns": int(len(cols)), "fit_rel_rmse_median": float(np.median(fit.rel_rmse)),
+                  "fit_rel_rmse_worst": float(np.max(fit.rel_rmse))}
+
+
+def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(H, W, len(columns), 3) float64: the layer of an (H, W, 10) map at flat (view * L + light)
+    columns of the dome's views (V, 3) and lights (L, 3)."""
+    h, w, k = maps.shape
+    columns = np.asarray(columns)
+    p = maps_to_principled(maps.reshape(-1, 1, k))
+    out = np.pi * evaluate(p, views[columns // len(lights)][None], lights[columns % len(lights)][None])
+    return out.reshape(h, w, len(columns), 3)

@@ -1,0 +1,169 @@
+"""The analytic layer (format version 4): a Principled BSDF per texel and step in the package,
+the factors holding the residual (tvbtf.shading.layer, tvbtf synth --analytic), decoded,
+evaluated at unmeasured directions (eval --novel) and exported."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tvbtf.cli import main
+from tvbtf.common.directions import dome_subset
+from tvbtf.format.errors import PackageError
+from tvbtf.package.decode import Decoder
+from tvbtf.package.io import open_package, write_package
+from tvbtf.quality.novel import novel_eval
+from tvbtf.shading.layer import MAP_CHANNELS, tabulate
+from tvbtf.simulation.materials import make_material, material_ages
+from tvbtf.simulation.synth import material_btf, random_content, synth_content
+
+
+def _random_maps(rng, h, w):
+    maps = rng.uniform(0.0, 1.0, (h, w, len(MAP_CHANNELS))).astype(np.float32)
+    maps[..., MAP_CHANNELS.index("anisotropic_rotation")] *= 0.5
+    return maps
+
+
+def test_maps_round_trip_and_bad_maps_are_refused(tmp_path):
+    content = random_content(width=6, height=5, steps=(0.0, 10.0), components=3)
+    rng = np.random.default_rng(3)
+    content.analytic = [_random_maps(rng, 5, 6) for _ in range(2)]
+    write_package(tmp_path / "p.tvbtf", content)
+    with open_package(tmp_path / "p.tvbtf") as pkg:
+        assert pkg.manifest.format_version == 4 and pkg.has_analytic
+        pkg.check_all()
+        for s in range(2):
+            np.testing.assert_array_equal(pkg.analytic(s), content.analytic[s])
+    # without a layer the same content is still written as an older version
+    content.analytic = None
+    write_package(tmp_path / "old", content)
+    with open_package(tmp_path / "old") as pkg:
+        assert pkg.manifest.format_version < 4 and not pkg.has_analytic
+        with pytest.raises(PackageError, match="no analytic layer"):
+            pkg.analytic(0)
+    bad = _random_maps(rng, 5, 6)
+    bad[2, 3, MAP_CHANNELS.index("roughness")] = 1.5
+    content.analytic = [bad, bad]
+    with pytest.raises(ValueError, match="roughness outside"):
+        write_package(tmp_path / "bad", content)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_a_tampered_map_is_refused(tmp_path):
+    content = random_content(width=4, height=4, steps=(0.0,), components=2)
+    content.analytic = [_random_maps(np.random.default_rng(1), 4, 4)]
+    path = write_package(tmp_path / "p", content)
+    exr = path / "step000" / "analytic.exr"
+    data = bytearray(exr.read_bytes())
+    data[-5] ^= 0xFF
+    exr.write_bytes(bytes(data))
+    with pytest.raises(PackageError, match="analytic.exr.*SHA-256"):
+        open_package(path)  # checksums are verified on opening
+    with open_package(path, verify=False) as pkg, pytest.raises(PackageError, match="analytic.exr.*SHA-256"):
+        pkg.analytic(0)  # and again on loading
+
+
+@pytest.fixture(scope="module")
+def carpaint_layered():
+    """Car paint on the tiny dome, 2 x 2 texels (the fit's cost is per texel), two steps, the
+    layer fitted and the residual at full rank (4 components: no PCA loss), so the decode at
+    the dome's pairs must be the data."""
+    d = dome_subset("tiny")
+    ages = material_ages("carpaint", 2)
+    material = make_material("carpaint", 2, seed=12, ages=ages)
+    report: list = []
+    content = synth_content(material, ages, d, d, 4, analytic=True, report=report)
+    return material, ages, content, report
+
+
+def test_the_decode_is_the_data_at_measured_directions(carpaint_layered, tmp_path):
+    material, ages, content, report = carpaint_layered
+    path = write_package(tmp_path / "cp", content)
+    d = dome_subset("tiny").vectors
+    assert len(report) == 2 and all(0 < r["residual_energy_share"] < 0.2 for r in report), report
+    with open_package(path) as pkg:
+        for s, age in enumerate(ages):
+            btf = material_btf(material, age, dome_subset("tiny"), dome_subset("tiny"))
+            for analytic in ("exact", "tabulated"):
+                dec = Decoder(pkg, analytic=analytic)
+                for v, l in ((0, 0), (4, 17), (22, 9)):
+                    got = dec.decode_image(d[v], d[l], age)
+                    want = btf[:, :, :, v, l].transpose(1, 2, 0)
+                    # float32 factors of values up to ~5: 1e-6 relative to the peak
+                    assert np.abs(got - want).max() <= 2e-6 * max(want.max(), 1.0), (s, analytic, v, l)
+            # decode() at texel centres is decode_image
+            uv = np.array([[0.25, 0.75], [0.75, 0.25]])  # texels (0, 0) and (1, 1)
+            vec = Decoder(pkg).decode(uv, d[4], d[17], age)
+            img = Decoder(pkg).decode_image(d[4], d[17], age)
+            np.testing.assert_allclose(vec, img[[0, 1], [0, 1]], rtol=1e-5, atol=1e-6)
+
+
+def test_the_layer_evaluated_between_measured_directions_is_the_bsdf(carpaint_layered, tmp_path):
+    """Away from the dome's pairs, the exact decode is the layer's BSDF there plus the
+    interpolated residual; the tabulated one interpolates the layer too."""
+    _, ages, content, _ = carpaint_layered
+    path = write_package(tmp_path / "cp", content)
+    view, light = np.array([0.3, -0.2, 0.93]), np.array([-0.35, 0.1, 0.93])
+    view, light = view / np.linalg.norm(view), light / np.linalg.norm(light)
+    with open_package(path) as pkg:
+        exact = Decoder(pkg).decode_image(view, light, ages[0])
+        tab = Decoder(pkg, analytic="tabulated").decode_image(view, light, ages[0])
+        layer = tabulate(pkg.analytic(0).reshape(-1, 10), view[None], light[None])[:, 0, 0].reshape(2, 2, 3)
+        m = pkg.manifest
+        dec = Decoder(pkg)
+        idx, w = dec.angular_taps(view[None], light[None])
+        taps = tabulate(pkg.analytic(0).reshape(-1, 10), m.views.vectors, m.lights.vectors).reshape(4, -1, 3)
+        layer_interp = np.einsum("t,ntc->nc", w[0], taps[:, idx[0]]).reshape(2, 2, 3)
+    np.testing.assert_allclose(exact - tab, layer - layer_interp, atol=2e-5)
+    assert np.abs(layer - layer_interp).max() > 1e-3  # the point is not a trivial one
+
+
+@pytest.mark.parametrize("material, most", [("lambert", 1e-4), ("ggx", 0.05)])
+def test_novel_directions_gain_over_the_btf(tmp_path, material, most):
+    """A Lambertian is a Principled BSDF (Specular IOR Level 0): exact between the dome's pairs
+    (measured 1.2e-7 far, 0 per texel); the simulator's GGX (Schlick Fresnel) nearly so (1.9 %
+    against the BTF's 19.2 %). The BTF alone interpolates between 25 directions."""
+    d = dome_subset("tiny")
+    model = make_material(material, 2, seed=0)
+    content = synth_content(model, [0.0], d, d, 4, analytic=True)
+    path = write_package(tmp_path / "p", content)
+    report = novel_eval(path, f"model:{material}:0", 60, seed=4)
+    row = report["ages"][0]
+    assert report["analytic_layer"] and row["measured"]
+    assert row["package"]["rel_rmse"] < most, row
+    assert row["package"]["rel_rmse"] < 0.25 * row["btf_only"]["rel_rmse"], row
+    assert row["btf_only"]["rel_rmse"] > 0.02, row
+    assert row["package"]["de2000_mean"] < row["btf_only"]["de2000_mean"], row
+
+
+def test_eval_novel_cli_and_without_a_layer(tmp_path, capsys):
+    """A package without a layer decodes the same both ways; the CLI's JSON carries both, at
+    the measured ages and half-way."""
+    out = tmp_path / "rust"
+    assert main(["synth", str(out), "--material", "rust", "--dome", "tiny", "--resolution", "4",
+                 "--components", "4", "--steps", "2"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), "--reference", "model:rust:0", "--novel", "20", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["measured"] for r in report["ages"]] == [True, True, False]
+    for r in report["ages"]:
+        assert r["package"] == r["btf_only"]
+        assert np.isfinite(r["package"]["rel_rmse"]) and r["package"]["rel_rmse"] > 0 and r["package"]["de2000_mean"] > 0
+    assert main(["eval", str(out), "--reference", "model:nothing:0", "--novel", "5"]) == 2
+    assert "model:NAME:SEED" in capsys.readouterr().err
+
+
+def test_export_btf_writes_the_whole_appearance(carpaint_layered, tmp_path, capsys):
+    from tvbtf.package.interop import import_btf
+
+    material, ages, content, _ = carpaint_layered
+    path = write_package(tmp_path / "cp", content)
+    assert main(["export-btf", str(path), str(tmp_path / "x.btf"), "--step", "1", "--float32"]) == 0
+    assert "0.000 % relative error" in capsys.readouterr().err  # full rank: exact (rich prints to stderr)
+    back = import_btf(tmp_path / "x.btf", tmp_path / "back")
+    btf = material_btf(material, ages[1], dome_subset("tiny"), dome_subset("tiny"))
+    with open_package(back) as pkg:
+        got = np.stack([pkg.factors(0, c).reconstruct() for c in range(3)])
+    assert np.abs(got - btf).max() < 1e-5 * btf.max()
