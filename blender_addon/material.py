@@ -352,6 +352,11 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
     progress(0.2)
     try:
         m = pkg.manifest
+        if m.analytic and cycles_path == "OSL":
+            from .tvbtf_format.errors import PackageError
+
+            raise PackageError(package_path, "has an analytic layer (format version 4), which the OSL shader does not "
+                                             "render: import it with the node path (Cycles and EEVEE)")
         name = name or m.material_name
         pixels, layout = atlas_pixels(pkg, components)
     finally:
@@ -393,7 +398,7 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
         "material": m.material_name, "unit": m.time_unit, "ages": [s.age for s in m.steps],
         "labels": [s.label for s in m.steps], "components": layout["components"],
         "package_components": m.max_components(), "size_mm": list(m.size_mm), "resolution": list(m.resolution),
-        "time_warp": bool(layout["time_warp"])}
+        "time_warp": bool(layout["time_warp"]), "analytic": bool(layout.get("analytic"))}
     mat[AGE_PROPERTY] = float(m.steps[0].age)
     ui = mat.id_properties_ui(AGE_PROPERTY)
     ages = [s.age for s in m.steps]

@@ -258,6 +258,42 @@ def _warp_weight(g: Graph, image, layout, u, v, band_y, t, warped, sharpness):
     return g.math("MULTIPLY_ADD", warped, g.math("SUBTRACT", ramp, t), t)
 
 
+def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N):
+    """The analytic layer (format version 4): per step a Principled BSDF (GGX, reflection only,
+    docs/principled.md) of the inputs read bilinearly at uv from the step's analytic blocks,
+    the two steps mixed by the later one's weight; the decoder's tvbtf.shading.layer."""
+    W, H = layout["resolution"]
+    bsdfs = []
+    for k_step in range(2):
+        texels = []
+        for b in range(3):
+            ax, ay = layout["analytic"][b]
+            x = g.math("MULTIPLY_ADD", u, float(W), ax + 1.0)
+            y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), ay + 1.0), band_y[k_step])
+            texels.append(g.lookup(image, x, y, layout["size"], linear=True))
+        (base, metallic), (rest, rotation), (coat, _) = texels
+        roughness, level, anisotropic = g.separate(rest)
+        coat_weight, coat_roughness, _ = g.separate(coat)
+        bsdf = g.node("ShaderNodeBsdfPrincipled", distribution="GGX")
+        for socket, value in (("IOR", 1.5), ("Coat IOR", 1.5), ("Diffuse Roughness", 0.0), ("Alpha", 1.0),
+                              ("Subsurface Weight", 0.0), ("Transmission Weight", 0.0), ("Sheen Weight", 0.0),
+                              ("Emission Strength", 0.0), ("Thin Film Thickness", 0.0)):
+            bsdf.inputs[socket].default_value = value
+        for socket in ("Specular Tint", "Coat Tint"):
+            bsdf.inputs[socket].default_value = (1.0, 1.0, 1.0, 1.0)
+        for socket, src in (("Base Color", base), ("Metallic", metallic), ("Roughness", roughness),
+                            ("Specular IOR Level", level), ("Anisotropic", anisotropic),
+                            ("Anisotropic Rotation", rotation), ("Coat Weight", coat_weight),
+                            ("Coat Roughness", coat_roughness), ("Tangent", T), ("Normal", N), ("Coat Normal", N)):
+            g.link(src, bsdf.inputs[socket])
+        bsdfs.append(bsdf.outputs[0])
+    mix = g.node("ShaderNodeMixShader")
+    g.link(later, mix.inputs[0])
+    g.link(bsdfs[0], mix.inputs[1])
+    g.link(bsdfs[1], mix.inputs[2])
+    return mix.outputs[0]
+
+
 def _add_shader(g: Graph, a, b):
     n = g.node("ShaderNodeAddShader")
     g.link(a, n.inputs[0])
@@ -356,23 +392,32 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     view_cells, view_weights = g.combine(*vi), g.combine(*vw)
     debug = {"view": view, "view_weights": view_weights, "view_cells": view_cells, "normal": N, "tangent": T}
 
-    # world light: a Diffuse BSDF of the texel's average albedo, blended between the two steps
+    layered = bool(layout.get("analytic"))
+    # world light: a Diffuse BSDF of the texel's average albedo, blended between the two steps;
+    # a package with an analytic layer has its Principled BSDFs instead, lit by every light
+    # (the rig's too) and the world, and its factors (the residual) stay emissions under the
+    # rig, all of them off at Detail 0
     W, H = layout["resolution"]
     ax0, ay0 = layout["albedo"]
     albedo = None
-    for k_step in range(2):
+    for k_step in range(0 if layered else 2):
         x = g.math("MULTIPLY_ADD", u, float(W), ax0 + 1.0)
         y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), ay0 + 1.0), band_y[k_step])
         col, _ = g.lookup(image, x, y, layout["size"], linear=True)
         scaled = g.vmath("SCALE", col, None)
         g.link(step_weight[k_step], scaled.node.inputs["Scale"])
         albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
-    diffuse_scale = g.vmath("SCALE", albedo, None)
-    g.link(g.math("MULTIPLY", world, strength), diffuse_scale.node.inputs["Scale"])
-    diffuse = g.node("ShaderNodeBsdfDiffuse")
-    g.link(diffuse_scale, diffuse.inputs["Color"])
-    g.link(N, diffuse.inputs["Normal"])
-    total = diffuse.outputs[0]  # shader socket: the diffuse term plus the lights' emissions
+    if layered:
+        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N)
+        residual_on = g.math("MINIMUM", g.math("MAXIMUM", detail, 0.0), 1.0)
+    else:
+        diffuse_scale = g.vmath("SCALE", albedo, None)
+        g.link(g.math("MULTIPLY", world, strength), diffuse_scale.node.inputs["Scale"])
+        diffuse = g.node("ShaderNodeBsdfDiffuse")
+        g.link(diffuse_scale, diffuse.inputs["Color"])
+        g.link(N, diffuse.inputs["Normal"])
+        total = diffuse.outputs[0]  # shader socket: the diffuse term plus the lights' emissions
+        residual_on = 1.0
     for slot in light_slots:
         pos = g.node("ShaderNodeTexCoord", object=slot.position).outputs["Object"]
         inten_local = g.node("ShaderNodeTexCoord", object=slot.intensity).outputs["Object"]
@@ -389,7 +434,7 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         # radiance = value * E / pi with E = I / d^2 per colour channel, zero from below
         irradiance = g.vmath("DIVIDE", intensity, g.combine(dist2, dist2, dist2))
         scaled = g.vmath("SCALE", irradiance, None)
-        g.link(g.math("MULTIPLY", lit, 1.0 / math.pi), scaled.node.inputs["Scale"])
+        g.link(g.math("MULTIPLY", g.math("MULTIPLY", lit, residual_on), 1.0 / math.pi), scaled.node.inputs["Scale"])
         e_rgb = g.separate(scaled)
         debug.setdefault("irradiance", irradiance)
         for ch in range(3):

@@ -20,7 +20,10 @@ from .tvbtf_format.container import open_source, read_manifest
 from .tvbtf_format.errors import PackageError
 from .tvbtf_format.exr_float import read_data_window, write_rgba_float
 from .tvbtf_format.render_tables import build_atlas
-from .tvbtf_format.schema import component_stack_shape, packed_image_size, unpack_components, warp_map_problem
+from .tvbtf_format.schema import (
+    ANALYTIC_CHANNELS, analytic_map_problem, component_stack_shape, packed_image_size, unpack_components,
+    warp_map_problem,
+)
 
 
 def _image_pixels(path: str, where: str, shape) -> np.ndarray:
@@ -56,10 +59,6 @@ class LoadedPackage:
             self.manifest = read_manifest(source, verify=True)
         finally:
             source.close()
-        if self.manifest.analytic:
-            # its factors hold only the residual: rendering them alone would show the wrong material
-            raise PackageError(path, "has an analytic layer (format version 4, tvbtf synth --analytic), which this "
-                                     "add-on does not render yet; make the package without --analytic")
         if os.path.isdir(path):
             self.folder = path
             self._tmp = None
@@ -103,6 +102,19 @@ class LoadedPackage:
             raise PackageError(where, problem)
         return maps
 
+    def analytic(self, step: int):
+        """(H, W, 10) Principled inputs of step `step` (format version 4, schema.ANALYTIC_CHANNELS)."""
+        m = self.manifest
+        ref = m.analytic[step].file
+        where = f"{self.path}!{ref.path}"
+        image = _image_pixels(os.path.join(self.folder, *ref.path.split("/")), where,
+                              packed_image_size(m.height, m.width, len(ANALYTIC_CHANNELS)))
+        maps = unpack_components(image, m.height, len(ANALYTIC_CHANNELS))
+        problem = analytic_map_problem(maps, (m.height, m.width))
+        if problem:
+            raise PackageError(where, problem)
+        return maps
+
     def close(self):
         if self._tmp:
             shutil.rmtree(self._tmp, ignore_errors=True)
@@ -125,9 +137,12 @@ def atlas_pixels(pkg: LoadedPackage, components: int):
     """(pixels (H, W, 4) float32, row 0 at the bottom; layout) of the package's atlas, the
     layout with "mean_albedo": the first step's average albedo (the Solid-view colour)."""
     components = max(1, min(components, pkg.manifest.max_components()))
-    pixels, layout = build_atlas(pkg.manifest, pkg.factors, components, load_warp=pkg.time_warp)
+    layered = bool(pkg.manifest.analytic)
+    pixels, layout = build_atlas(pkg.manifest, pkg.factors, components, load_warp=pkg.time_warp,
+                                 load_analytic=pkg.analytic if layered else None)
     W, H = layout["resolution"]
-    x, y = layout["albedo"]
+    # a layered package's albedo block holds the residual's: its Base Color is the colour to show
+    x, y = layout["analytic"][0] if layered else layout["albedo"]
     block = pixels[y + 1:y + 1 + H, x + 1:x + 1 + W, :3]
     layout["mean_albedo"] = [float(np.clip(v, 0.0, 1.0)) for v in block.mean(axis=(0, 1))]
     return pixels, layout

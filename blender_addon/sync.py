@@ -143,7 +143,9 @@ def _sync(scene) -> dict:
     per_slot = [set() for _ in range(count)]
     for obj in objs:
         worn = [s.material for s in obj.material_slots if s.material in wanted]
-        need = max(wanted[m] for m in worn)
+        # the rig's lights must not light a Diffuse term twice; an analytic layer's Principled
+        # BSDFs are lit by them like by any light (its residual's emissions are what they add)
+        need = max([wanted[m] for m in worn if not m["tvbtf_info"].get("analytic")], default=0)
         for k in range(need):
             per_slot[k].add(obj)
         if hasattr(obj.data, "uv_layers"):

@@ -167,3 +167,22 @@ def test_export_btf_writes_the_whole_appearance(carpaint_layered, tmp_path, caps
     with open_package(back) as pkg:
         got = np.stack([pkg.factors(0, c).reconstruct() for c in range(3)])
     assert np.abs(got - btf).max() < 1e-5 * btf.max()
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda d: d.__setitem__("format_version", 3), ["analytic"]),  # the field is version 4's
+    (lambda d: d["analytic"].__setitem__("channels", ["r"] * 10), ["analytic.channels"]),
+    (lambda d: d["analytic"]["steps"].pop(), ["analytic.steps", "one per step"]),
+    (lambda d: d["analytic"]["steps"][1].__setitem__("step", 0), ["analytic.steps[1].step"]),
+    (lambda d: d["analytic"].__setitem__("model", "phong"), ["analytic.model"]),
+])
+def test_a_bad_analytic_manifest_is_refused(tmp_path, edit, words):
+    content = random_content(width=4, height=4, steps=(0.0, 10.0), components=2)
+    content.analytic = [_random_maps(np.random.default_rng(s), 4, 4) for s in range(2)]
+    path = write_package(tmp_path / "p", content)
+    doc = json.loads((path / "manifest.json").read_text())
+    edit(doc)
+    (path / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(PackageError) as e:
+        open_package(path)
+    assert all(w in str(e.value) for w in words), str(e.value)

@@ -70,6 +70,14 @@ def test_fidelity_lambert_and_decoder(engine):
         assert all(c["rel_rmse"] < 1e-3 for c in principled["cases"] if c["case"] not in sharp), principled
     else:
         assert "principled" not in report
+    if engine == "cycles":
+        # the node group's Principled layer and residual against the decoder: measured 9.1e-5 to
+        # 9.8e-5 over six cases (Detail 0 among them), so 1e-3; the issue asks 1.5 %
+        analytic = report["analytic"]
+        assert len(analytic["cases"]) == 6 and all(c["pixels"] > 3000 for c in analytic["cases"])
+        assert report["analytic_rel_rmse"] < 1e-3, analytic
+    else:
+        assert "analytic" not in report
 
 
 @needs_bpy
@@ -110,6 +118,11 @@ def test_render_refuses_bad_options(tmp_path, random_zip):
     assert proc.returncode == 2 and "--resolution" in proc.stderr
     proc = tvbtf("render", tmp_path / "missing.tvbtf", tmp_path / "o")
     assert proc.returncode == 2 and "missing.tvbtf" in proc.stderr
+    from tvbtf.render.blender_render import layered_package
+
+    layered = layered_package(tmp_path / "layered.tvbtf")  # format version 4: node path only
+    proc = tvbtf("render", layered, tmp_path / "o", "--engine", "osl", "--samples", "1", "--resolution", "16x16")
+    assert proc.returncode == 2 and "OSL shader does not" in proc.stderr and "Traceback" not in proc.stderr
 
 
 @needs_bpy

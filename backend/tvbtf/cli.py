@@ -731,7 +731,11 @@ def render(
     camera_dir: str = typer.Option("60,-90", help="Camera direction THETA,PHI in degrees."),
     light_dir: str = typer.Option("45,-40", help="Key light direction THETA,PHI in degrees."),
     components: int = typer.Option(8, min=1, max=64, help="Components baked for the renderer."),
-    world: float = typer.Option(0.0, min=0.0, max=100.0, help="Strength of a uniform white world (0: black)."),
+    world: float = typer.Option(0.0, min=0.0, max=100.0, help="Strength of a uniform white world (0: black), "
+                                                              "or of the --hdri."),
+    hdri: Optional[str] = typer.Option(None, help="World light from an HDRI: an image file, or one bpy ships "
+                                                  "(city, courtyard, forest, interior, night, studio, sunrise, "
+                                                  "sunset); its strength is --world."),
     interpolation: str = typer.Option("linear", help="Between measured ages: linear, warped (the package's "
                                                      "time-warp maps) or both (a contact-sheet row each)."),
     sharpness: float = typer.Option(1.0, help="Warped interpolation: how abruptly changing texels change."),
@@ -768,7 +772,8 @@ def render(
     with blender_output_to_stderr():
         report = render_package(package, outdir, scene, age_list, engine, samples, size,
                                 _theta_phi(camera_dir, "--camera-dir"), _theta_phi(light_dir, "--light-dir"),
-                                components, world=world, interpolations=modes[interpolation], sharpness=sharpness)
+                                components, world=world, interpolations=modes[interpolation], sharpness=sharpness,
+                                hdri=hdri)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

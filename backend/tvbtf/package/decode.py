@@ -31,7 +31,7 @@ class Decoder:
     """Evaluates a package at arbitrary queries; keeps the interpolators and loaded factors."""
 
     def __init__(self, package: Package, components: int | None = None, mode: str = "linear",
-                 sharpness: float = 1.0, analytic: str = "exact"):
+                 sharpness: float = 1.0, analytic: str = "exact", residual: bool = True):
         from ..format.errors import TvbtfError
 
         self.package = package
@@ -47,8 +47,11 @@ class Decoder:
             raise TvbtfError("--sharpness", f"{sharpness} is not a positive number")
         if analytic not in ANALYTIC_MODES:
             raise TvbtfError("analytic", f"{analytic!r} is not one of {', '.join(ANALYTIC_MODES)}")
+        if not residual and not package.has_analytic:
+            raise TvbtfError(package.path, "has no analytic layer: without its factors nothing is left to decode")
         self.mode = mode
         self.analytic = analytic
+        self.residual = residual  # False: the analytic layer alone (the node group's Detail 0)
         self.sharpness = float(sharpness)
         self.views = SphericalInterpolator(m.views.vectors, m.views.triangles)
         self.lights = (self.views if m.lights.vectors.shape == m.views.vectors.shape
@@ -97,7 +100,7 @@ class Decoder:
         for step in np.union1d(i0[t < 1], i1[t > 0]):
             weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
             rows = np.flatnonzero(weight > 0)
-            for ch in range(len(m.channels)):
+            for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(int(step), ch)
                 value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
                 out[rows, ch] += weight[rows] * value
@@ -148,7 +151,7 @@ class Decoder:
         for step, weight in ((int(i0[0]), 1.0 - later), (int(i1[0]), later)):
             if not weight.any():
                 continue
-            for ch in range(len(m.channels)):
+            for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(step, ch)
                 mean, angular = _angular_interp(f, ang_idx[0], ang_w[0])
                 coeff = f.singular_values * angular

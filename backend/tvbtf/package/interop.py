@@ -37,7 +37,6 @@ def whole_appearance(package: Package, step: int, components: int | None = None)
     m = package.manifest
     if not package.has_analytic:
         return [package.factors(step, ch) for ch in range(len(m.channels))], 0.0
-    from ..compression.compress import factorize_dense
     from ..shading.layer import tabulate
 
     layer = tabulate(package.analytic(step).reshape(-1, 10), m.views.vectors, m.lights.vectors)  # (N, V, L, 3)
@@ -47,11 +46,34 @@ def whole_appearance(package: Package, step: int, components: int | None = None)
         whole = f.reconstruct().astype(np.float64) + layer[..., ch].reshape(m.height, m.width, len(m.views),
                                                                             len(m.lights))
         c = min(components or f.components, whole.shape[0] * whole.shape[1], whole.shape[2] * whole.shape[3])
-        g = factorize_dense(whole, c)
+        g = _exact_pca(whole, c)
         err += float(np.sum((g.reconstruct().astype(np.float64) - whole) ** 2))
         total += float(np.sum(whole ** 2))
         out.append(g)
     return out, float(np.sqrt(err / total)) if total > 0 else 0.0
+
+
+def _exact_pca(values: np.ndarray, c: int) -> ChannelFactors:
+    """Rank-c mean-centred PCA of (H, W, V, L) values, exact (the eigendecomposition of the
+    smaller Gram matrix in float64); the package's own conventions, without its compressor
+    (the package layer does not reach into compression)."""
+    h, w, v, l = values.shape
+    m = values.reshape(h * w, v * l).astype(np.float64)
+    mean = m.mean(axis=0)
+    centred = m - mean
+    wide = centred.shape[0] <= centred.shape[1]
+    evals, evecs = np.linalg.eigh(centred @ centred.T if wide else centred.T @ centred)
+    order = np.argsort(evals)[::-1][:c]
+    sigma = np.sqrt(np.clip(evals[order], 0.0, None))
+    safe = np.where(sigma > 0, sigma, 1.0)
+    if wide:
+        spatial = evecs[:, order]
+        angular = centred.T @ spatial / safe
+    else:
+        angular = evecs[:, order]
+        spatial = centred @ angular / safe
+    return ChannelFactors(mean.reshape(v, l).astype(np.float32), sigma, spatial.reshape(h, w, c).astype(np.float32),
+                          angular.reshape(v, l, c).astype(np.float32))
 
 
 def package_to_bonn(package: Package, step: int, components: int | None = None) -> tuple[BonnBTF, float]:

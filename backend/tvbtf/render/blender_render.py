@@ -115,12 +115,34 @@ def reset_blender(engine: str, samples: int, resolution: tuple[int, int]):
     return scene
 
 
-def _set_world(scene, strength: float):
-    """A uniform white world of `strength` (0: black)."""
+def _set_world(scene, strength: float, hdri: str | None = None):
+    """A uniform white world of `strength` (0: black), or with `hdri` an environment map of that
+    strength: a path to an equirectangular image, or the name of one of the HDRIs bpy ships
+    (datafiles/studiolights/world: city, courtyard, forest, interior, night, studio, sunrise,
+    sunset)."""
+    bpy = _bpy()
     for node in scene.world.node_tree.nodes:
         if node.type == "BACKGROUND":
             node.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
             node.inputs["Strength"].default_value = strength
+            if hdri is not None:
+                env = scene.world.node_tree.nodes.new("ShaderNodeTexEnvironment")
+                env.image = bpy.data.images.load(str(hdri_path(hdri)), check_existing=True)
+                scene.world.node_tree.links.new(env.outputs["Color"], node.inputs["Color"])
+
+
+def hdri_path(hdri: str) -> Path:
+    """The file of an --hdri: a path, or the name of an HDRI bpy ships."""
+    path = Path(hdri)
+    if path.suffix and path.is_file():
+        return path
+    bpy = _bpy()
+    shipped = Path(bpy.utils.system_resource("DATAFILES")) / "studiolights" / "world"
+    named = shipped / f"{hdri}.exr"
+    if named.is_file():
+        return named
+    names = ", ".join(sorted(p.stem for p in shipped.glob("*.exr")))
+    raise TvbtfError("--hdri", f"{hdri!r} is neither an image file nor one of the HDRIs bpy ships ({names})")
 
 
 def _sharp_pixels(scene):
@@ -259,7 +281,7 @@ def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
 def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
                    samples: int = 16, resolution=(256, 256), camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0),
                    components: int = 8, lights: int = 4, label: str | None = None, world: float = 0.0,
-                   interpolations=("linear",), sharpness: float = 1.0) -> dict:
+                   interpolations=("linear",), sharpness: float = 1.0, hdri: str | None = None) -> dict:
     """Render `package` at each age, with each interpolation between measured ages ("linear",
     "warped"); writes frame EXRs and PNGs (one exposure for all), contact_sheet.png (a row per
     interpolation) and render.json into outdir. Returns the report."""
@@ -272,12 +294,15 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     if "warped" in interpolations and not pkg.has_time_warp:
         raise TvbtfError(package, "has no time-warp maps: warped interpolation needs a package written with them "
                                   "(format version 2, tvbtf compress/process/synth)")
+    if engine == "osl" and pkg.has_analytic:
+        raise TvbtfError(package, "has an analytic layer (format version 4), which the OSL shader does not render: "
+                                  "render it with --engine cycles (the node path) or eevee")
     measured = [float(s.age) for s in manifest.steps]
     ages = measured if not ages else [float(a) for a in ages]
     outdir.mkdir(parents=True, exist_ok=True)
     scene = reset_blender(engine, samples, resolution)
     objects = build_scene(scene_kind, camera_dir, light_dir, fill=True)
-    _set_world(scene, world)
+    _set_world(scene, world, hdri)
     scene.render.film_transparent = True  # the world lights the object but is not the backdrop
     t0 = time.perf_counter()
     mat = import_package(package, components, lights, engine)
@@ -322,7 +347,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     report = {"package": str(package), "engine": engine, "scene": scene_kind, "ages": ages, "measured_ages": measured,
               "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
               "interpolations": list(interpolations), "sharpness": sharpness,
-              "import_s": import_s, "render_s": times, "exposure": exposure, "world": world,
+              "import_s": import_s, "render_s": times, "exposure": exposure, "world": world, "hdri": hdri,
               "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
     return report
@@ -430,23 +455,26 @@ DECODER_CASES = (  # (view theta, phi), (light theta, phi), age, interpolation: 
 WARPED_SHARPNESS = 2.0  # the warped cases also exercise the sharpness control
 
 
-def _flat_sample_rig(workdir: Path, engine: str, resolution: int, components: int):
-    """The decoder checks' scene: the rust model's package on a 2 x 2 plane at the origin (uv
-    = (x + 1) / 2), a sun and an orthographic camera; returns (scene, sun, camera, material,
-    package path)."""
+def _flat_sample_rig(workdir: Path, engine: str, resolution: int, components: int, pkg_path: Path | None = None,
+                     samples: int = 1):
+    """The decoder checks' scene: the rust model's package (or `pkg_path`) on a 2 x 2 plane at
+    the origin (uv = (x + 1) / 2), a sun and an orthographic camera; returns (scene, sun,
+    camera, material, package path)."""
     from ..common.directions import dome_subset
     from ..simulation.materials import make_material
     from ..package.io import write_package
     from ..simulation.synth import synth_content
 
     bpy = _bpy()
-    pkg_path = workdir / "rust.tvbtf"
+    pkg_path = pkg_path or workdir / "rust.tvbtf"
     if not pkg_path.exists():
         model = make_material("rust", 24, seed=3, ages=(0.0, 20.0, 40.0))
         d = dome_subset("small")
         write_package(pkg_path, synth_content(model, (0.0, 20.0, 40.0), d, d, components), overwrite=True)
-    scene = reset_blender(engine, 1, (resolution, resolution))
+    scene = reset_blender(engine, samples, (resolution, resolution))
     _sharp_pixels(scene)
+    if samples > 1 and scene.render.engine != "CYCLES":
+        scene.eevee.taa_render_samples = samples
     bpy.ops.mesh.primitive_plane_add(size=2.0)
     plane = bpy.context.active_object
     sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
@@ -523,6 +551,88 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
             case["warped_vs_linear_rel"] = float(np.linalg.norm(want[inside] - other) / max(np.linalg.norm(other), 1e-20))
         cases.append(case)
     return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
+
+
+ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail: measured ages and between
+    # not straight down: there the pixel centres on the plane's diagonal sit exactly on the edge
+    # of its two triangles, and their shadow rays hit the other one (those pixels lost the sun)
+    ((1.0, 0.0), (30.0, 0.0), 0.0, None),
+    ((37.5, 30.0), (52.5, -120.0), 10.0, None),
+    ((20.0, 71.0), (41.0, 200.0), 4.0, None),
+    ((55.0, 160.0), (33.0, 12.0), 7.5, None),
+    ((35.0, 40.0), (35.0, 220.0), 5.0, None),  # near the mirror direction: the lobes' peaks
+    ((35.0, 40.0), (35.0, 220.0), 5.0, 0.0),  # Detail 0: the layer alone
+)
+
+
+def layered_package(path: Path) -> Path:
+    """A package with an analytic layer whose every input varies: random maps (roughness and
+    coat roughness >= 0.2, where Cycles' float32 GGX is exact to 1e-3, docs/principled.md) over
+    the random residual factors of synth.random_content, two steps (0 and 10 min), 6 x 5 texels."""
+    from ..package.io import write_package
+    from ..simulation.synth import random_content
+    from ..shading.layer import MAP_CHANNELS
+
+    content = random_content(width=6, height=5, steps=(0.0, 10.0), components=4, seed=5)
+    rng = np.random.default_rng(6)
+    for row in content.factors:  # a residual a tenth of the layer's level
+        for f in row:
+            f.mean *= 0.1
+            f.singular_values *= 0.01
+    maps = []
+    for _ in content.steps:
+        m = rng.uniform(0.0, 1.0, (5, 6, len(MAP_CHANNELS))).astype(np.float32)
+        for name, lo, hi in (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5),
+                             ("base_color_r", 0.1, 0.9), ("base_color_g", 0.1, 0.9), ("base_color_b", 0.1, 0.9)):
+            k = MAP_CHANNELS.index(name)
+            m[..., k] = lo + (hi - lo) * m[..., k]
+        maps.append(m)
+    content.analytic = maps
+    return write_package(path, content, overwrite=True)
+
+
+def analytic_check(workdir: Path, engine: str, resolution: int = 96, components: int = 4, samples: int = 1) -> dict:
+    """The node group's analytic layer (format version 4) against the reference decoder: a flat
+    layered_package under a sun, which lights its Principled BSDFs directly while the residual
+    is the rig's emission, each pixel compared with the decoder (relative RMSE per case). The
+    node path only: the OSL shader does not render the layer."""
+    from ..package.decode import Decoder
+    from ..common.directions import spherical_to_vectors
+    from ..package.io import open_package
+
+    bpy = _bpy()
+    workdir.mkdir(parents=True, exist_ok=True)
+    pkg_path = layered_package(workdir / "layered.tvbtf")
+    # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
+    # every closure evaluated); EEVEE's soft shadows and light sampling need samples
+    scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
+    package = open_package(pkg_path)
+    dec = Decoder(package, components)
+    layer_only = Decoder(package, components, residual=False)
+    group = mat.node_tree.nodes["TV-BTF"]
+    cases = []
+    for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
+        group.inputs["Detail"].default_value = float(components if detail is None else detail)
+        v = spherical_to_vectors(*view)[0]
+        l_dir = spherical_to_vectors(*light)[0]
+        _aim(cam, v, 5.0)
+        _aim(sun, l_dir, 5.0, track="Z")
+        mat["tvbtf_age"] = float(age)
+        bpy.ops.tvbtf.update_lights()
+        got, _ = _render(scene, str(workdir / f"analytic_{engine}_case{k}.exr"))
+        _, hit = _pixel_rays(cam, v, resolution)
+        uv = (hit[..., :2] + 1.0) / 2.0
+        inside = _sample_mask(uv)
+        want = np.zeros_like(got)
+        chosen = dec if detail is None else layer_only  # Detail 0: the layer alone
+        want[inside] = chosen.decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+        exposure = _png(workdir / f"analytic_{engine}_case{k}_decoder.png", want)
+        _png(workdir / f"analytic_{engine}_case{k}_render.png", got, exposure)
+        rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
+        cases.append({"view": view, "light": light, "age": age, "detail": detail, "rel_rmse": rel,
+                      "pixels": int(inside.sum())})
+    group.inputs["Detail"].default_value = float(components)
+    return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
 
 
 def _box_hit(origins: np.ndarray, direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -625,6 +735,11 @@ def fidelity(engine: str, workdir: Path) -> dict:
 
         report["principled"] = principled_check(workdir, engine)
         report["principled_rel_rmse"] = report["principled"]["principled_rel_rmse"]
+    if engine == "cycles":
+        # the node group's analytic layer (format version 4) against the decoder; the OSL shader
+        # does not render the layer, and EEVEE's Principled BSDF is not Cycles' (docs/principled.md)
+        report["analytic"] = analytic_check(workdir, engine)
+        report["analytic_rel_rmse"] = report["analytic"]["analytic_rel_rmse"]
     if engine == "osl":  # only the OSL shader traces shadow rays; the node path has none
         report["shadow"] = shadow_check(workdir, engine)
         report["shadow_rel_rmse"] = report["shadow"]["shadow_rel_rmse"]
