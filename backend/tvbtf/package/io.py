@@ -282,20 +282,25 @@ class Package:
         if not m.analytic:
             raise PackageError(self.path, "has no analytic layer (format version 3 or older, or written without one)")
         ref = m.analytic[step].file
-        where = self.source.display(ref.path)
-        data = self.source.read_bytes(ref.path, ref.bytes)
-        if hashlib.sha256(data).hexdigest() != ref.sha256:
-            raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
         channels = len(ANALYTIC_CHANNELS)
-        try:
-            image = read_rgba(data, where, packed_image_size(m.height, m.width, channels))
-        except TvbtfError as e:
-            raise PackageError(e.source, e.problem) from None
+        image, where = self._checked_image(ref, packed_image_size(m.height, m.width, channels))
         maps = unpack_components(image, m.height, channels).astype(np.float64)
         problem = analytic_map_problem(maps, (m.height, m.width))
         if problem:
             raise PackageError(where, problem)
         return maps
+
+    def _checked_image(self, ref: FileRef, shape) -> tuple[np.ndarray, str]:
+        """The RGBA pixels of a member whose checksum matches the manifest, checked to be `shape`
+        (H, W) before decoding, and the name to report it by."""
+        where = self.source.display(ref.path)
+        data = self.source.read_bytes(ref.path, ref.bytes)
+        if hashlib.sha256(data).hexdigest() != ref.sha256:
+            raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
+        try:
+            return read_rgba(data, where, shape), where
+        except TvbtfError as e:
+            raise PackageError(e.source, e.problem) from None
 
     @property
     def has_time_warp(self) -> bool:
@@ -313,15 +318,7 @@ class Package:
         m = self.manifest
         if not m.time_warp:
             raise PackageError(self.path, "has no time-warp maps (format version 1, or written without them)")
-        ref = m.time_warp[interval].file
-        where = self.source.display(ref.path)
-        data = self.source.read_bytes(ref.path, ref.bytes)
-        if hashlib.sha256(data).hexdigest() != ref.sha256:
-            raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
-        try:
-            image = read_rgba(data, where, (m.height, m.width))
-        except TvbtfError as e:
-            raise PackageError(e.source, e.problem) from None
+        image, where = self._checked_image(m.time_warp[interval].file, (m.height, m.width))
         maps = image[:, :, :3].astype(np.float64)
         problem = warp_map_problem(maps, (m.height, m.width))
         if problem:

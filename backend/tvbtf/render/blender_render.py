@@ -491,6 +491,23 @@ def _flat_sample_rig(workdir: Path, engine: str, resolution: int, components: in
     return scene, sun, cam, mat, pkg_path
 
 
+def _shoot(scene, cam, sun, mat, view, light, age: float, path: Path, resolution: int):
+    """Aim the orthographic camera along `view` and the sun along `light` (THETA, PHI degrees),
+    set the material's age, sync the rig and render: (pixels, the pixels' ray origins, their
+    hits on the plane z = 0, uv there, view vector, light vector)."""
+    from ..common.directions import spherical_to_vectors
+
+    bpy = _bpy()
+    v, l_dir = spherical_to_vectors(*view)[0], spherical_to_vectors(*light)[0]
+    _aim(cam, v, 5.0)
+    _aim(sun, l_dir, 5.0, track="Z")  # a sun shines along its -Z; its location does not matter
+    mat["tvbtf_age"] = float(age)
+    bpy.ops.tvbtf.update_lights()
+    got, _ = _render(scene, str(path))
+    origins, hit = _pixel_rays(cam, v, resolution)
+    return got, origins, hit, (hit[..., :2] + 1.0) / 2.0, v, l_dir
+
+
 def _pixel_rays(cam, v, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Each pixel's orthographic ray (parallel, along -v): its origin on the camera plane and
     where it meets the sample plane z = 0, both (res, res, 3)."""
@@ -511,10 +528,8 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     reference decoder at that pixel's uv, directions and age (relative RMSE per case)."""
 
     from ..package.decode import Decoder
-    from ..common.directions import spherical_to_vectors
     from ..package.io import open_package
 
-    bpy = _bpy()
     scene, sun, cam, mat, pkg_path = _flat_sample_rig(workdir, engine, resolution, components)
     from bl_ext.tvbtf_local.tvbtf.material import set_interpolation
 
@@ -529,15 +544,8 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
         group.inputs["Rate"].default_value = rate
         shown = package.manifest.steps[0].age + (age - package.manifest.steps[0].age) * rate
         dec = decoders[mode]
-        v = spherical_to_vectors(*view)[0]
-        l_dir = spherical_to_vectors(*light)[0]
-        _aim(cam, v, 5.0)
-        _aim(sun, l_dir, 5.0, track="Z")  # a sun shines along its -Z; its location does not matter
-        mat["tvbtf_age"] = float(age)
-        bpy.ops.tvbtf.update_lights()
-        got, _ = _render(scene, str(workdir / f"decoder_{engine}_case{k}.exr"))
-        _, hit = _pixel_rays(cam, v, resolution)
-        uv = (hit[..., :2] + 1.0) / 2.0
+        got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
+                                         workdir / f"decoder_{engine}_case{k}.exr", resolution)
         inside = _sample_mask(uv)
         want = np.zeros_like(got)
         want[inside] = dec.decode(uv[inside], v, l_dir, shown) * sun.data.energy / np.pi
@@ -597,10 +605,8 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     is the rig's emission, each pixel compared with the decoder (relative RMSE per case). The
     node path only: the OSL shader does not render the layer."""
     from ..package.decode import Decoder
-    from ..common.directions import spherical_to_vectors
     from ..package.io import open_package
 
-    bpy = _bpy()
     workdir.mkdir(parents=True, exist_ok=True)
     pkg_path = layered_package(workdir / "layered.tvbtf")
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
@@ -613,15 +619,8 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     cases = []
     for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
-        v = spherical_to_vectors(*view)[0]
-        l_dir = spherical_to_vectors(*light)[0]
-        _aim(cam, v, 5.0)
-        _aim(sun, l_dir, 5.0, track="Z")
-        mat["tvbtf_age"] = float(age)
-        bpy.ops.tvbtf.update_lights()
-        got, _ = _render(scene, str(workdir / f"analytic_{engine}_case{k}.exr"))
-        _, hit = _pixel_rays(cam, v, resolution)
-        uv = (hit[..., :2] + 1.0) / 2.0
+        got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
+                                         workdir / f"analytic_{engine}_case{k}.exr", resolution)
         inside = _sample_mask(uv)
         want = np.zeros_like(got)
         chosen = dec if detail is None else layer_only  # Detail 0: the layer alone
@@ -655,21 +654,14 @@ def shadow_check(workdir: Path, engine: str, resolution: int = 96, components: i
     the box (computed here by a slab test), and match the decoder elsewhere. Pixels within
     2 of a shadow or box edge are left out (a sharp edge splits them)."""
     from ..package.decode import Decoder
-    from ..common.directions import spherical_to_vectors
     from ..package.io import open_package
 
     bpy = _bpy()
     scene, sun, cam, mat, pkg_path = _flat_sample_rig(workdir, engine, resolution, components)
     (view, light, age), (centre, edge) = SHADOW_CASE, BOX
     bpy.ops.mesh.primitive_cube_add(size=edge, location=centre)
-    v, l_dir = spherical_to_vectors(*view)[0], spherical_to_vectors(*light)[0]
-    _aim(cam, v, 5.0)
-    _aim(sun, l_dir, 5.0, track="Z")
-    mat["tvbtf_age"] = float(age)
-    bpy.ops.tvbtf.update_lights()
-    got, _ = _render(scene, str(workdir / f"shadow_{engine}.exr"))
-    origins, hit = _pixel_rays(cam, v, resolution)
-    uv = (hit[..., :2] + 1.0) / 2.0
+    got, origins, hit, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
+                                             workdir / f"shadow_{engine}.exr", resolution)
     lo, hi = np.asarray(centre) - edge / 2, np.asarray(centre) + edge / 2
     box_seen = _box_hit(origins, -v, lo, hi)  # the camera sees the box, not the sample
     shadowed = _box_hit(hit + 1e-6 * l_dir, l_dir, lo, hi)
