@@ -464,16 +464,8 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         if len(raw) != len(steps) - 1:
             f.fail("time_warp.intervals", f"has {len(raw)} entries, expected one per interval between "
                                           f"steps ({len(steps) - 1})")
-        for i, entry in enumerate(raw):
-            where = f"time_warp.intervals[{i}]"
-            f.obj(entry, where, {"from_step", "file"})
-            if entry["from_step"] != i:
-                f.fail(f"{where}.from_step", f"must be {i} (intervals in order), found {_show(entry['from_step'])}")
-            ref = _parse_file(f, entry["file"], f"{where}.file")
-            other = seen_paths.setdefault(ref.path, f"{where}.file")
-            if other != f"{where}.file":
-                f.fail(f"{where}.file.path", f"{_show(ref.path)} is already used by {other}")
-            warps.append(WarpEntry(i, ref))
+        warps = [WarpEntry(i, ref) for i, ref in
+                 enumerate(_parse_ordered_files(f, raw, "time_warp.intervals", "from_step", "intervals", seen_paths))]
         if "unmeasured_columns" in warp:
             raw = f.array(warp["unmeasured_columns"], "time_warp.unmeasured_columns", len(views) * len(lights))
             unmeasured = tuple(f.integer(c, f"time_warp.unmeasured_columns[{i}]", 0, len(views) * len(lights) - 1)
@@ -493,16 +485,8 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         raw = f.array(layer["steps"], "analytic.steps", MAX_STEPS)
         if len(raw) != len(steps):
             f.fail("analytic.steps", f"has {len(raw)} entries, expected one per step ({len(steps)})")
-        for i, entry in enumerate(raw):
-            where = f"analytic.steps[{i}]"
-            f.obj(entry, where, {"step", "file"})
-            if entry["step"] != i:
-                f.fail(f"{where}.step", f"must be {i} (steps in order), found {_show(entry['step'])}")
-            ref = _parse_file(f, entry["file"], f"{where}.file")
-            other = seen_paths.setdefault(ref.path, f"{where}.file")
-            if other != f"{where}.file":
-                f.fail(f"{where}.file.path", f"{_show(ref.path)} is already used by {other}")
-            analytic.append(AnalyticEntry(i, ref))
+        analytic = [AnalyticEntry(i, ref) for i, ref in
+                    enumerate(_parse_ordered_files(f, raw, "analytic.steps", "step", "steps", seen_paths))]
 
     return Manifest(
         material_name=name, material_description=description, size_mm=size_mm, resolution=resolution,
@@ -510,6 +494,23 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
         unmeasured_columns=unmeasured, analytic=tuple(analytic),
     )
+
+
+def _parse_ordered_files(f: _Fields, raw: list, where: str, index_key: str, what: str, seen_paths: dict) -> list:
+    """The FileRefs of a list of {index_key: i, "file": ...} entries that must come in order,
+    each file path used once in the whole manifest (seen_paths: path -> where it was used)."""
+    refs = []
+    for i, entry in enumerate(raw):
+        at = f"{where}[{i}]"
+        f.obj(entry, at, {index_key, "file"})
+        if entry[index_key] != i:
+            f.fail(f"{at}.{index_key}", f"must be {i} ({what} in order), found {_show(entry[index_key])}")
+        ref = _parse_file(f, entry["file"], f"{at}.file")
+        other = seen_paths.setdefault(ref.path, f"{at}.file")
+        if other != f"{at}.file":
+            f.fail(f"{at}.file.path", f"{_show(ref.path)} is already used by {other}")
+        refs.append(ref)
+    return refs
 
 
 def _parse_file(f: _Fields, value: Any, where: str) -> FileRef:

@@ -127,11 +127,8 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             refs = {}
             arrays = {"mean": f.mean[:, :, None], "spatial": f.spatial, "angular": f.angular}
             for role in ROLES:
-                rel = _file_name(s, channel, role)
-                path = folder / rel
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_rgba(path, pack_components(np.asarray(arrays[role], dtype=np.float32)), half=half)
-                refs[role] = FileRef(rel, _sha256_file(path), path.stat().st_size)
+                refs[role] = _write_member(folder, _file_name(s, channel, role),
+                                           pack_components(np.asarray(arrays[role], dtype=np.float32)), half)
             entries.append(FactorEntry(s, channel, f.components, tuple(float(x) for x in f.singular_values),
                                        refs["mean"], refs["spatial"], refs["angular"]))
     warps = []
@@ -143,11 +140,8 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             problem = warp_map_problem(maps, (height, width))
             if problem:
                 raise ValueError(f"time-warp map {i} {problem}")
-            rel = f"warp/interval{i:03d}.exr"
-            path = folder / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_rgba(path, np.concatenate([maps, np.ones((height, width, 1), np.float32)], -1))  # float: onsets
-            warps.append(WarpEntry(i, FileRef(rel, _sha256_file(path), path.stat().st_size)))
+            image = np.concatenate([maps, np.ones((height, width, 1), np.float32)], -1)
+            warps.append(WarpEntry(i, _write_member(folder, f"warp/interval{i:03d}.exr", image)))  # float: onsets
     layers = []
     if content.analytic is not None:
         if len(content.analytic) != len(content.steps):
@@ -159,11 +153,8 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             problem = analytic_map_problem(maps, (height, width))
             if problem:
                 raise ValueError(f"analytic map of step {s} {problem}")
-            rel = f"step{s:03d}/analytic.exr"
-            path = folder / rel
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_rgba(path, pack_components(maps))  # float: the inputs at full precision
-            layers.append(AnalyticEntry(s, FileRef(rel, _sha256_file(path), path.stat().st_size)))
+            # float: the inputs at full precision
+            layers.append(AnalyticEntry(s, _write_member(folder, f"step{s:03d}/analytic.exr", pack_components(maps))))
     manifest = Manifest(
         material_name=content.material_name, material_description=content.material_description,
         size_mm=tuple(float(x) for x in content.size_mm), resolution=(width, height),
@@ -176,6 +167,14 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read
     (folder / MANIFEST_NAME).write_text(text, encoding="utf-8")
+
+
+def _write_member(folder: Path, rel: str, image: np.ndarray, half: bool = False) -> FileRef:
+    """Write one RGBA EXR member of the package at `rel` and return its manifest reference."""
+    path = folder / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_rgba(path, image, half=half)
+    return FileRef(rel, _sha256_file(path), path.stat().st_size)
 
 
 def _check_factor_shapes(f: ChannelFactors, hw, views: int, lights: int, step: int, channel: str) -> None:
@@ -235,16 +234,8 @@ class Package:
         m = self.manifest
         arrays = {}
         for role in ROLES:
-            ref: FileRef = getattr(entry, role)
-            where = self.source.display(ref.path)
             rows, cols, comps = component_stack_shape(role, m, entry.components)
-            data = self.source.read_bytes(ref.path, ref.bytes)
-            if hashlib.sha256(data).hexdigest() != ref.sha256:
-                raise PackageError(where, "SHA-256 does not match manifest.json (file corrupt or altered)")
-            try:
-                image = read_rgba(data, where, packed_image_size(rows, cols, comps))
-            except TvbtfError as e:
-                raise PackageError(e.source, e.problem) from None
+            image, where = self._checked_image(getattr(entry, role), packed_image_size(rows, cols, comps))
             stack = unpack_components(image, rows, comps)
             if not np.isfinite(stack).all():
                 bad = np.argwhere(~np.isfinite(stack))[0]
