@@ -583,6 +583,41 @@ def compress(
 
 
 @app.command()
+def fit(
+    matrices: Path = typer.Argument(..., help="Matrices folder (tvbtf assemble)."),
+    out: Path = typer.Argument(..., help="Output folder: the layer's maps and the residual matrices (resumed "
+                                         "when unfinished)."),
+    columns: int = typer.Option(2000, min=20, help="(view, light) pairs a texel's fit sees (at most; half nearest "
+                                                   "the mirror direction)."),
+    device: str = typer.Option("cpu", help="torch device of the fit: cpu or cuda."),
+    workers: int = typer.Option(0, min=0, help="Worker processes (default 0: all cores)."),
+    scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address; its workers must see "
+                                                     "the folders at the same paths."),
+    as_json: bool = typer.Option(False, "--json", help="Print the fit's report as JSON."),
+):
+    """Fit a Principled BSDF per texel and step to assembled matrices and write the residual
+    as matrices; `tvbtf compress OUT PKG` then makes a layered package (docs/principled.md)."""
+    from rich.progress import Progress
+
+    from .shading.fit_stage import fit_matrices
+
+    if device != "cpu" and not device.startswith("cuda"):
+        raise TvbtfError("--device", f"{device!r} is not cpu or cuda")
+    with Progress(console=_console(), transient=True) as progress:
+        task = progress.add_task("Principled fit per texel block", total=None)
+        doc = fit_matrices(matrices, out, columns, device, workers, scheduler,
+                           progress=lambda done, total: progress.update(task, completed=done, total=total))
+    if as_json:
+        print(json.dumps(doc["analytic"], indent=1))
+        return
+    for st in doc["analytic"]["steps"]:
+        _console().print(f"  age {st['age']:g}: Principled fit on {doc['analytic']['fit_columns']} pairs, relative "
+                         f"RMSE {100 * st['fit_rel_rmse_median']:.2f} % (median texel), residual "
+                         f"{100 * st['residual_energy_share']:.2f} % of the energy")
+    _console().print(f"wrote {out}")
+
+
+@app.command()
 def process(
     footage: Path = typer.Argument(..., help="Footage folder (docs/footage-format.md)."),
     out: Path = typer.Argument(..., help="Output package: a .tvbtf zip, or a folder."),
@@ -594,6 +629,8 @@ def process(
     method: str = typer.Option("auto", help="PCA method: auto, gram, subspace, empca."),
     device: str = typer.Option("cpu", help="cpu or cuda for the PCA."),
     no_register: bool = typer.Option(False, help="Skip registration between aging steps."),
+    analytic: bool = typer.Option(False, "--analytic", help="Fit a Principled BSDF per texel and step (the fit "
+                                                            "stage) and compress the residual (format version 4)."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
     material: Optional[str] = typer.Option(None, help="Material name (default: the footage folder's name)."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786) for "
@@ -601,7 +638,7 @@ def process(
     overwrite: bool = typer.Option(False, help="Replace an existing package."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
-    """Footage to package: calibrate -> register -> rectify -> assemble -> compress, resuming."""
+    """Footage to package: calibrate -> register -> rectify -> assemble -> [fit] -> compress, resuming."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from .process import STAGES, process as run
@@ -609,7 +646,8 @@ def process(
     budget = _memory(memory_budget, "--memory-budget")
     columns = (TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"))
     with Progress(*columns, console=_console()) as progress:
-        tasks = {name: progress.add_task(name, total=1, state="waiting") for name in STAGES}
+        tasks = {name: progress.add_task(name, total=1, state="waiting") for name in STAGES
+                 if name != "fit" or analytic}
 
         def update(name, state, counts):
             if state == "progress":
@@ -623,7 +661,7 @@ def process(
 
         report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
                      material, overwrite, not no_register, stage_progress=update, scheduler=scheduler,
-                     budget_scope="process")
+                     budget_scope="process", analytic=analytic)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

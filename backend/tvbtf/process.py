@@ -6,6 +6,8 @@ stage's own command reads and writes (docs/guarantees.md):
   register   -> registration.json
   rectify    -> rectified/   (rectified.json when complete)
   assemble   -> matrices/    (matrices.json when complete)
+  fit        -> residual/    (with analytic=True: the layer's maps and the residual matrices,
+                              matrices.json when complete; tvbtf.shading.fit_stage)
   compress   -> OUT          (the package; written atomically)
 A stage whose output is complete is skipped; rectify and assemble also resume inside.
 The work folder records the footage it was made from (its files' names, sizes and
@@ -23,8 +25,8 @@ from .common.atomic import remove_partials, write_text_atomic
 from .common.parallel import cluster_client
 from .format.errors import TvbtfError
 
-STAGES = ("calibrate", "register", "rectify", "assemble", "compress")
-WORK_OUTPUTS = ("calibration.json", "registration.json", "rectified", "matrices")
+STAGES = ("calibrate", "register", "rectify", "assemble", "fit", "compress")
+WORK_OUTPUTS = ("calibration.json", "registration.json", "rectified", "matrices", "residual")
 
 
 def work_folder(out: Path, work: Path | None) -> Path:
@@ -74,9 +76,11 @@ def _start_over(work: Path) -> None:
 def process(footage_dir, out, components: int = 16, resolution: int = 64, work=None, workers: int = 0,
             memory_budget: int = 2 << 30, method: str = "auto", device: str = "cpu", skip_bad: bool = False,
             material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
-            scheduler=None, budget_scope: str = "buffers") -> dict:
+            scheduler=None, budget_scope: str = "buffers", analytic: bool = False, fit_device: str | None = None) -> dict:
     """Run every stage not yet done; returns the compression report with the stage timings.
-    memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process")."""
+    memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process").
+    analytic: fit the Principled layer per texel and step (the fit stage) and compress the
+    residual, a layered package (format version 4); fit_device its torch device (default `device`)."""
     import time
 
     from .compression.assemble import MATRICES_NAME, assemble
@@ -139,6 +143,12 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         stage("assemble", (mats / MATRICES_NAME).exists(),
               lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope,
                                scheduler=scheduler))
+        residual = work / "residual"
+        from .shading.fit_stage import fit_matrices
+
+        stage("fit", (residual / MATRICES_NAME).exists() or not analytic,
+              lambda: fit_matrices(mats, residual, device=fit_device or device, workers=workers,
+                                   scheduler=scheduler, progress=progress_for("fit")))
         # read before the package exists: once it is written, process only returns
         # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
         # samples clipped at every exposure level, rectify's A = 0: rectified.json)
@@ -148,7 +158,7 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         if clipped is not None:
             extra.update(clipped_share=clipped["share"], clipped_worst=clipped["worst"])
         report = stage("compress", False,
-                       lambda: compress_matrices(mats, out, components, method, device,
+                       lambda: compress_matrices(residual if analytic else mats, out, components, method, device,
                                                  material=material or Path(footage_dir).name,
                                                  description=footage.generator, overwrite=overwrite, scheduler=scheduler,
                                                  memory_budget=memory_budget, budget_scope=budget_scope))

@@ -70,7 +70,6 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     memory_budget, when given, sets the row blocks instead of `block_rows`: in the "buffers"
     scope it is the memory for one block, in the "process" scope (the CLI's) the whole
     process's peak, results and the method's factors included (tvbtf.compression.memory)."""
-    import time
     from pathlib import Path
 
     from .assemble import load_matrices
@@ -78,16 +77,65 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     from ..format.errors import TvbtfError
     from ..format.schema import TimeStep
     from ..package.io import PackageContent, write_package
-    from .pca import RowBlocks, relative_error, run_pca, set_threads
+    from .pca import set_threads
     from .warp import estimate_warps
 
     set_threads()
     doc = load_matrices(matrices_dir)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise TvbtfError("--device", f"{device} requested but torch sees no CUDA device")
+    from ..common.parallel import dask_client
+
+    client = dask_client(scheduler)
+    plan = dict(components=components, method=method, device=device, passes=passes, block_rows=block_rows,
+                memory_budget=memory_budget, budget_scope=budget_scope, client=client)
+    factors, steps_report = _factorize_steps(doc, progress=progress, compare_decorrelated=compare_decorrelated, **plan)
+    root = Path(doc["root"]).resolve()
+    n_v, n_l = len(doc["views"]), len(doc["lights"])
+    views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
+    lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
+    analytic, whole = None, factors
+    if "analytic" in doc:
+        # residual matrices of `tvbtf fit`: the package takes the layer, and the time warp
+        # follows the whole appearance, as a renderer shows it (the matrices fitted to)
+        from ..shading.fit_stage import load_layer
+
+        analytic = load_layer(doc)
+        if len(factors) > 1:
+            appearance = Path(doc["analytic"]["appearance"])
+            if not (appearance / "matrices.json").is_file():
+                raise TvbtfError(root / "matrices.json", f"names the matrices it was fitted to, {appearance}, which "
+                                                         "are gone: the time warp is estimated from them")
+            whole, _ = _factorize_steps(load_matrices(appearance), **plan)
+    content = PackageContent(
+        material_name=material or root.name, size_mm=tuple(doc["size_mm"]), views=views, lights=lights,
+        time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
+        factors=factors, material_description=description,
+        time_warp=estimate_warps(whole, unmeasured=doc.get("unmeasured_columns", ())) if len(factors) > 1 else None,
+        analytic=analytic,
+        unmeasured_columns=doc.get("unmeasured_columns", ()))
+    write_package(out, content, overwrite=overwrite)
+    if isinstance(scheduler, str) and client is not None:
+        client.close()
+    report = {"package": str(out), "components": components, "device": device, "steps": steps_report}
+    if analytic is not None:
+        report["analytic"] = doc["analytic"]["steps"]
+    return report
+
+
+def _factorize_steps(doc: dict, components: int, method: str, device: str, passes: int, block_rows: int,
+                     memory_budget: int | None, budget_scope: str, client, progress=None,
+                     compare_decorrelated: bool = False) -> tuple[list, list]:
+    """Factors ([step][channel] ChannelFactors) and the per-step report of a matrices folder
+    (load_matrices' doc)."""
+    import time
+    from pathlib import Path
+
+    from .pca import RowBlocks, relative_error, run_pca
+
     root = Path(doc["root"]).resolve()  # dask workers open the arrays by this path
     r = doc["resolution"][0]
     n_v, n_l = len(doc["views"]), len(doc["lights"])
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise TvbtfError("--device", f"{device} requested but torch sees no CUDA device")
     sums = np.load(root / doc["column_sums"])
     energy = np.load(root / doc["column_energy"])
     rows = doc["rows"]
@@ -98,12 +146,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         block_rows = plan_row_blocks(rows, n_v * n_l, len(doc["matrices"]), components, method, device,
                                      memory_budget, budget_scope, filling=any(doc.get("clipped_samples", ())),
                                      chunk_rows=doc.get("chunk_rows"))
-    views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
-    lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
     steps_report, factors = [], []
-    from ..common.parallel import dask_client
-
-    client = dask_client(scheduler)
     for s, names in enumerate(doc["matrices"]):
         row, report = [], {"age": doc["time"]["steps"][s]["age"], "channels": {}}
         residual_energy, total_energy = 0.0, 0.0
@@ -146,16 +189,8 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
                                                           block_rows, device, energy[s], client)
         factors.append(row)
         steps_report.append(report)
-    content = PackageContent(
-        material_name=material or root.name, size_mm=tuple(doc["size_mm"]), views=views, lights=lights,
-        time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
-        factors=factors, material_description=description,
-        time_warp=estimate_warps(factors, unmeasured=doc.get("unmeasured_columns", ())) if len(factors) > 1 else None,
-        unmeasured_columns=doc.get("unmeasured_columns", ()))
-    write_package(out, content, overwrite=overwrite)
-    if isinstance(scheduler, str) and client is not None:
-        client.close()
-    return {"package": str(out), "components": components, "device": device, "steps": steps_report}
+    return factors, steps_report
+
 
 
 # Filling clipped samples: rounds of PCA, each refilling them from the last one's rank-c

@@ -20,10 +20,12 @@ scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from . import principled_torch
 
@@ -98,55 +100,95 @@ def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
 
 
 def _residuals(raw, log_data, weight, eps, views, lights):
-    """(B, C 3): the weighted log errors, whose squares' mean is the loss; log_data is
+    """(B, C, 3): the weighted log errors, whose squares' mean is the loss; log_data is
     log(data + eps), 0-weighted where not measured."""
-    return (weight.sqrt() * (torch.log(model(raw, views, lights) + eps) - log_data)).flatten(1)
+    return weight.sqrt() * (torch.log(model(raw, views, lights) + eps) - log_data)
 
 
 PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
+START_COLUMNS = 100  # about as many columns (every k-th of the sorted ones) tell the starts apart (chosen on rust and car paint seed 5 and processed rust seed 0)
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
 
 
 def _jacobian(raw, log_data, weight, eps, views, lights):
-    """Residuals (B, R) and their Jacobian (B, R, 10) by one-sided finite differences: texels
-    are independent, so one extra evaluation per parameter, that parameter moved in every
-    texel at once, gives a column of every texel's Jacobian (torch's forward-mode AD did the
-    same 7 x slower here)."""
+    """Residuals (B, C, 3) and their Jacobian (B, C, 3, 10) by one-sided finite differences:
+    texels are independent, so one extra evaluation per parameter, that parameter moved in
+    every texel at once, gives a column of every texel's Jacobian (torch's forward-mode AD did
+    the same 7 x slower here). A colour channel of the model depends on its own base colour
+    alone (the diffuse term and the metal's F82 Fresnel are per channel), so the three base
+    colours move together in one evaluation."""
     r = _residuals(raw, log_data, weight, eps, views, lights)
-    columns = []
-    for k in range(raw.shape[1]):
+    jac = torch.zeros(*r.shape, raw.shape[1], dtype=r.dtype, device=r.device)
+    moved = raw.clone()
+    moved[:, 0:3] += FD_STEP
+    diff = (_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP
+    for k in range(3):
+        jac[..., k, k] = diff[..., k]
+    for k in range(3, raw.shape[1]):
         moved = raw.clone()
         moved[:, k] += FD_STEP
-        columns.append((_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP)
-    return r, torch.stack(columns, dim=-1)
+        jac[..., k] = (_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP
+    return r, jac
+
+
+CONVERGED = 1e-7  # relative decrease of a texel's error below which its fit is done
+DAMPING_MAX = 1e7
 
 
 def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
     """Per-texel damped Gauss-Newton on the log residuals: each texel keeps its own damping,
-    takes a step only where it lowers that texel's error."""
+    takes a step only where it lowers that texel's error, and leaves the batch once a step
+    gains less than CONVERGED of its error or its damping saturates (the rest iterate on:
+    evaluations are of the active texels alone, the Jacobian of the texels that moved)."""
     count = weight.flatten(1).sum(1).clamp_min(1.0)
-    damping = torch.full((raw.shape[0],), 1e-2, dtype=raw.dtype, device=raw.device)
+    n, k = raw.shape
+    damping = torch.full((n,), 1e-2, dtype=raw.dtype, device=raw.device)
     r, jac = _jacobian(raw, log_data, weight, eps, views, lights)
+    r, jac = r.flatten(1), jac.flatten(1, 2)
     cost = (r * r).sum(1)
-    eye = torch.eye(raw.shape[1], dtype=raw.dtype, device=raw.device)
+    eye = torch.eye(k, dtype=raw.dtype, device=raw.device)
+    active = torch.arange(n, device=raw.device)
+    raw = raw.clone()
     for _ in range(iterations):
-        jtj = jac.transpose(1, 2) @ jac
-        jtr = (jac.transpose(1, 2) @ r[..., None])[..., 0]
+        if len(active) == 0:
+            break
+        j, res = jac[active], r[active]
+        jtj = j.transpose(1, 2) @ j
+        jtr = (j.transpose(1, 2) @ res[..., None])[..., 0]
         diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp_min(1e-9)
-        a = jtj + damping[:, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
-        step = torch.linalg.solve(a, -jtr[..., None])[..., 0]
-        trial = raw + step
-        r_new = _residuals(trial, log_data, weight, eps, views, lights)
-        cost_new = (r_new * r_new).sum(1)
-        better = torch.isfinite(cost_new) & (cost_new < cost)
-        raw = torch.where(better[:, None], trial, raw)
-        damping = torch.where(better, damping / 3.0, damping * 4.0).clamp(1e-7, 1e7)
-        if better.any():
-            r_acc, jac_acc = _jacobian(raw, log_data, weight, eps, views, lights)
-            r = torch.where(better[:, None], r_acc, r)
-            jac = torch.where(better[:, None, None], jac_acc, jac)
-            cost = torch.where(better, cost_new, cost)
+        a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
+        trial = raw[active] + torch.linalg.solve(a, -jtr[..., None])[..., 0]
+        sub = (log_data[active], weight[active], eps[active])
+        cost_new = _residuals(trial, *sub, views, lights).pow(2).flatten(1).sum(1)
+        better = torch.isfinite(cost_new) & (cost_new < cost[active])
+        gain = torch.where(better, (cost[active] - cost_new) / cost[active].clamp_min(1e-300), torch.zeros_like(cost_new))
+        damping[active] = torch.where(better, damping[active] / 3.0, damping[active] * 4.0).clamp(1e-7, DAMPING_MAX)
+        moved = active[better]
+        if len(moved):
+            raw[moved] = trial[better]
+            cost[moved] = cost_new[better]
+            r_m, j_m = _jacobian(raw[moved], log_data[moved], weight[moved], eps[moved], views, lights)
+            r[moved], jac[moved] = r_m.flatten(1), j_m.flatten(1, 2)
+        done = (better & (gain < CONVERGED)) | (damping[active] >= DAMPING_MAX)
+        active = active[~done]
     return raw, cost / count
+
+
+@contextmanager
+def _one_torch_thread(device: torch.device):
+    """The fit's tensors are small and its ops elementwise: on a CPU one thread is as fast, and
+    threads spinning beside other processes (a pool's workers, a second job) made it 10 x
+    slower (16 texels: 187 s against 17 s on one thread)."""
+    if device.type != "cpu":
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
@@ -154,6 +196,11 @@ def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, me
     """values (N, C, 3) reflectance factors at C columns, each a view and a light (C, 3), unit
     vectors in the sample frame (x the tangent the anisotropy turns from); measured (C,) or
     (N, C) bool, False where a value is not a measurement. Deterministic."""
+    with _one_torch_thread(torch.device(device)):
+        return _fit(values, views, lights, measured, iterations, batch, device)
+
+
+def _fit(values, views, lights, measured, iterations, batch, device) -> PrincipledFit:
     dtype = torch.float64
     dev = torch.device(device)
     v_t = torch.as_tensor(views, dtype=dtype, device=dev)
@@ -173,15 +220,18 @@ def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, me
         data = torch.where(mask[..., None], vals, torch.zeros_like(vals))  # unmeasured: weight 0
         mean = (data * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1.0)
         eps = (EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
-        log_data = torch.log(data + eps)
+        log_data = torch.log(data.clamp_min(0.0) + eps)  # footage has noise below 0: the log is of the non-negative part
         s = len(STARTS)
         unmeasured_nan = torch.where(mask[..., None], vals, torch.full_like(vals, float("nan")))
         raw = torch.cat([_start(unmeasured_nan, l_t, st) for st in STARTS])  # (S B, 10)
         rep = lambda x: x.repeat(s, *([1] * (x.ndim - 1)))  # noqa: E731
         with torch.no_grad():
-            # every start for a few iterations, then only each texel's best one
+            # every start for a few iterations on every few columns, then only each texel's
+            # best one on them all
             early = min(PRUNE_AFTER, iterations)
-            raw, loss = _levenberg_marquardt(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t, early)
+            few = torch.arange(0, vals.shape[1], max(1, vals.shape[1] // START_COLUMNS), device=dev)
+            raw, loss = _levenberg_marquardt(raw, rep(log_data[:, few]), rep(weight[:, few]), rep(eps), v_t[few],
+                                             l_t[few], early)
             best = loss.view(s, -1).argmin(0)
             chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
             chosen, loss = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early)
