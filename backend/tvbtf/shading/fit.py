@@ -106,7 +106,9 @@ def _residuals(raw, log_data, weight, eps, views, lights):
 
 
 PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
-START_COLUMNS = 100  # about as many columns (every k-th of the sorted ones) tell the starts apart (chosen on rust and car paint seed 5 and processed rust seed 0)
+KEEP_STARTS = 1  # starts per texel that go on to every column (2 cost twice the time and chose no better on seed 5)
+START_COLUMNS = 200  # about as many columns (every k-th of the sorted ones) tell the starts apart (rust and car paint
+# seed 5, processed rust seed 0 and the simulator's GGX: 100 chose a worse basin on the GGX, 400 cost 2-3x)
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
 
 
@@ -230,11 +232,22 @@ def _fit(values, views, lights, measured, iterations, batch, device) -> Principl
             # best one on them all
             early = min(PRUNE_AFTER, iterations)
             few = torch.arange(0, vals.shape[1], max(1, vals.shape[1] // START_COLUMNS), device=dev)
-            raw, loss = _levenberg_marquardt(raw, rep(log_data[:, few]), rep(weight[:, few]), rep(eps), v_t[few],
-                                             l_t[few], early)
-            best = loss.view(s, -1).argmin(0)
-            chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
-            chosen, loss = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early)
+            raw, _ = _levenberg_marquardt(raw, rep(log_data[:, few]), rep(weight[:, few]), rep(eps), v_t[few],
+                                          l_t[few], early)
+            # each texel's KEEP_STARTS best on every column (one evaluation) go on over them all:
+            # ten iterations on a few columns can leave the basin that wins ahead of the rest
+            loss = _residuals(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t).pow(2).flatten(1).sum(1)
+            loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(s, -1)
+            keep = min(KEEP_STARTS, s)
+            order = loss.argsort(0)[:keep]  # (keep, B)
+            b_idx = torch.arange(vals.shape[0], device=dev)
+            kept = raw.view(s, -1, 10)[order, b_idx[None]].reshape(-1, 10)
+            rk = lambda x: x.repeat(keep, *([1] * (x.ndim - 1)))  # noqa: E731
+            kept, loss = _levenberg_marquardt(kept, rk(log_data), rk(weight), rk(eps), v_t, l_t, iterations - early)
+            loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(keep, -1)
+            best = loss.argmin(0)
+            chosen = kept.view(keep, -1, 10)[best, b_idx]
+            loss = loss[best, b_idx]
             fitted = model(chosen, v_t, l_t)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
