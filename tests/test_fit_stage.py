@@ -62,11 +62,18 @@ def test_residual_plus_layer_is_the_data_at_every_column(fitted):
         assert res["analytic"]["steps"][s]["residual_energy_share"] < 0.15
 
 
-def test_a_resumed_fit_equals_an_unbroken_one(fitted, tmp_path):
+def test_a_resumed_fit_equals_an_unbroken_one_on_a_cluster(fitted, tmp_path):
+    """The fixture's fit was stopped and resumed on this process; an unbroken one on a dask
+    LocalCluster of two worker processes writes the same bytes (the fit runs on one thread, so
+    its float reductions are the same wherever it runs)."""
+    from distributed import Client, LocalCluster
+
     from tvbtf.shading.fit_stage import fit_matrices
 
     root, doc = fitted
-    fresh = fit_matrices(root / "matrices", tmp_path / "residual", columns=COLUMNS, workers=2)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        fresh = fit_matrices(root / "matrices", tmp_path / "residual", columns=COLUMNS, scheduler=client)
     for name in doc["analytic"]["maps"]:
         assert (tmp_path / "residual" / name).read_bytes() == (root / "residual" / name).read_bytes()
     for names in doc["matrices"]:
