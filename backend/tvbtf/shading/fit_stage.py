@@ -161,7 +161,7 @@ def _fit_block(task: tuple) -> dict:
     for suffix, array in (("maps", maps.astype(np.float32)), ("stats", stats)):
         with atomic_file(out / PROGRESS_DIR / f"{stem}_{suffix}.npy", overwrite=True) as tmp:
             with open(tmp, "wb") as f:
-                np.save(f, array, allow_pickle=False)
+                np.save(f, array)
     report = {"rows": [r0, r1], "fit_rel_rmse": fit.rel_rmse.tolist(), "energy": data_energy}
     with atomic_file(out / PROGRESS_DIR / f"{stem}.json", overwrite=True) as tmp:  # last: the block is done
         tmp.write_text(json.dumps(report))
@@ -170,7 +170,7 @@ def _fit_block(task: tuple) -> dict:
 
 def _load_npy(path: Path, shape) -> np.ndarray:
     try:
-        array = np.load(path, allow_pickle=False)
+        array = np.load(path)  # numeric arrays only: numpy refuses object arrays by default
     except (OSError, ValueError) as e:
         raise TvbtfError(path, f"is not a readable .npy array ({e}); remove it and rerun `tvbtf fit`") from None
     if array.shape != tuple(shape):
@@ -199,7 +199,7 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
         name = ANALYTIC_NAME.format(step=s)
         with atomic_file(out / name, overwrite=True) as tmp:
             with open(tmp, "wb") as f:
-                np.save(f, maps.reshape(r, r, 10), allow_pickle=False)
+                np.save(f, maps.reshape(r, r, 10))
         maps_names.append(name)
         reports.append({"age": doc["time"]["steps"][s]["age"], "fit_rel_rmse_median": float(np.median(rel)),
                         "fit_rel_rmse_worst": float(np.max(rel)),
