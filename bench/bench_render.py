@@ -2,7 +2,10 @@
 
 Cycles: render time of the BTF material (node path and OSL) / a Principled BSDF, same sphere,
 lights and samples, per (components, lights); the first render includes shader compilation,
-the second is the steady state. EEVEE: first render (material compile on this GPU driver)
+the second is the steady state. On the node path also a layered package (format version 4):
+the same factors as the residual under an analytic layer of random inputs (render cost does
+not depend on the values; roughness 0.2-0.8 as blender_render.layered_package draws them),
+once whole and once at Detail 0 (the layer alone, issue 19's "analytic only"). EEVEE: first render (material compile on this GPU driver)
 and second render vs components. All in one process, ratios against the baseline run here.
 
     python bench/bench_render.py [--quick] [--json] [--eevee]
@@ -41,7 +44,23 @@ def main() -> None:
     comps_max = 16
     model = make_material("rust", 32, seed=1, ages=(0.0, 10.0, 40.0, 70.0))
     d = dome_subset("small")
-    write_package(pkg, synth_content(model, (0.0, 10.0, 40.0, 70.0), d, d, comps_max), overwrite=True)
+    content = synth_content(model, (0.0, 10.0, 40.0, 70.0), d, d, comps_max)
+    write_package(pkg, content, overwrite=True)
+    import numpy as np
+
+    from tvbtf.shading.layer import MAP_CHANNELS
+
+    rng = np.random.default_rng(6)
+    maps = []
+    for _ in content.steps:
+        m = rng.uniform(0.0, 1.0, (32, 32, len(MAP_CHANNELS))).astype(np.float32)
+        for name, lo, hi in (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5)):
+            k = MAP_CHANNELS.index(name)
+            m[..., k] = lo + (hi - lo) * m[..., k]
+        maps.append(m)
+    content.analytic = maps
+    layered_pkg = work / "rust-layered.tvbtf"
+    write_package(layered_pkg, content, overwrite=True)
     size = (96, 96) if args.quick else (192, 192)
     samples = 4 if args.quick else 16
     configs = [(4, 1), (8, 4)] if args.quick else [(2, 1), (4, 1), (8, 1), (16, 1), (4, 4), (8, 4), (16, 4)]
@@ -88,10 +107,21 @@ def main() -> None:
                     bpy.data.images.remove(img)
                     if not buf.reshape(-1, 4)[:, :3].max() > 0:
                         raise SystemExit(f"bench_render: c={comps} lights={lights} rendered black")
-                results["cycles"].append({
+                row = {
                     "path": engine, "components": comps, "lights": lights, "import_s": import_s,
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
-                    "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])})
+                    "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
+                if engine == "cycles":  # the OSL path does not render a layered package
+                    layered = import_package(layered_pkg, comps, lights, engine)
+                    layered["tvbtf_age"] = 5.0
+                    _assign(sphere, layered)
+                    group = layered.node_tree.nodes["TV-BTF"]
+                    whole = timed(scene)
+                    group.inputs["Detail"].default_value = 0.0
+                    alone = timed(scene)
+                    row.update(layered_s=whole, layered_ratio_second=whole[1] / base[1], analytic_only_s=alone,
+                               analytic_only_ratio_second=alone[1] / base[1])
+                results["cycles"].append(row)
         if args.eevee:
             for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
                 scene, sphere = setup("eevee", 1)
@@ -111,7 +141,9 @@ def main() -> None:
         for r in results["cycles"]:
             print(f"cycles {r['path']:5s} c={r['components']:2d} lights={r['lights']}: BTF / Principled = "
                   f"{r['ratio_first']:.2f} (first render) {r['ratio_second']:.2f} (second), "
-                  f"{r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s")
+                  f"{r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s"
+                  + (f"; layered / Principled = {r['layered_ratio_second']:.2f}, analytic only (Detail 0) "
+                     f"{r['analytic_only_ratio_second']:.2f} (second)" if "layered_s" in r else ""))
         for r in results["eevee"]:
             print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
                   f"(Principled {r['principled_s'][1]:.2f} s)")
