@@ -650,6 +650,8 @@ def process(
                  if name != "fit" or analytic}
 
         def update(name, state, counts):
+            if name not in tasks:  # the fit stage of a run without --analytic
+                return
             if state == "progress":
                 done, total = counts
                 progress.update(tasks[name], completed=done, total=total, state="running")

@@ -634,6 +634,89 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
 
 
+ENV_VIEW = (30.0, 20.0)  # the camera's (theta, phi) in degrees
+ENV_AGES = (0.0, 40.0)  # bare steel, which mirrors the map, and rust over half of it
+ENV_DRAWS = 60000  # the Monte Carlo's draws per age: 0.1-0.2 % standard error on the mean here
+
+
+def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city", resolution: int = 64,
+                      samples: int = 64, components: int = 8) -> dict:
+    """A flat rust sample (4 x 4 texels, `tvbtf synth` on the 52-direction dome) under an HDRI
+    bpy ships, no lamps, against the Monte Carlo integral of the material model under the same
+    map (tvbtf.quality.environment): the layered package (format version 4) and the BTF-only
+    one of the same model, side by side. env_rel_err is the relative RMSE over channels of the
+    sample's mean radiance (what a distant object shows); env_texel_rel_err takes each texel's
+    pixels' mean against its integral. The residual is the rig's emission and there is no rig
+    light, so the layered render is the layer alone; the BTF-only one is its Diffuse world term."""
+    from ..common.directions import dome_subset, spherical_to_vectors
+    from ..package.io import write_package
+    from ..quality.environment import ENV_SEED, model_radiance, read_environment
+    from ..simulation.materials import make_material
+    from ..simulation.synth import synth_content
+
+    bpy = _bpy()
+    workdir.mkdir(parents=True, exist_ok=True)
+    model = make_material("rust", 4, seed=9, ages=ENV_AGES)
+    d = dome_subset("small")
+    packages = {"layered": workdir / "env_layered.tvbtf", "btf_only": workdir / "env_btf.tvbtf"}
+    for kind, path in packages.items():
+        if not path.exists():
+            write_package(path, synth_content(model, ENV_AGES, d, d, components, analytic=kind == "layered"),
+                          overwrite=True)
+    env_file = hdri_path(hdri)
+    env = read_environment(env_file)
+    view = spherical_to_vectors(*ENV_VIEW)[0]
+    truth = {age: model_radiance(model, age, view, env, ENV_DRAWS, seed=ENV_SEED) for age in ENV_AGES}
+    report = {"hdri": str(env_file.name), "view": list(ENV_VIEW), "samples": samples, "draws": ENV_DRAWS, "cases": []}
+    for kind, path in packages.items():
+        scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, path)
+        bpy.data.objects.remove(sun)  # no lamps: the map alone
+        _set_world(scene, 1.0, hdri)
+        for node in scene.world.node_tree.nodes:
+            if node.type == "TEX_ENVIRONMENT":
+                node.interpolation = "Closest"  # each pixel a constant radiance, as integrated
+        if scene.render.engine == "CYCLES":
+            scene.cycles.samples = samples
+        else:
+            scene.eevee.taa_render_samples = samples
+        for age in ENV_AGES:
+            _aim(cam, view, 5.0)
+            mat["tvbtf_age"] = float(age)
+            bpy.ops.tvbtf.update_lights()
+            got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}.exr"))
+            _, hit = _pixel_rays(cam, view, resolution)
+            uv = (hit[..., :2] + 1.0) / 2.0
+            inside = _sample_mask(uv)
+            want_texels, spread = truth[age]
+            h, w, _ = want_texels.shape
+            col = np.clip((uv[..., 0] * w).astype(int), 0, w - 1)
+            row = np.clip(((1.0 - uv[..., 1]) * h).astype(int), 0, h - 1)  # row 0 at the sample's top
+            want = want_texels[row, col]
+            mean_got, mean_want = got[inside].mean(0), want[inside].mean(0)
+            far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
+            texel_got = np.zeros((h, w, 3))
+            for r in range(h):
+                for c in range(w):
+                    sel = inside & (row == r) & (col == c)
+                    texel_got[r, c] = got[sel].mean(0) if sel.any() else np.nan
+            ok = np.isfinite(texel_got).all(-1)
+            texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
+            exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png", np.where(inside[..., None], want, 0))
+            _png(workdir / f"env_{kind}_{engine}_{age:g}_render.png", got, exposure)
+            report["cases"].append({
+                "package": kind, "age": age, "env_rel_err": far, "env_texel_rel_err": texel,
+                "render_mean": mean_got.tolist(), "reference_mean": mean_want.tolist(),
+                "reference_standard_error": float(np.sqrt(np.mean((np.sqrt((spread ** 2).mean((0, 1)) / (h * w))
+                                                                   / want_texels.mean((0, 1))) ** 2))),
+                "pixels": int(inside.sum())})
+    for kind in packages:
+        rows = [c for c in report["cases"] if c["package"] == kind]
+        report[kind] = {"env_rel_err": max(c["env_rel_err"] for c in rows),
+                        "env_texel_rel_err": max(c["env_texel_rel_err"] for c in rows)}
+    report["env_rel_err"] = report["layered"]["env_rel_err"]
+    return report
+
+
 def _box_hit(origins: np.ndarray, direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Whether rays origin + s * direction (s > 0) pass through the axis-aligned box [lo, hi]
     (slab test; direction has no zero component here)."""
@@ -732,6 +815,9 @@ def fidelity(engine: str, workdir: Path) -> dict:
         # does not render the layer, and EEVEE's Principled BSDF is not Cycles' (docs/principled.md)
         report["analytic"] = analytic_check(workdir, engine)
         report["analytic_rel_rmse"] = report["analytic"]["analytic_rel_rmse"]
+        # under an HDRI and no lamps, against the material model's Monte Carlo integral there
+        report["environment"] = environment_check(workdir, engine)
+        report["env_rel_err"] = report["environment"]["env_rel_err"]
     if engine == "osl":  # only the OSL shader traces shadow rays; the node path has none
         report["shadow"] = shadow_check(workdir, engine)
         report["shadow_rel_rmse"] = report["shadow"]["shadow_rel_rmse"]
