@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tvbtf.common.directions import dome_subset
-from tvbtf.simulation.materials import Lobe, SurfaceState, make_material, reflectance
+from tvbtf.simulation.materials import Lobe, SurfaceState, _microfacet, make_material, reflectance
 
 
 def _flake_plate(tilt_deg: float, turn_deg: float, size: int = 4) -> SurfaceState:
@@ -75,3 +75,56 @@ def test_car_paint_scratches_appear_one_by_one_and_then_weather():
     fresh = reflectance(alone.state(first["age"]), np.array([0, 0, 1.0]), np.array([[0.5, 0, 0.866]]))
     old = reflectance(alone.state(first["age"] + 50), np.array([0, 0, 1.0]), np.array([[0.5, 0, 0.866]]))
     assert np.all(old[0][groove].mean(-1) > fresh[0][groove].mean(-1))
+
+
+def _lobe(shape: str, alpha: float) -> Lobe:
+    one = np.ones((1, 1))
+    return Lobe(one, np.ones((1, 1, 3)), alpha * one, alpha * one, 0 * one, shape=shape)
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.3, 0.6])
+def test_a_beckmann_lobe_is_reciprocal_conserves_energy_and_has_a_shorter_tail(alpha):
+    """The lobe shape the fitted Principled BSDF (GGX) cannot express: reciprocal; its
+    directional albedo (f0 = 1, Monte Carlo over the hemisphere, 200k draws: standard error
+    under 1 %) at most 1 and no less than GGX's (fewer steep facets shadow each other: 0.84
+    against 0.59 at alpha 0.6, equal within noise at 0.1); the same peak as
+    GGX of the same alpha (D(h = n) = 1 / (pi alpha^2) for both), but far less light 3 alphas
+    off the mirror (exp(-9) against GGX's 1 / 10^2)."""
+    n = np.array([[[0.0, 0.0, 1.0]]])
+    d = np.asarray(dome_subset("small").vectors)
+    rng = np.random.default_rng(1)
+    z, phi = rng.random(200_000), 2 * np.pi * rng.random(200_000)
+    hemisphere = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
+    albedo = {}
+    for shape in ("ggx", "beckmann"):
+        lobe = _lobe(shape, alpha)
+        brdf = np.stack([_microfacet(lobe, n, v, d)[:, 0, 0, 0] for v in d])
+        np.testing.assert_allclose(brdf, brdf.T, rtol=1e-6, atol=1e-9)
+        view = np.array([np.sin(0.5), 0.0, np.cos(0.5)])
+        albedo[shape] = 2 * np.pi * np.mean(_microfacet(lobe, n, view, hemisphere)[:, 0, 0, 0] * z)
+    assert albedo["beckmann"] <= 1.02 and albedo["beckmann"] >= 0.97 * albedo["ggx"]
+    v = np.array([0.0, 0.0, 1.0])
+    mirror = _microfacet(_lobe("beckmann", alpha), n, v, v[None])[0, 0, 0, 0]
+    np.testing.assert_allclose(mirror, _microfacet(_lobe("ggx", alpha), n, v, v[None])[0, 0, 0, 0], rtol=1e-3)
+    off = np.arctan(3 * alpha)  # half vector three alphas (in slope) from the normal
+    light = np.array([[np.sin(2 * off), 0.0, np.cos(2 * off)]])
+    ratio = _microfacet(_lobe("beckmann", alpha), n, v, light) / _microfacet(_lobe("ggx", alpha), n, v, light)
+    assert float(ratio.max()) < 0.05
+
+
+def test_lobe_shapes_are_a_choice_of_rust_and_car_paint_only():
+    for name in ("rust", "carpaint"):
+        ggx, beckmann = (make_material(name, 8, seed=3, lobes=s) for s in ("ggx", "beckmann"))
+        age = ggx.default_ages[1]
+        a, b = ggx.state(age), beckmann.state(age)
+        np.testing.assert_array_equal(a.diffuse, b.diffuse)  # same texture and aging, other lobes
+        # the steel's lobe, the flakes' lobe (car paint's scratch glint and coat stay GGX)
+        assert b.lobes[0].shape == "beckmann" and all(lobe.shape == "ggx" for lobe in a.lobes + b.lobes[1:])
+        assert "beckmann" in beckmann.description() and "beckmann" not in ggx.description()
+        view = np.array([0.0, 0.0, 1.0])
+        assert not np.allclose(reflectance(a, view, np.array([[0.3, 0.0, 0.954]])),
+                               reflectance(b, view, np.array([[0.3, 0.0, 0.954]])))
+    with pytest.raises(ValueError, match="lobe shapes are a choice of rust and carpaint"):
+        make_material("lambert", 4, lobes="beckmann")
+    with pytest.raises(ValueError, match="unknown lobe shape"):
+        make_material("rust", 4, lobes="phong")

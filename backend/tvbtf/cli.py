@@ -202,6 +202,18 @@ def convert(
     _console().print(f"wrote {out}")
 
 
+def _material_with_lobes(material: str, lobes: str, resolution: int, **params):
+    """make_material with --lobes checked (an unknown shape, or one given to lambert / ggx)."""
+    from .simulation.materials import LOBE_SHAPES, make_material
+
+    if lobes not in LOBE_SHAPES:
+        raise TvbtfError("--lobes", f"{lobes!r} is not one of {', '.join(LOBE_SHAPES)}")
+    try:
+        return make_material(material, resolution, lobes=lobes, **params)
+    except ValueError as exc:
+        raise TvbtfError("--lobes", str(exc)) from None
+
+
 @app.command()
 def synth(
     out: Path = typer.Argument(..., help="Output package: a folder, or a .tvbtf zip."),
@@ -215,6 +227,8 @@ def synth(
     roughness: float = typer.Option(0.3, min=0.001, max=1.0, help="GGX roughness (alpha) of ggx."),
     size_mm: float = typer.Option(50.0, min=0.1, help="Physical size of the sample in mm."),
     seed: int = typer.Option(0, help="Random seed of the material's texture and aging."),
+    lobes: str = typer.Option("ggx", help="Distribution of rust's steel and car paint's flakes: ggx (what the "
+                                         "Principled BSDF is) or beckmann (outside it: the fit leaves a residual)."),
     analytic: bool = typer.Option(False, "--analytic", help="Fit a Principled BSDF per texel and step and "
                                                             "compress the residual (format version 4)."),
     fit_columns: int = typer.Option(2000, min=20, help="With --analytic: (view, light) pairs the fit sees "
@@ -231,7 +245,7 @@ def synth(
     from rich.progress import Progress
 
     from .common.directions import DOME_SUBSETS, dome_subset
-    from .simulation.materials import MATERIALS, make_material, material_ages
+    from .simulation.materials import MATERIALS, material_ages
     from .package.io import write_package
     from .simulation.synth import synth_content
 
@@ -240,8 +254,8 @@ def synth(
     if dome not in DOME_SUBSETS:
         raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
     ages = material_ages(material, steps)
-    model = make_material(material, resolution, seed=seed, size_mm=size_mm, albedo=albedo, roughness=roughness,
-                          ages=ages)
+    model = _material_with_lobes(material, lobes, resolution, seed=seed, size_mm=size_mm, albedo=albedo,
+                                 roughness=roughness, ages=ages)
     directions = dome_subset(dome)
     if device.startswith("cuda"):
         import torch
@@ -278,6 +292,8 @@ def simulate(
     raw: str = typer.Option("dng", help="Raw file type: dng (Bayer, 16-bit), png, tiff (16-bit mosaic) or exr."),
     cfa: str = typer.Option("RGGB", help="The sensor's Bayer pattern: RGGB, BGGR, GRBG or GBRG."),
     seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
+    lobes: str = typer.Option("ggx", help="Distribution of rust's steel and car paint's flakes: ggx or beckmann "
+                                         "(outside the Principled BSDF the fit stage uses)."),
     image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT (default: max(320, 6R) x 3/4 of it)."),
     holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
     holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),
@@ -332,7 +348,8 @@ def simulate(
         raise TvbtfError("--zoom-steps", f"{zoom_steps!r} is not a comma-separated list of numbers") from None
     if zooms[-1] != 1.0 or any(not 0.1 <= z <= 1.0 for z in zooms) or list(zooms) != sorted(set(zooms)):
         raise TvbtfError("--zoom-steps", f"{zoom_steps!r} must increase strictly within [0.1, 1] and end at 1")
-    config = SimConfig(material=material, dome=dome, steps=steps, resolution=resolution, exposures=exposures,
+    _material_with_lobes(material, lobes, 4)  # a bad pair is refused before anything is written
+    config = SimConfig(material=material, lobes=lobes, dome=dome, steps=steps, resolution=resolution, exposures=exposures,
                        dark_levels=dark_levels, raw=raw,
                        cfa=cfa,
                        seed=seed, image_width=width, image_height=height, holder_shift_mm=holder_shift,

@@ -44,20 +44,22 @@ def novel_pairs(count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def reference_material(reference: str, manifest):
     """The material model a REF names and a function taking its (R, R, 3) values onto the
-    package's texels: `model:NAME:SEED` (make_material's defaults, the package's resolution
+    package's texels: `model:NAME:SEED[:LOBES]` (make_material's defaults, the package's resolution
     and ages) or simulated footage (the config in its ground_truth/truth.json)."""
     import json
 
-    from ..simulation.materials import MATERIALS, make_material
+    from ..simulation.materials import LOBE_SHAPES, MATERIALS, make_material
     from .evaluate import texel_area_average_at
 
     ages = [s.age for s in manifest.steps]
     if reference.startswith("model:"):
         parts = reference.split(":")
-        if len(parts) != 3 or parts[1] not in MATERIALS or not parts[2].lstrip("-").isdigit():
-            raise TvbtfError("--reference", f"{reference!r} is not model:NAME:SEED with NAME one of "
-                                            f"{', '.join(MATERIALS)}")
+        if (len(parts) not in (3, 4) or parts[1] not in MATERIALS or not parts[2].lstrip("-").isdigit()
+                or (len(parts) == 4 and parts[3] not in LOBE_SHAPES)):
+            raise TvbtfError("--reference", f"{reference!r} is not model:NAME:SEED[:LOBES] with NAME one of "
+                                            f"{', '.join(MATERIALS)} and LOBES one of {', '.join(LOBE_SHAPES)}")
         name, seed, resolution = parts[1], int(parts[2]), manifest.width
+        lobes = parts[3] if len(parts) == 4 else "ggx"
     else:
         path = Path(reference) / "ground_truth" / "truth.json"
         if not path.is_file():
@@ -65,9 +67,13 @@ def reference_material(reference: str, manifest):
                                             f"(no {path}): --novel needs the material's model")
         config = json.loads(path.read_text())["config"]
         name, seed, resolution = config["material"], int(config["seed"]), int(config["resolution"])
+        lobes = config.get("lobes", "ggx")  # footage simulated before lobe shapes were a choice
     if manifest.width != manifest.height:
         raise TvbtfError(manifest.material_name, "--novel needs a square texel grid")
-    material = make_material(name, resolution, seed=seed, ages=ages)
+    try:
+        material = make_material(name, resolution, seed=seed, ages=ages, lobes=lobes)
+    except ValueError as exc:
+        raise TvbtfError("--reference", str(exc)) from None
     h, w = manifest.height, manifest.width
     if resolution == w:
         return material, lambda values: values

@@ -2,8 +2,9 @@
 
 A material is a tileable patch of R x R texels over `size_mm` (row 0 at the top, +y up).
 At each age it has a `SurfaceState`: a height map (mesostructure: shading normals and
-self-shadowing at grazing light), a diffuse albedo, microfacet lobes (anisotropic GGX with
-Schlick Fresnel and height-correlated Smith shadowing) and an optional clear coat.
+self-shadowing at grazing light), a diffuse albedo, microfacet lobes (anisotropic GGX, or
+Beckmann where a material is made with lobes="beckmann", each with Schlick Fresnel and
+height-correlated Smith shadowing) and an optional clear coat (GGX).
 `reflectance` gives the reflectance factor (pi * f_r * cos, the package's quantity), so the
 simulator's ground truth and `tvbtf synth` packages come from one definition.
 
@@ -20,12 +21,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MATERIALS = ("lambert", "ggx", "rust", "carpaint")
+# Microfacet distributions of the rust's steel and the car paint's flakes. "beckmann" puts them
+# outside what the Principled BSDF (GGX) can express, so the fitted layer leaves a residual.
+LOBE_SHAPES = ("ggx", "beckmann")
 
 
 @dataclass
 class Lobe:
-    """One anisotropic GGX lobe: weight (H, W), f0 (H, W, 3), roughness along / across the
-    tangent (H, W), tangent angle in the sample plane (H, W) radians, optional own normals."""
+    """One anisotropic microfacet lobe: weight (H, W), f0 (H, W, 3), roughness along / across
+    the tangent (H, W), tangent angle in the sample plane (H, W) radians, optional own normals,
+    and its distribution (one of LOBE_SHAPES)."""
 
     weight: np.ndarray
     f0: np.ndarray
@@ -33,6 +38,7 @@ class Lobe:
     alpha_b: np.ndarray
     angle: np.ndarray
     normal: np.ndarray | None = None
+    shape: str = "ggx"
 
 
 @dataclass
@@ -108,7 +114,7 @@ def _frame(normal: np.ndarray, angle: np.ndarray):
     return t, np.cross(normal, t)
 
 
-def _ggx(lobe: Lobe, normal: np.ndarray, v: np.ndarray, l: np.ndarray):
+def _microfacet(lobe: Lobe, normal: np.ndarray, v: np.ndarray, l: np.ndarray):
     """Specular BRDF (L, H, W, 3) of one lobe for view v (3,) and lights l (L, 3) (sample frame)."""
     n = lobe.normal if lobe.normal is not None else normal
     t, b = _frame(n, lobe.angle)
@@ -120,12 +126,22 @@ def _ggx(lobe: Lobe, normal: np.ndarray, v: np.ndarray, l: np.ndarray):
         return np.sum(w * t, -1), np.sum(w * b, -1), np.sum(w * n, -1)
 
     ht, hb, hn = local(hv)
-    d = 1.0 / (np.pi * at * ab * ((ht / at) ** 2 + (hb / ab) ** 2 + hn ** 2) ** 2)
+    slope2 = (ht / at) ** 2 + (hb / ab) ** 2
+    if lobe.shape == "beckmann":
+        hn2 = np.maximum(hn, 1e-6) ** 2
+        d = np.where(hn > 0, np.exp(-slope2 / hn2) / (np.pi * at * ab * hn2 ** 2), 0.0)
+    else:
+        d = 1.0 / (np.pi * at * ab * (slope2 + hn ** 2) ** 2)
 
     def lam(w):
         wt, wb, wn = local(w)
         wn = np.maximum(wn, 1e-6)
-        return 0.5 * (np.sqrt(1 + ((at * wt) ** 2 + (ab * wb) ** 2) / wn ** 2) - 1), wn
+        tan_alpha2 = ((at * wt) ** 2 + (ab * wb) ** 2) / wn ** 2
+        if lobe.shape != "beckmann":
+            return 0.5 * (np.sqrt(1 + tan_alpha2) - 1), wn
+        # Beckmann's Smith Lambda in Walter et al.'s (2007) rational form, as Cycles evaluates it
+        a = 1.0 / np.sqrt(np.maximum(tan_alpha2, 1e-12))
+        return np.where(a < 1.6, (1 - 1.259 * a + 0.396 * a * a) / (3.535 * a + 2.181 * a * a), 0.0), wn
 
     lam_v, nv = lam(np.broadcast_to(v, hv.shape))
     lam_l, nl = lam(np.broadcast_to(l[:, None, None, :], hv.shape))
@@ -161,14 +177,14 @@ def reflectance(state: SurfaceState, view: np.ndarray, lights: np.ndarray,
     nl = np.einsum("hwk,lk->lhw", n, lights)
     f = np.broadcast_to((state.diffuse / np.pi)[None], (len(lights), *state.diffuse.shape)).copy()
     for lobe in state.lobes:
-        f += _ggx(lobe, n, v, lights)
+        f += _microfacet(lobe, n, v, lights)
     if state.coat_weight is not None:
         coat = Lobe(state.coat_weight, np.full((*state.shape, 3), state.coat_f0),
                     np.full(state.shape, state.coat_alpha), np.full(state.shape, state.coat_alpha),
                     np.zeros(state.shape))
         through = ((1 - _schlick(state.coat_f0, nv)) * (1 - _schlick(state.coat_f0, nl)))[..., None]
         w = state.coat_weight[None, ..., None]
-        f = _ggx(coat, n, v, lights) + (w * through + (1 - w)) * f
+        f = _microfacet(coat, n, v, lights) + (w * through + (1 - w)) * f
     visible = (nv > 0) & (nl > 0)
     value = np.pi * f * (np.clip(nl, 0, None) * shadows * visible)[..., None]
     return value.astype(np.float32)
@@ -199,7 +215,10 @@ class Material:
     unit = "step"
     default_ages: tuple[float, ...] = (0.0,)
 
-    def __init__(self, resolution: int = 64, size_mm: float = 50.0, seed: int = 0):
+    def __init__(self, resolution: int = 64, size_mm: float = 50.0, seed: int = 0, lobes: str = "ggx"):
+        if lobes not in LOBE_SHAPES:
+            raise ValueError(f"unknown lobe shape {lobes!r}; choose one of {', '.join(LOBE_SHAPES)}")
+        self.lobes = lobes
         self.resolution = int(resolution)
         self.size_mm = float(size_mm)
         self.texel_mm = self.size_mm / self.resolution
@@ -215,7 +234,8 @@ class Material:
         raise NotImplementedError
 
     def description(self) -> str:
-        return self.__doc__.strip().splitlines()[0] if self.__doc__ else self.name
+        text = self.__doc__.strip().splitlines()[0] if self.__doc__ else self.name
+        return text if self.lobes == "ggx" else f"{text} [{self.lobes} lobes]"
 
 
 class Lambert(Material):
@@ -267,8 +287,8 @@ class Rust(Material):
     STEEL_F0 = (0.56, 0.57, 0.58)
     RUST_ALBEDO = (0.40, 0.16, 0.055)
 
-    def __init__(self, resolution=64, size_mm=50.0, seed=0, nuclei=28, ages=None, **_):
-        super().__init__(resolution, size_mm, seed)
+    def __init__(self, resolution=64, size_mm=50.0, seed=0, nuclei=28, ages=None, lobes="ggx", **_):
+        super().__init__(resolution, size_mm, seed, lobes)
         rng = np.random.default_rng([seed, 1])
         r = self.resolution
         self.end_age = float(ages[-1]) if ages and ages[-1] > 0 else self.default_ages[-1]
@@ -312,7 +332,7 @@ class Rust(Material):
         f0 = (1 - c3) * np.asarray(self.STEEL_F0) * (0.85 + 0.3 * self.brush[..., None]) + c3 * 0.04
         alpha_t = (1 - c) * 0.10 * wear + c * (0.55 + 0.2 * self.grain)
         alpha_b = (1 - c) * 0.32 * wear + c * (0.55 + 0.2 * self.grain)
-        lobe = Lobe(np.ones_like(c), f0, alpha_t, alpha_b, np.zeros_like(c))  # brushed along x
+        lobe = Lobe(np.ones_like(c), f0, alpha_t, alpha_b, np.zeros_like(c), shape=self.lobes)  # brushed along x
         height = 0.01 * (self.brush - 0.5) - 0.12 * c * m * (0.4 + 0.6 * self.pits) + 0.03 * c * self.grain
         return SurfaceState(height, diffuse, [lobe], self.texel_mm)
 
@@ -332,8 +352,8 @@ class CarPaint(Material):
     SCRATCHES_PER_STEP = 7
     WEATHER_WASHES = 25.0  # time constant of a groove's marring (1 - exp(-washes since / it))
 
-    def __init__(self, resolution=64, size_mm=50.0, seed=0, ages=None, **_):
-        super().__init__(resolution, size_mm, seed)
+    def __init__(self, resolution=64, size_mm=50.0, seed=0, ages=None, lobes="ggx", **_):
+        super().__init__(resolution, size_mm, seed, lobes)
         rng = np.random.default_rng([seed, 2])
         r = self.resolution
         self.ages = tuple(ages) if ages else self.default_ages
@@ -394,7 +414,8 @@ class CarPaint(Material):
         diffuse = (1 - c[..., None]) * base + c[..., None] * primer
         flake_f0 = np.asarray((0.25, 0.62, 0.30)) * 0.6
         flakes = Lobe((1 - c) * self.flake_strength * 0.5, np.broadcast_to(flake_f0, (r, r, 3)).copy(),
-                      self._uniform(0.22), self._uniform(0.22), self._uniform(0.0), normal=self.flake_normal)
+                      self._uniform(0.22), self._uniform(0.22), self._uniform(0.0), normal=self.flake_normal,
+                      shape=self.lobes)
         scratch = Lobe(c, self._rgb(0.06), 0.04 + 0.26 * marring, self._uniform(0.6), groove)  # and hazes its glint
         height = 0.003 * (self.peel - 0.5) - 0.01 * c
         return SurfaceState(height, diffuse, [flakes, scratch], self.texel_mm, coat_weight=1 - c, coat_alpha=0.06)
@@ -413,4 +434,6 @@ def make_material(name: str, resolution: int = 64, seed: int = 0, size_mm: float
     classes = {"lambert": Lambert, "ggx": GGX, "rust": Rust, "carpaint": CarPaint}
     if name not in classes:
         raise ValueError(f"unknown material {name!r}; choose one of {', '.join(classes)}")
+    if params.get("lobes", "ggx") != "ggx" and name not in ("rust", "carpaint"):
+        raise ValueError(f"lobe shapes are a choice of rust and carpaint, not of {name!r}")
     return classes[name](resolution=resolution, size_mm=size_mm, seed=seed, **params)

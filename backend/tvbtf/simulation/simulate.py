@@ -76,6 +76,7 @@ class SimConfig:
     """Options of `tvbtf simulate` (see its --help)."""
 
     material: str = "rust"
+    lobes: str = "ggx"  # the steel's and flakes' distribution (materials.LOBE_SHAPES)
     dome: str = "tiny"
     steps: int | None = None
     resolution: int = 32
@@ -579,7 +580,8 @@ class _Worker:
         self.footage.root = out
         self.scene = printed_holder(self.footage.holder, self.truth)
         ages = [s.age for s in self.footage.steps]
-        self.material = make_material(config.material, config.resolution, seed=config.seed, ages=ages)
+        self.material = make_material(config.material, config.resolution, seed=config.seed, ages=ages,
+                                      lobes=config.lobes)
         self._step = None
 
     def _prepare_step(self, step: int):
