@@ -8,7 +8,9 @@ scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart.
 
 - The error is logarithmic, log(model + eps) - log(data + eps), eps a small share of the
   texel's mean: a highlight 100 x the diffuse level and a dark texel's shading both count,
-  where a squared error would fit the highlight alone.
+  where a squared error would fit the highlight alone. From the basin found that way the fit
+  goes on with eps the texel's mean, so a lobe's tail far below the texel's level no longer
+  outweighs its peak where the model cannot match the lobe's shape (see EPS_SHARE).
 - Columns a texel was not measured at (clipped at every exposure: `measured` False) are
   left out.
 - The problem is not convex (a coat's highlight or a metal's, broad or sharp): every texel
@@ -32,7 +34,14 @@ from . import principled_torch
 FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotropic", "anisotropic_rotation",
           "coat_weight", "coat_roughness")
 ROUGHNESS_MIN = 0.03  # below it Cycles' float32 eval is itself noisy (docs/principled.md)
-EPS_SHARE = 0.02  # of the texel's mean reflectance: the log error's floor
+EPS_SHARE = 0.02  # of the texel's mean reflectance: the log error's floor while starts are chosen and descended
+# The fit then goes on with the floor at the texel's mean (REFINE_EPS_SHARE) for REFINE_ITERATIONS: a floor of 2 %
+# let a lobe's tail, far below the texel's level, outweigh its peak where GGX cannot match the shape (Beckmann steel),
+# and the fit gave up the highlight's energy. Chosen on seed 5 (full dome) and the simulator's GGX (tiny dome):
+# a floor of 0.02 / 0.2 / 1 / 3 throughout gave Beckmann rust 23.5 / 11.0 / 7.7 / 7.0 % far error at unmeasured
+# directions, but at 0.2 two of four bare-steel texels (seed 11) and from 0.5 up one GGX texel fell into other basins
+REFINE_EPS_SHARE = 1.0
+REFINE_ITERATIONS = 10
 EPS_FLOOR = 1e-4
 # starting points (roughness, metallic, coat weight, coat roughness, anisotropic, rotation): an
 # anisotropic lobe along x is a saddle point for data stretched along y (the rotation's gradient
@@ -247,7 +256,11 @@ def _fit(values, views, lights, measured, iterations, batch, device) -> Principl
             loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(keep, -1)
             best = loss.argmin(0)
             chosen = kept.view(keep, -1, 10)[best, b_idx]
-            loss = loss[best, b_idx]
+            # from that basin, the error relative to the texel's level (see REFINE_EPS_SHARE); where the
+            # model is exact it stays where it is
+            eps_level = (REFINE_EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
+            chosen, loss = _levenberg_marquardt(chosen, torch.log(data.clamp_min(0.0) + eps_level), weight,
+                                                eps_level, v_t, l_t, REFINE_ITERATIONS)
             fitted = model(chosen, v_t, l_t)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
