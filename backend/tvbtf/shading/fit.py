@@ -53,7 +53,8 @@ STARTS = ((0.25, 0.05, 0.05, 0.3, 0.05, 0.0), (0.6, 0.05, 0.05, 0.3, 0.05, 0.0),
 @dataclass
 class PrincipledFit:
     """Fitted inputs per texel: base_color (N, 3), the others (N,); loss (N,) the mean
-    squared log error over its measured columns; rel_rmse (N,) of the fitted values."""
+    squared log error over its measured columns, of the second stage (floor at the texel's
+    mean); rel_rmse (N,) of the fitted values."""
 
     params: dict[str, np.ndarray]
     loss: np.ndarray
