@@ -4,7 +4,7 @@ Cycles: render time of the BTF material (node path and OSL) / a Principled BSDF,
 lights and samples, per (components, lights); the first render includes shader compilation,
 the second is the steady state. On the node path also a layered package (format version 4):
 the same factors as the residual under an analytic layer of random inputs (render cost does
-not depend on the values; roughness 0.2-0.8 as blender_render.layered_package draws them),
+not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8),
 once whole and once at Detail 0 (the layer alone, issue 19's "analytic only"). EEVEE: first render (material compile on this GPU driver)
 and second render vs components. All in one process, ratios against the baseline run here.
 
@@ -48,17 +48,10 @@ def main() -> None:
     write_package(pkg, content, overwrite=True)
     import numpy as np
 
-    from tvbtf.shading.layer import MAP_CHANNELS
+    from tvbtf.shading.layer import random_maps
 
     rng = np.random.default_rng(6)
-    maps = []
-    for _ in content.steps:
-        m = rng.uniform(0.0, 1.0, (32, 32, len(MAP_CHANNELS))).astype(np.float32)
-        for name, lo, hi in (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5)):
-            k = MAP_CHANNELS.index(name)
-            m[..., k] = lo + (hi - lo) * m[..., k]
-        maps.append(m)
-    content.analytic = maps
+    content.analytic = [random_maps(32, 32, rng) for _ in content.steps]
     layered_pkg = work / "rust-layered.tvbtf"
     write_package(layered_pkg, content, overwrite=True)
     size = (96, 96) if args.quick else (192, 192)

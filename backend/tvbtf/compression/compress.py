@@ -94,12 +94,12 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     n_v, n_l = len(doc["views"]), len(doc["lights"])
     views = direction_set(f"views-{n_v}", np.asarray(doc["views"]))
     lights = direction_set(f"lights-{n_l}", np.asarray(doc["lights"]))
+    from ..shading.fit_stage import fitted_folder, load_layer
+
     analytic, whole = None, factors
-    if "analytic" in doc:
+    if fitted_folder(doc):
         # residual matrices of `tvbtf fit`: the package takes the layer, and the time warp
         # follows the whole appearance, as a renderer shows it (the matrices fitted to)
-        from ..shading.fit_stage import load_layer
-
         analytic = load_layer(doc)
         if len(factors) > 1:
             appearance = Path(doc["analytic"]["appearance"])

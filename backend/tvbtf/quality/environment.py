@@ -18,8 +18,6 @@ scene sees nothing but the map, so this is the whole of what a path tracer compu
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..format.errors import TvbtfError
@@ -102,12 +100,3 @@ def model_radiance(material, age: float, view: np.ndarray, env: np.ndarray, coun
     spread = np.sqrt(np.maximum(squares / count - mean ** 2, 0.0) / count)
     return mean, spread
 
-
-def environment_path(name_or_path: str, shipped_dir: Path | None = None) -> Path:
-    """An environment map's file: a path, or the name of an HDRI in `shipped_dir`."""
-    path = Path(name_or_path)
-    if path.suffix and path.is_file():
-        return path
-    if shipped_dir is not None and (shipped_dir / f"{name_or_path}.exr").is_file():
-        return shipped_dir / f"{name_or_path}.exr"
-    raise TvbtfError(name_or_path, "is not an environment map file")

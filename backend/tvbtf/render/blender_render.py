@@ -579,7 +579,7 @@ def layered_package(path: Path) -> Path:
     the random residual factors of synth.random_content, two steps (0 and 10 min), 6 x 5 texels."""
     from ..package.io import write_package
     from ..simulation.synth import random_content
-    from ..shading.layer import MAP_CHANNELS
+    from ..shading.layer import RENDERABLE_RANGES, random_maps
 
     content = random_content(width=6, height=5, steps=(0.0, 10.0), components=4, seed=5)
     rng = np.random.default_rng(6)
@@ -587,15 +587,8 @@ def layered_package(path: Path) -> Path:
         for f in row:
             f.mean *= 0.1
             f.singular_values *= 0.01
-    maps = []
-    for _ in content.steps:
-        m = rng.uniform(0.0, 1.0, (5, 6, len(MAP_CHANNELS))).astype(np.float32)
-        for name, lo, hi in (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5),
-                             ("base_color_r", 0.1, 0.9), ("base_color_g", 0.1, 0.9), ("base_color_b", 0.1, 0.9)):
-            k = MAP_CHANNELS.index(name)
-            m[..., k] = lo + (hi - lo) * m[..., k]
-        maps.append(m)
-    content.analytic = maps
+    ranges = RENDERABLE_RANGES + tuple((f"base_color_{c}", 0.1, 0.9) for c in "rgb")
+    content.analytic = [random_maps(5, 6, rng, ranges) for _ in content.steps]
     return write_package(path, content, overwrite=True)
 
 
@@ -679,26 +672,26 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
             scene.cycles.samples = samples
         else:
             scene.eevee.taa_render_samples = samples
+        _aim(cam, view, 5.0)
+        _, hit = _pixel_rays(cam, view, resolution)
+        uv = (hit[..., :2] + 1.0) / 2.0
+        inside = _sample_mask(uv)
+        h, w = model.resolution, model.resolution
+        col = np.clip((uv[..., 0] * w).astype(int), 0, w - 1)
+        row = np.clip(((1.0 - uv[..., 1]) * h).astype(int), 0, h - 1)  # row 0 at the sample's top
         for age in ENV_AGES:
-            _aim(cam, view, 5.0)
             mat["tvbtf_age"] = float(age)
             bpy.ops.tvbtf.update_lights()
             got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}.exr"))
-            _, hit = _pixel_rays(cam, view, resolution)
-            uv = (hit[..., :2] + 1.0) / 2.0
-            inside = _sample_mask(uv)
             want_texels, spread = truth[age]
-            h, w, _ = want_texels.shape
-            col = np.clip((uv[..., 0] * w).astype(int), 0, w - 1)
-            row = np.clip(((1.0 - uv[..., 1]) * h).astype(int), 0, h - 1)  # row 0 at the sample's top
             want = want_texels[row, col]
             mean_got, mean_want = got[inside].mean(0), want[inside].mean(0)
             far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
-            texel_got = np.zeros((h, w, 3))
-            for r in range(h):
-                for c in range(w):
-                    sel = inside & (row == r) & (col == c)
-                    texel_got[r, c] = got[sel].mean(0) if sel.any() else np.nan
+            texel_got = np.full((h, w, 3), np.nan)  # each texel's pixels' mean (NaN: no pixel inside)
+            for r, c in np.ndindex(h, w):
+                sel = inside & (row == r) & (col == c)
+                if sel.any():
+                    texel_got[r, c] = got[sel].mean(0)
             ok = np.isfinite(texel_got).all(-1)
             texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
             exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png", np.where(inside[..., None], want, 0))

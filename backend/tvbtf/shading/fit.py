@@ -109,14 +109,23 @@ def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
     return raw
 
 
+def _log_data(data, eps):
+    """log(data + eps) of the non-negative part: footage has noise below 0."""
+    return torch.log(data.clamp_min(0.0) + eps)
+
+
 def _residuals(raw, log_data, weight, eps, views, lights):
     """(B, C, 3): the weighted log errors, whose squares' mean is the loss; log_data is
-    log(data + eps), 0-weighted where not measured."""
+    _log_data(data, eps), 0-weighted where not measured."""
     return weight.sqrt() * (torch.log(model(raw, views, lights) + eps) - log_data)
 
 
+def _cost(raw, log_data, weight, eps, views, lights):
+    """(B,) each texel's sum of squared weighted log errors."""
+    return _residuals(raw, log_data, weight, eps, views, lights).pow(2).flatten(1).sum(1)
+
+
 PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
-KEEP_STARTS = 1  # starts per texel that go on to every column (2 cost twice the time and chose no better on seed 5)
 START_COLUMNS = 200  # about as many columns (every k-th of the sorted ones) tell the starts apart (rust and car paint
 # seed 5, processed rust seed 0 and the simulator's GGX: 100 chose a worse basin on the GGX, 400 cost 2-3x)
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
@@ -171,7 +180,7 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
         a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
         trial = raw[active] + torch.linalg.solve(a, -jtr[..., None])[..., 0]
         sub = (log_data[active], weight[active], eps[active])
-        cost_new = _residuals(trial, *sub, views, lights).pow(2).flatten(1).sum(1)
+        cost_new = _cost(trial, *sub, views, lights)
         better = torch.isfinite(cost_new) & (cost_new < cost[active])
         gain = torch.where(better, (cost[active] - cost_new) / cost[active].clamp_min(1e-300), torch.zeros_like(cost_new))
         damping[active] = torch.where(better, damping[active] / 3.0, damping[active] * 4.0).clamp(1e-7, DAMPING_MAX)
@@ -232,7 +241,7 @@ def _fit(values, views, lights, measured, iterations, batch, device) -> Principl
         data = torch.where(mask[..., None], vals, torch.zeros_like(vals))  # unmeasured: weight 0
         mean = (data * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1.0)
         eps = (EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
-        log_data = torch.log(data.clamp_min(0.0) + eps)  # footage has noise below 0: the log is of the non-negative part
+        log_data = _log_data(data, eps)
         s = len(STARTS)
         unmeasured_nan = torch.where(mask[..., None], vals, torch.full_like(vals, float("nan")))
         raw = torch.cat([_start(unmeasured_nan, l_t, st) for st in STARTS])  # (S B, 10)
@@ -244,24 +253,19 @@ def _fit(values, views, lights, measured, iterations, batch, device) -> Principl
             few = torch.arange(0, vals.shape[1], max(1, vals.shape[1] // START_COLUMNS), device=dev)
             raw, _ = _levenberg_marquardt(raw, rep(log_data[:, few]), rep(weight[:, few]), rep(eps), v_t[few],
                                           l_t[few], early)
-            # each texel's KEEP_STARTS best on every column (one evaluation) go on over them all:
-            # ten iterations on a few columns can leave the basin that wins ahead of the rest
-            loss = _residuals(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t).pow(2).flatten(1).sum(1)
+            # each texel's best start on every column (one evaluation) goes on over them all: ten
+            # iterations on a few columns can leave the basin that wins ahead of the rest (going on
+            # with the two best cost twice the time and chose no better on seed 5)
+            loss = _cost(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t)
             loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(s, -1)
-            keep = min(KEEP_STARTS, s)
-            order = loss.argsort(0)[:keep]  # (keep, B)
-            b_idx = torch.arange(vals.shape[0], device=dev)
-            kept = raw.view(s, -1, 10)[order, b_idx[None]].reshape(-1, 10)
-            rk = lambda x: x.repeat(keep, *([1] * (x.ndim - 1)))  # noqa: E731
-            kept, loss = _levenberg_marquardt(kept, rk(log_data), rk(weight), rk(eps), v_t, l_t, iterations - early)
-            loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(keep, -1)
-            best = loss.argmin(0)
-            chosen = kept.view(keep, -1, 10)[best, b_idx]
+            best = loss.argsort(0)[0]  # (B,)
+            chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
+            chosen, _ = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early)
             # from that basin, the error relative to the texel's level (see REFINE_EPS_SHARE); where the
             # model is exact it stays where it is
             eps_level = (REFINE_EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
-            chosen, loss = _levenberg_marquardt(chosen, torch.log(data.clamp_min(0.0) + eps_level), weight,
-                                                eps_level, v_t, l_t, REFINE_ITERATIONS)
+            chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
+                                                REFINE_ITERATIONS)
             fitted = model(chosen, v_t, l_t)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)

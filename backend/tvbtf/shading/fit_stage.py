@@ -129,8 +129,8 @@ def _fit_block(task: tuple) -> dict:
     import zarr
 
     from ..compression.pca import _rows
-    from .layer import layer_at_columns
     from .fit import fit_principled
+    from .layer import layer_at_columns, params_to_maps
 
     s, b, r0, r1 = task
     st = _STATE
@@ -144,13 +144,12 @@ def _fit_block(task: tuple) -> dict:
     vi, li = cols // n_l, cols % n_l
     fit = fit_principled(values[:, cols], st["views"][vi], st["lights"][li], measured[:, cols], batch=r1 - r0,
                          device=st["device"])
-    from .layer import params_to_maps
-
     maps = params_to_maps(fit.params, r1 - r0, 1).reshape(r1 - r0, -1)
+    texel_maps = maps[:, None, :]  # (n, 1, 10): layer_at_columns takes an image of maps
     residual = np.empty_like(values)
     for c0 in range(0, values.shape[1], 4096):  # the layer a few thousand columns at a time (float64 temporaries)
         c1 = min(values.shape[1], c0 + 4096)
-        layer = layer_at_columns(maps.reshape(-1, 1, maps.shape[1]), st["views"], st["lights"], np.arange(c0, c1))
+        layer = layer_at_columns(texel_maps, st["views"], st["lights"], np.arange(c0, c1))
         residual[:, c0:c1] = values[:, c0:c1] - layer[:, 0]
     for c, name in enumerate(doc["matrices"][s]):
         zarr.open_array(str(out / name), mode="r+")[r0:r1] = residual[..., c]

@@ -96,3 +96,19 @@ def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, co
     p = maps_to_principled(maps.reshape(-1, 1, k))
     out = np.pi * evaluate(p, views[columns // len(lights)][None], lights[columns % len(lights)][None])
     return out.reshape(h, w, len(columns), 3)
+
+
+# the inputs' ranges where Cycles' float32 GGX is exact to 1e-3 (roughness and coat roughness
+# >= 0.2, docs/principled.md) and the rotation's own period
+RENDERABLE_RANGES = (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5))
+
+
+def random_maps(height: int, width: int, rng: np.random.Generator, ranges=RENDERABLE_RANGES) -> np.ndarray:
+    """(H, W, len(MAP_CHANNELS)) float32 layer inputs drawn uniformly over [0, 1], each channel
+    named in `ranges` ((name, lo, hi), ...) mapped onto [lo, hi]: layers of random inputs for
+    render checks and benchmarks."""
+    maps = rng.uniform(0.0, 1.0, (height, width, len(MAP_CHANNELS))).astype(np.float32)
+    for name, lo, hi in ranges:
+        k = MAP_CHANNELS.index(name)
+        maps[..., k] = lo + (hi - lo) * maps[..., k]
+    return maps
