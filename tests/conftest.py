@@ -141,6 +141,9 @@ WITH_THE_RENDERS = ("test_blender_render.py", "test_blender_workflows.py", "test
 WITH_THE_RENDERS_TOO = ("test_registration_recovers_a_sample_that_moved_in_its_holder", "test_process_end_to_end")
 
 
+# tryfirst: xdist's own hook turns the marks into the node ids' @group suffix, which is what
+# --dist loadgroup schedules by; run after it, the marks came too late and were ignored
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     """Two groups for pytest-xdist (`make test` runs `-n 2 --dist loadgroup`): the Blender
     renders, which spend most of their time compiling shaders on one thread, the cluster and

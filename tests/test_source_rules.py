@@ -73,3 +73,16 @@ def test_import_rule_sees_every_kind_of_import():
             "from .. import quality\nfrom .footage import Footage\n")
     found = library_imports(LIBRARY / "acquisition" / "probe.py", text)
     assert found == {"simulation.simulate", "quality", "simulation.materials", "acquisition.footage"}
+
+
+def test_the_xdist_groups_take_effect(request):
+    """`make test` runs -n 2 --dist loadgroup so that each heavy session fixture is built on one
+    worker only (conftest.pytest_collection_modifyitems). pytest-xdist schedules by a group
+    suffix it writes into the node id; where that write is lost (pytest 9.2 with xdist 3.8) the
+    tests are spread one by one and every fixture is built twice, with no other symptom."""
+    import pytest
+
+    if not getattr(request.config.option, "loadgroup", False):
+        pytest.skip("not run under pytest-xdist's --dist loadgroup")
+    group = next(request.node.iter_markers("xdist_group")).args[0]
+    assert request.node.nodeid.endswith("@" + group), request.node.nodeid

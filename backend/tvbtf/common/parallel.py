@@ -25,6 +25,30 @@ def worker_count(requested: int = 0) -> int:
 
 _INITIALISED: dict = {}
 
+# glibc's mallopt parameters (malloc.h) and the largest mmap threshold it takes on 64-bit
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_MAX = 32 << 20
+
+
+def tune_malloc_for_arrays() -> None:
+    """Once per process, where MALLOC_TRIM_THRESHOLD_ is set, as dask's nanny sets it for every
+    worker (distributed.nanny.pre-spawn-environ, to hand freed memory back to the system).
+    Setting it also fixes glibc's mmap threshold at 128 KiB, so every array over that is mapped
+    anew and its pages faulted in and zeroed at each allocation: a block of the fit ran 3.8x
+    slower on such a worker than in a plain process (28.6 s against 7.4 s). Arrays up to 32 MiB
+    come from the heap again; free memory over 64 MiB at its top still goes back."""
+    if _INITIALISED.get("malloc") or "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    _INITIALISED["malloc"] = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: the variable means nothing there
+        return
+    libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX)
+    libc.mallopt(_M_TRIM_THRESHOLD, 2 * _MMAP_THRESHOLD_MAX)
+
 
 def one_thread():
     """A context in which BLAS and OpenMP pools run one thread (see the module's docstring)."""
@@ -35,6 +59,7 @@ def one_thread():
 
 def _with_init(task, fn, initializer, initargs):
     """Run on a dask worker: initialise this worker process once per (initializer, args)."""
+    tune_malloc_for_arrays()
     key = (getattr(initializer, "__qualname__", None), repr(initargs))
     with one_thread():
         if initializer is not None and _INITIALISED.get("key") != key:

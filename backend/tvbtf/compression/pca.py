@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..common.parallel import tune_malloc_for_arrays
+
 METHODS = ("auto", "gram", "subspace", "empca", "svd_lowrank")
 
 
@@ -155,6 +157,7 @@ def _apply_fill(data: np.ndarray, part, r0: int, r1: int) -> tuple[np.ndarray, n
 
 
 def _run_kernel(kernel, source, combine, mean, r0, r1, device, args, fill=None):
+    tune_malloc_for_arrays()  # a dask worker's (parallel.tune_malloc_for_arrays)
     raw = _block(source, r0, r1, combine)
     data = np.ascontiguousarray(raw, dtype=np.float32)
     if fill is not None:
@@ -174,6 +177,7 @@ def _run_kernel(kernel, source, combine, mean, r0, r1, device, args, fill=None):
 def _fill_statistics(source, fill, r0, r1):
     """Per column sum and energy of the filled block, and over its filled samples the energy
     of their excess over the recorded bound and of their values (float64)."""
+    tune_malloc_for_arrays()
     raw = np.ascontiguousarray(_block(source, r0, r1, None), dtype=np.float32)
     data, mask = _apply_fill(raw, fill, r0, r1)
     sums, energy, excess2, values2 = np.zeros(data.shape[1]), np.zeros(data.shape[1]), 0.0, 0.0
