@@ -195,3 +195,41 @@ def test_process_on_a_real_scheduler_and_workers(real_cluster, stages_local, tmp
     compress_matrices(work / "matrices", tmp_path / "local.tvbtf", 8, material="footage",
                       description=load_footage(footage).generator, memory_budget=2 << 30, budget_scope="process")
     assert out.read_bytes() == (tmp_path / "local.tvbtf").read_bytes()
+
+
+_FAULTS_SCRIPT = """
+import resource, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from tvbtf.common.parallel import tune_malloc_for_arrays
+
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(200):  # what a task's temporaries do: arrays of a few MiB, made and dropped
+        a = np.empty(1 << 18)
+        a[:] = 1.0
+        del a
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+faults()
+pinned = faults()
+tune_malloc_for_arrays()
+faults()
+print(pinned, faults())
+"""
+
+
+def test_a_dask_workers_malloc_setting_is_undone_for_array_work(tmp_path):
+    """dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536; in such a process every
+    2 MiB temporary is a fresh mapping whose 512 pages fault in one by one, and after
+    parallel.tune_malloc_for_arrays they come from the heap (measured here: ~102,000 faults for
+    200 arrays, then none)."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    out = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT, str(Path(__file__).parent.parent / "backend")],
+                         env=env, capture_output=True, text=True, check=True).stdout.split()
+    pinned, tuned = int(out[0]), int(out[1])
+    assert pinned > 200 * 400, pinned  # the pinned threshold: most of 512 pages per array
+    assert tuned < pinned / 20, (pinned, tuned)
