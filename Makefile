@@ -38,7 +38,7 @@ demo: $(STAMP)
 # The whole test suite (two pytest-xdist workers: the Blender renders beside the rest, see
 # tests/conftest.py), then the Blender extension validated and zipped.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder
 	$(BIN)/python tools/build_extension.py
 
 extension: $(STAMP)

@@ -134,22 +134,35 @@ def clone_tree(src: Path, dst: Path) -> Path:
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT / "backend"), os.environ.get("PYTHONPATH")]))
 
 
-# With pytest-xdist, the files of one group run on one worker, in order.
+# With pytest-xdist (`make test`: -n 2 --dist loadgroup --no-loadscope-reorder) the tests of one
+# group run on one worker, in order, and the groups are handed out in the order below.
 WITH_THE_RENDERS = ("test_blender_render.py", "test_blender_workflows.py", "test_cluster.py", "test_resume_kill.py")
 # ... and the two tests of the moving-sample footage, which no other test uses (its fixture and
 # the two took ~225 s of the pipeline worker's ~1,210 s in stop 29's CI, against ~755 s here)
 WITH_THE_RENDERS_TOO = ("test_registration_recovers_a_sample_that_moved_in_its_holder", "test_process_end_to_end")
+# the tiny dome's footage, simulated and processed once per session (~150 s)
+FOOTAGE_FIXTURES = {"sim_footage", "processed_footage"}
+
+
+def _xdist_group(item) -> tuple[int, str]:
+    if item.path.name in WITH_THE_RENDERS or item.originalname in WITH_THE_RENDERS_TOO:
+        return 0, "renders-and-clusters"
+    if FOOTAGE_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return 1, "footage"
+    return 2, "file-" + item.path.stem  # a module's own fixtures are built once too
 
 
 # tryfirst: xdist's own hook turns the marks into the node ids' @group suffix, which is what
 # --dist loadgroup schedules by; run after it, the marks came too late and were ignored
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Two groups for pytest-xdist (`make test` runs `-n 2 --dist loadgroup`): the Blender
-    renders, which spend most of their time compiling shaders on one thread, the cluster and
-    kill tests (which alone use the micro footage) and the moving-sample tests on one worker,
-    everything else on the other, so that each session fixture is built once and the two take
-    about as long."""
+    """Groups for pytest-xdist: the Blender renders, which spend most of their time compiling
+    shaders on one thread, the cluster and kill tests (which alone use the micro footage) and
+    the moving-sample tests in one (~800 s in stop 32's run); the tests of the tiny dome's
+    footage in another (~500 s); every other file a group of its own, which the worker that
+    is free first takes. Each session fixture is then built once, the two big groups start
+    first (the items are sorted by group), and the files even out the end."""
+    groups = {id(item): _xdist_group(item) for item in items}
+    items.sort(key=lambda item: groups[id(item)][0])  # stable: a module's tests keep their order
     for item in items:
-        renders = item.path.name in WITH_THE_RENDERS or item.originalname in WITH_THE_RENDERS_TOO
-        item.add_marker(pytest.mark.xdist_group("renders-and-clusters" if renders else "pipeline"))
+        item.add_marker(pytest.mark.xdist_group(groups[id(item)][1]))
