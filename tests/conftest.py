@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +131,49 @@ def clone_tree(src: Path, dst: Path) -> Path:
 
     shutil.copytree(src, dst, copy_function=os.link)
     return dst
+
+
+class WorkerKiller:
+    """Kill one worker process the first time the scheduler has a task running on it. The
+    worker's nanny starts a new one; the scheduler hands the killed task to a live worker."""
+
+    def __init__(self, client):
+        self.client = client
+        self.killed = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set() and self.killed is None:
+            busy = [w for w, keys in self.client.processing().items() if keys]
+            if busy:
+                pid = self.client.run(os.getpid, workers=[busy[0]])[busy[0]]
+                os.kill(pid, signal.SIGKILL)
+                self.killed = (busy[0], pid)
+            time.sleep(0.01)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        # wait for the nanny's replacement, so the next stage starts with two workers. It
+        # joins in a second or two, but where another LocalCluster on the machine kills and
+        # closes its own workers meanwhile (the fit's and compress's kill tests on the other
+        # xdist worker) it has taken over a minute (reproduced with a script doing just
+        # that; not with CPU load alone, nor with separate scratch folders). The stages
+        # finish either way, on one worker until it is back.
+        start = time.monotonic()
+        while len(self.client.scheduler_info()["workers"]) < 2 and time.monotonic() < start + 20:
+            time.sleep(0.1)
+        waited = time.monotonic() - start
+        if waited >= 20:
+            import warnings
+
+            warnings.warn(f"the killed worker's replacement took {waited:.0f} s to join "
+                          f"({len(self.client.scheduler_info()['workers'])} workers now)")
 
 
 # Worker processes (dask LocalCluster, fork server) import tvbtf from the source tree too.

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from tvbtf.acquisition.rectify import rectify, register_steps
 from tvbtf.compression.assemble import assemble
 from tvbtf.simulation.simulate import SimConfig, simulate
 
-from conftest import MICRO_FOOTAGE
+from conftest import MICRO_FOOTAGE, WorkerKiller
 
 CONFIG = SimConfig(**MICRO_FOOTAGE, workers=2)
 
@@ -35,38 +34,6 @@ def client():
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as c:
         yield c
-
-
-class WorkerKiller:
-    """Kill one worker process the first time the scheduler has a task running on it. The
-    worker's nanny starts a new one; the scheduler hands the killed task to a live worker."""
-
-    def __init__(self, client):
-        self.client = client
-        self.killed = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set() and self.killed is None:
-            busy = [w for w, keys in self.client.processing().items() if keys]
-            if busy:
-                pid = self.client.run(os.getpid, workers=[busy[0]])[busy[0]]
-                os.kill(pid, signal.SIGKILL)
-                self.killed = (busy[0], pid)
-            time.sleep(0.01)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        # wait for the nanny's replacement, so the next stage starts with two workers
-        deadline = time.monotonic() + 60
-        while len(self.client.scheduler_info()["workers"]) < 2 and time.monotonic() < deadline:
-            time.sleep(0.1)
 
 
 def files_of(folder: Path) -> dict[str, bytes]:

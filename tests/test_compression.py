@@ -178,8 +178,11 @@ def test_memory_budget_holds(tmp_path):
 
 
 def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):
+    """compress on a LocalCluster of two worker processes, one of them killed while it runs a
+    block's kernel, writes the local package's bytes."""
     from distributed import Client, LocalCluster
 
+    from conftest import WorkerKiller
     from tvbtf.compression.compress import compress_matrices
 
     _, rect = processed_footage
@@ -187,8 +190,9 @@ def test_dask_local_cluster_gives_the_same_package(processed_footage, tmp_path):
     assemble(rect, mats)
     local = compress_matrices(mats, tmp_path / "local.tvbtf", 16, method="subspace")
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+            Client(cluster) as client, WorkerKiller(client) as killer:
         compress_matrices(mats, tmp_path / "dask.tvbtf", 16, method="subspace", scheduler=client)
+    assert killer.killed, "no worker was killed: the test proved nothing"
     assert (tmp_path / "local.tvbtf").read_bytes() == (tmp_path / "dask.tvbtf").read_bytes()
     assert local["steps"][0]["channels"]["R"]["passes"] == 3
 

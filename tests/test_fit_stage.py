@@ -63,17 +63,20 @@ def test_residual_plus_layer_is_the_data_at_every_column(fitted):
 
 
 def test_a_resumed_fit_equals_an_unbroken_one_on_a_cluster(fitted, tmp_path):
-    """The fixture's fit was stopped and resumed on this process; an unbroken one on a dask
-    LocalCluster of two worker processes writes the same bytes (the fit runs on one thread, so
-    its float reductions are the same wherever it runs)."""
+    """The fixture's fit was stopped and resumed on this process; one on a dask LocalCluster of
+    two worker processes, one of them killed while it fits a block, writes the same bytes (the
+    fit runs on one thread, so its float reductions are the same wherever it runs, and a block
+    fitted again overwrites the same chunks)."""
     from distributed import Client, LocalCluster
 
+    from conftest import WorkerKiller
     from tvbtf.shading.fit_stage import fit_matrices
 
     root, doc = fitted
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+            Client(cluster) as client, WorkerKiller(client) as killer:
         fresh = fit_matrices(root / "matrices", tmp_path / "residual", columns=COLUMNS, scheduler=client)
+    assert killer.killed, "no worker was killed: the test proved nothing"
     for name in doc["analytic"]["maps"]:
         assert (tmp_path / "residual" / name).read_bytes() == (root / "residual" / name).read_bytes()
     for names in doc["matrices"]:
