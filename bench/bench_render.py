@@ -1,12 +1,16 @@
 """Render cost of the TV-BTF material against a Principled BSDF on the same scene.
 
 Cycles: render time of the BTF material (node path and OSL) / a Principled BSDF, same sphere,
-lights and samples, per (components, lights); the first render includes shader compilation,
-the second is the steady state. On the node path also a layered package (format version 4):
-the same factors as the residual under an analytic layer of random inputs (render cost does
-not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8),
-once whole and once at Detail 0 (the layer alone, issue 19's "analytic only"). EEVEE: first render (material compile on this GPU driver)
-and second render vs components. All in one process, ratios against the baseline run here.
+lights and samples, per (components, lights). Three figures each: the first render (with shader
+compilation), the second, and the per-sample cost, the difference between a render at 5 x the
+samples and one at the samples, per sample. Every render syncs the scene and compiles its
+shaders again, which dominates at this bench's sizes and not in a production frame, so the
+per-sample ratio is the cost of shading. On the node path also a layered package (format
+version 4): the same factors as the residual under an analytic layer of random inputs (render
+cost does not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8), once
+whole and at Detail 0 (the layer alone, issue 19's "analytic only"), between two steps and at a
+measured age. EEVEE: first and second render and the per-sample cost vs components. All in one
+process, ratios against the baseline run here.
 
     python bench/bench_render.py [--quick] [--json] [--eevee]
 """
@@ -58,14 +62,29 @@ def main() -> None:
     samples = 4 if args.quick else 16
     configs = [(4, 1), (8, 4)] if args.quick else [(2, 1), (4, 1), (8, 1), (16, 1), (4, 4), (8, 4), (16, 4)]
 
+    more = 5  # the per-sample cost: renders at `samples` and at more x samples
+
+    def render(scene, n_samples, k):
+        scene.cycles.samples = n_samples
+        scene.eevee.taa_render_samples = n_samples
+        scene.render.filepath = str(work / f"frame{k}.exr")
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        return time.perf_counter() - t0
+
     def timed(scene):
-        out = []
-        for k in range(2):
-            scene.render.filepath = str(work / f"frame{k}.exr")
-            t0 = time.perf_counter()
-            bpy.ops.render.render(write_still=True)
-            out.append(time.perf_counter() - t0)
-        return out
+        """[first render (with shader compilation), second render] at `samples`, and the
+        per-sample cost in seconds: every render syncs the scene and compiles its shaders
+        again, which at this bench's sizes is a large share of a render, and not of a
+        production frame's (many more pixels and samples). So the cost of shading is taken
+        from the difference between a render at more x samples and one at `samples`."""
+        first, second = render(scene, samples, 0), render(scene, samples, 1)
+        long = render(scene, more * samples, 2)
+        short = second
+        for _ in range(2 if long < 0.5 else 0):  # a cheap render's difference is within its jitter: the least of 3 each
+            short, long = min(short, render(scene, samples, 1)), min(long, render(scene, more * samples, 2))
+        scene.cycles.samples = scene.eevee.taa_render_samples = samples
+        return [first, second], max(long - short, 1e-9) / ((more - 1) * samples)
 
     def setup(engine, lights):
         scene = reset_blender(engine, samples, size)
@@ -80,18 +99,18 @@ def main() -> None:
     results = {"resolution": list(size), "samples": samples, "cycles": [], "eevee": []}
     with blender_output_to_stderr():
         for engine in ("cycles", "osl"):
-            for comps, lights in configs:
+            for comps, lights in (configs[:1] if args.quick and engine == "osl" else configs):  # --quick: < 1 min
                 scene, sphere = setup(engine, lights)
                 principled = bpy.data.materials.new("principled")
                 principled.use_nodes = True
                 _assign(sphere, principled)
-                base = timed(scene)
+                (base, base_per) = timed(scene)
                 t0 = time.perf_counter()
                 mat = import_package(pkg, comps, lights, engine)
                 import_s = time.perf_counter() - t0
                 mat["tvbtf_age"] = 5.0  # between two measured steps: both are evaluated (the costly case)
                 _assign(sphere, mat)
-                btf = timed(scene)
+                btf, btf_per = timed(scene)
                 if engine == "cycles":  # a black frame would mean the SVM stack overflowed
                     import numpy as np
                     img = bpy.data.images.load(scene.render.filepath, check_existing=False)
@@ -103,17 +122,23 @@ def main() -> None:
                 row = {
                     "path": engine, "components": comps, "lights": lights, "import_s": import_s,
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
+                    "principled_per_sample_s": base_per, "btf_per_sample_s": btf_per, "ratio_per_sample": btf_per / base_per,
                     "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
                 if engine == "cycles":  # the OSL path does not render a layered package
                     layered = import_package(layered_pkg, comps, lights, engine)
                     layered["tvbtf_age"] = 5.0
                     _assign(sphere, layered)
                     group = layered.node_tree.nodes["TV-BTF"]
-                    whole = timed(scene)
+                    whole, whole_per = timed(scene)
                     group.inputs["Detail"].default_value = 0.0
-                    alone = timed(scene)
+                    alone, alone_per = timed(scene)
+                    layered["tvbtf_age"] = 10.0  # a measured age: Cycles folds the other step away
+                    _, measured_per = timed(scene)
                     row.update(layered_s=whole, layered_ratio_second=whole[1] / base[1], analytic_only_s=alone,
-                               analytic_only_ratio_second=alone[1] / base[1])
+                               analytic_only_ratio_second=alone[1] / base[1],
+                               layered_ratio_per_sample=whole_per / base_per,
+                               analytic_only_ratio_per_sample=alone_per / base_per,
+                               analytic_only_measured_age_ratio_per_sample=measured_per / base_per)
                 results["cycles"].append(row)
         if args.eevee:
             for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
@@ -121,25 +146,28 @@ def main() -> None:
                 principled = bpy.data.materials.new("principled")
                 principled.use_nodes = True
                 _assign(sphere, principled)
-                base = timed(scene)
+                base, base_per = timed(scene)
                 mat = import_package(pkg, comps, 1, "eevee")
                 mat["tvbtf_age"] = 5.0
                 _assign(sphere, mat)
-                btf = timed(scene)
+                btf, btf_per = timed(scene)
                 results["eevee"].append({"components": comps, "principled_s": base, "first_s": btf[0], "second_s": btf[1],
+                                         "principled_per_sample_s": base_per, "per_sample_s": btf_per,
                                          "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])})
     if args.json:
         print(json.dumps(results, indent=1))
     else:
         for r in results["cycles"]:
             print(f"cycles {r['path']:5s} c={r['components']:2d} lights={r['lights']}: BTF / Principled = "
-                  f"{r['ratio_first']:.2f} (first render) {r['ratio_second']:.2f} (second), "
-                  f"{r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s"
-                  + (f"; layered / Principled = {r['layered_ratio_second']:.2f}, analytic only (Detail 0) "
-                     f"{r['analytic_only_ratio_second']:.2f} (second)" if "layered_s" in r else ""))
+                  f"{r['ratio_per_sample']:.2f} per sample, {r['ratio_first']:.2f} first render, "
+                  f"{r['ratio_second']:.2f} second; {r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s"
+                  + (f"; per sample: layered / Principled = {r['layered_ratio_per_sample']:.2f}, analytic only (Detail 0) "
+                     f"{r['analytic_only_ratio_per_sample']:.2f} between steps, "
+                     f"{r['analytic_only_measured_age_ratio_per_sample']:.2f} at a measured age" if "layered_s" in r else ""))
         for r in results["eevee"]:
             print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
-                  f"(Principled {r['principled_s'][1]:.2f} s)")
+                  f"(Principled {r['principled_s'][1]:.2f} s); per sample {1e3 * r['per_sample_s']:.1f} ms "
+                  f"(Principled {1e3 * r['principled_per_sample_s']:.1f} ms)")
 
 
 if __name__ == "__main__":

@@ -385,7 +385,13 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     band = float(layout["band_height"])
     band_y = (g.math("MULTIPLY", i0, band), g.math("MULTIPLY", g.math("MINIMUM", g.math("ADD", i0, 1.0), steps - 1), band))
     if steps > 1:
-        t = _warp_weight(g, image, layout, u, v, band_y[0], t, warped, sharpness)
+        ramp = _warp_weight(g, image, layout, u, v, band_y[0], t, warped, sharpness)
+        # 1 - (1 - ramp x [t > 0]) x [t < 1] is the ramp, and 0 or 1 exactly at a measured age
+        # (so is the ramp); written so because with Age a constant Cycles folds a multiply by
+        # a constant 0 and drops the unused step's lookups and BSDF, which it cannot know of
+        # the ramp read from the warp maps
+        started = g.math("MULTIPLY", ramp, g.math("GREATER_THAN", t, 0.0))
+        t = g.math("SUBTRACT", 1.0, g.math("MULTIPLY", g.math("SUBTRACT", 1.0, started), g.math("LESS_THAN", t, 1.0)))
     step_weight = (g.math("SUBTRACT", 1.0, t), t)
 
     vi, vw = _cell_weights(g, image, layout, "views", view)
