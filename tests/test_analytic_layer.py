@@ -186,3 +186,18 @@ def test_a_bad_analytic_manifest_is_refused(tmp_path, edit, words):
     with pytest.raises(PackageError) as e:
         open_package(path)
     assert all(w in str(e.value) for w in words), str(e.value)
+
+
+def test_the_render_checks_layered_package_without_anisotropy(tmp_path):
+    # the render check's package (tvbtf.render.blender_render, no bpy needed to write it):
+    # anisotropic=False zeroes only the Anisotropic map, which EEVEE does not render
+    from tvbtf.render.blender_render import layered_package
+
+    k = MAP_CHANNELS.index("anisotropic")
+    with_it = open_package(layered_package(tmp_path / "a.tvbtf"))
+    without = open_package(layered_package(tmp_path / "b.tvbtf", anisotropic=False))
+    for step in range(len(with_it.manifest.steps)):
+        a, b = with_it.analytic(step), without.analytic(step)
+        assert a[..., k].max() > 0.5 and not b[..., k].any()
+        others = [c for c in range(len(MAP_CHANNELS)) if c != k]
+        assert np.array_equal(a[..., others], b[..., others])

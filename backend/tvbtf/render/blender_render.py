@@ -573,10 +573,11 @@ ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail: measur
 )
 
 
-def layered_package(path: Path) -> Path:
+def layered_package(path: Path, anisotropic: bool = True) -> Path:
     """A package with an analytic layer whose every input varies: random maps (roughness and
     coat roughness >= 0.2, where Cycles' float32 GGX is exact to 1e-3, docs/principled.md) over
-    the random residual factors of synth.random_content, two steps (0 and 10 min), 6 x 5 texels."""
+    the random residual factors of synth.random_content, two steps (0 and 10 min), 6 x 5 texels.
+    anisotropic=False: Anisotropic 0 everywhere (EEVEE renders no anisotropy)."""
     from ..package.io import write_package
     from ..simulation.synth import random_content
     from ..shading.layer import RENDERABLE_RANGES, random_maps
@@ -588,20 +589,24 @@ def layered_package(path: Path) -> Path:
             f.mean *= 0.1
             f.singular_values *= 0.01
     ranges = RENDERABLE_RANGES + tuple((f"base_color_{c}", 0.1, 0.9) for c in "rgb")
+    if not anisotropic:
+        ranges += (("anisotropic", 0.0, 0.0),)
     content.analytic = [random_maps(5, 6, rng, ranges) for _ in content.steps]
     return write_package(path, content, overwrite=True)
 
 
-def analytic_check(workdir: Path, engine: str, resolution: int = 96, components: int = 4, samples: int = 1) -> dict:
+def analytic_check(workdir: Path, engine: str, resolution: int = 96, components: int = 4, samples: int = 1,
+                   anisotropic: bool = True, only=None) -> dict:
     """The node group's analytic layer (format version 4) against the reference decoder: a flat
     layered_package under a sun, which lights its Principled BSDFs directly while the residual
     is the rig's emission, each pixel compared with the decoder (relative RMSE per case). The
-    node path only: the OSL shader does not render the layer."""
+    node path only: the OSL shader does not render the layer. only: indices into
+    ANALYTIC_CASES (default all); anisotropic: as layered_package."""
     from ..package.decode import Decoder
     from ..package.io import open_package
 
     workdir.mkdir(parents=True, exist_ok=True)
-    pkg_path = layered_package(workdir / "layered.tvbtf")
+    pkg_path = layered_package(workdir / "layered.tvbtf", anisotropic)
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
@@ -611,6 +616,8 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     group = mat.node_tree.nodes["TV-BTF"]
     cases = []
     for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
+        if only is not None and k not in only:
+            continue
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
         got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
                                          workdir / f"analytic_{engine}_case{k}.exr", resolution)
