@@ -104,7 +104,7 @@ def main() -> None:
                 principled = bpy.data.materials.new("principled")
                 principled.use_nodes = True
                 _assign(sphere, principled)
-                (base, base_per) = timed(scene)
+                base, base_per = timed(scene)
                 t0 = time.perf_counter()
                 mat = import_package(pkg, comps, lights, engine)
                 import_s = time.perf_counter() - t0

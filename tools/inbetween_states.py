@@ -70,26 +70,18 @@ def predictions(a: np.ndarray, b: np.ndarray, weight: np.ndarray, changed: np.nd
 
 
 def run_holdout(package: Path, k: int) -> dict:
-    from tvbtf.compression.warp import blend, estimate_interval
-    from tvbtf.quality.holdout import _scores, _Steps
+    from tvbtf.compression.warp import blend
+    from tvbtf.quality.holdout import HeldOut
 
-    steps = _Steps(package)
-    a, truth, b = (steps.values(s) for s in (k - 1, k, k + 1))
-    tau = (steps.ages[k] - steps.ages[k - 1]) / (steps.ages[k + 1] - steps.ages[k - 1])
-    h, w = a.shape[:2]
-    flat = lambda x: x.reshape(h, w, -1)  # noqa: E731
-    m = steps.warp_columns
-    warp = estimate_interval(flat(a[:, :, m]), flat(b[:, :, m]))
-    weight = warp.weight(tau)
-    direction = flat(b - a)
-    norm2 = np.sum(direction ** 2, axis=-1)
-    state_true = np.sum(flat(truth - a) * direction, axis=-1) / np.where(norm2 > 0, norm2, 1.0) > 0.5
-    preds = predictions(a, b, weight, warp.changed)
+    held = HeldOut(package, k)
+    h, w = held.a.shape[:2]
+    weight = held.warp.weight(held.tau)
+    preds = predictions(held.a, held.b, weight, held.warp.changed)
     row = {"holdout": k, "middle_fraction": preds.pop("middle_fraction")}
-    row["linear"] = _scores(blend(a, b, np.full((h, w), tau)), truth, steps.n_frontal, np.full((h, w), tau > 0.5),
-                            state_true, warp.changed)
+    linear = np.full((h, w), held.tau)
+    row["linear"] = held.scores(blend(held.a, held.b, linear), linear)
     for name, pred in preds.items():
-        row[name] = _scores(pred, truth, steps.n_frontal, weight > 0.5, state_true, warp.changed)
+        row[name] = held.scores(pred, weight)
     return row
 
 

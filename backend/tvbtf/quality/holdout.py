@@ -127,26 +127,40 @@ def _support_summary(warp) -> dict:
     return {"mean": float(s.mean()), "min": float(s.min())}
 
 
+class HeldOut:
+    """Step K of a source and its two neighbours at the hold-out's columns, the warp estimated
+    from the neighbours alone, and each distinctly changing texel's true state at K."""
+
+    def __init__(self, source, k: int, seed: int = 0):
+        steps = _Steps(Path(source), seed)
+        n = len(steps.ages)
+        if n < 3:
+            raise TvbtfError(source, f"has {n} aging steps; holding one out needs at least 3")
+        if not 1 <= k <= n - 2:
+            raise TvbtfError("--holdout", f"{k} is not a middle step of {source} (1 to {n - 2}: the first and last "
+                                          "cannot be predicted from two neighbours)")
+        self.steps, self.k = steps, k
+        self.a, self.truth, self.b = (steps.values(s) for s in (k - 1, k, k + 1))
+        self.tau = (steps.ages[k] - steps.ages[k - 1]) / (steps.ages[k + 1] - steps.ages[k - 1])
+        h, w = self.a.shape[:2]
+        flat = lambda x: x.reshape(h, w, -1)  # noqa: E731
+        measured = steps.warp_columns
+        self.warp = estimate_interval(flat(self.a[:, :, measured]), flat(self.b[:, :, measured]))
+        # a texel's state at K: past half-way from its K-1 toward its K+1 appearance
+        direction = flat(self.b - self.a)
+        norm2 = np.sum(direction ** 2, axis=-1)
+        progress = np.sum(flat(self.truth - self.a) * direction, axis=-1) / np.where(norm2 > 0, norm2, 1.0)
+        self.state_true = progress > 0.5
+
+    def scores(self, pred: np.ndarray, weight: np.ndarray) -> dict:
+        """A prediction of step K made with per-texel weights of K + 1 (its state: weight > 1/2)."""
+        return _scores(pred, self.truth, self.steps.n_frontal, weight > 0.5, self.state_true, self.warp.changed)
+
+
 def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
-    steps = _Steps(Path(source), seed)
-    n = len(steps.ages)
-    if n < 3:
-        raise TvbtfError(source, f"has {n} aging steps; holding one out needs at least 3")
-    if not 1 <= k <= n - 2:
-        raise TvbtfError("--holdout", f"{k} is not a middle step of {source} (1 to {n - 2}: the first and last "
-                                      "cannot be predicted from two neighbours)")
-    a, truth, b = (steps.values(s) for s in (k - 1, k, k + 1))
-    t0, t1 = steps.ages[k - 1], steps.ages[k + 1]
-    tau = (steps.ages[k] - t0) / (t1 - t0)
-    h, w = a.shape[:2]
-    flat = lambda x: x.reshape(h, w, -1)  # noqa: E731
-    measured = steps.warp_columns
-    warp = estimate_interval(flat(a[:, :, measured]), flat(b[:, :, measured]))
-    # a texel's state at K: past half-way from its K-1 toward its K+1 appearance
-    direction = flat(b - a)
-    norm2 = np.sum(direction ** 2, axis=-1)
-    progress = np.sum(flat(truth - a) * direction, axis=-1) / np.where(norm2 > 0, norm2, 1.0)
-    state_true = progress > 0.5
+    held = HeldOut(source, k, seed)
+    steps, warp, tau = held.steps, held.warp, held.tau
+    h, w = held.a.shape[:2]
     report = {"source": str(source), "holdout_step": k, "age": steps.ages[k], "unit": steps.unit,
               "neighbours": [steps.ages[k - 1], steps.ages[k + 1]], "tau": tau, "sharpness": sharpness,
               "changed_fraction": float(warp.changed.mean()), "regions": warp.kinds,
@@ -154,6 +168,5 @@ def holdout(source, k: int, sharpness: float = 1.0, seed: int = 0) -> dict:
               "frontal": {"view": steps.frontal_view, "lights": steps.frontal_lights},
               "columns": len(steps.columns)}
     for mode, weight in (("linear", np.full((h, w), tau)), ("warped", warp.weight(tau, sharpness))):
-        pred = blend(a, b, weight)
-        report[mode] = _scores(pred, truth, steps.n_frontal, weight > 0.5, state_true, warp.changed)
+        report[mode] = held.scores(blend(held.a, held.b, weight), weight)
     return report

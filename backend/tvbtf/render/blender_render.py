@@ -596,12 +596,11 @@ def layered_package(path: Path, anisotropic: bool = True) -> Path:
 
 
 def analytic_check(workdir: Path, engine: str, resolution: int = 96, components: int = 4, samples: int = 1,
-                   anisotropic: bool = True, only=None) -> dict:
+                   anisotropic: bool = True) -> dict:
     """The node group's analytic layer (format version 4) against the reference decoder: a flat
     layered_package under a sun, which lights its Principled BSDFs directly while the residual
     is the rig's emission, each pixel compared with the decoder (relative RMSE per case). The
-    node path only: the OSL shader does not render the layer. only: indices into
-    ANALYTIC_CASES (default all); anisotropic: as layered_package."""
+    node path only: the OSL shader does not render the layer. anisotropic: as layered_package."""
     from ..package.decode import Decoder
     from ..package.io import open_package
 
@@ -616,8 +615,6 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     group = mat.node_tree.nodes["TV-BTF"]
     cases = []
     for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
-        if only is not None and k not in only:
-            continue
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
         got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
                                          workdir / f"analytic_{engine}_case{k}.exr", resolution)
