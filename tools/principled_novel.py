@@ -47,6 +47,68 @@ def _rel(a, b) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
+def measure(model, age: float, resolution: int, seed: int, columns: int = 1500, texels: int = 0,
+            novel: int = 200, iterations: int = 40, peak_deg: float = 6.0) -> dict:
+    """The report for one material model at one age (what main prints); `model` is any object
+    with the Material interface (tools/carpaint_budget.py passes altered car paints)."""
+    dome = dome_subset("full")
+    d = dome.vectors
+    btf = material_btf(model, age, dome, dome)  # (3, H, W, V, L)
+    n = resolution ** 2
+    data = btf.reshape(3, n, len(d), len(d))
+    rng = np.random.default_rng(seed + 1000)
+    chosen = np.sort(rng.choice(n, texels, replace=False)) if 0 < texels < n else np.arange(n)
+    data, n = data[:, chosen], len(chosen)
+    cols = rng.choice(len(d) ** 2, columns, replace=False)
+    vi, li = cols // len(d), cols % len(d)
+    t0 = time.perf_counter()
+    fit = fit_principled(data[:, :, vi, li].transpose(1, 2, 0), d[vi], d[li], iterations=iterations)
+    fit_s = time.perf_counter() - t0
+    p = Principled(**{k: x[None] for k, x in fit.params.items()})
+
+    # the residual's share of the data's energy over every dome pair
+    fitted = np.empty_like(data)
+    for v in range(len(d)):
+        fitted[:, :, v, :] = (np.pi * evaluate(p, d[v], d[:, None, :])).transpose(2, 1, 0)
+    residual_share = float(np.sum((data - fitted) ** 2) / np.sum(data.astype(np.float64) ** 2))
+
+    nv, nl = _cap(rng, novel), _cap(rng, novel)
+    state = model.state(age)
+    truth = np.stack([reflectance(state, nv[k], nl[k:k + 1])[0].reshape(-1, 3)[chosen] for k in range(novel)])
+    interp = SphericalInterpolator(dome.vectors, dome.triangles)
+    v_idx, v_w = interp.weights(nv)
+    l_idx, l_w = interp.weights(nl)
+    btf_only = np.zeros((novel, n, 3))
+    fitted_taps = np.zeros((novel, n, 3))
+    for a in range(3):
+        for c in range(3):
+            w = (v_w[:, a] * l_w[:, c])[:, None, None]
+            btf_only += w * data[:, :, v_idx[:, a], l_idx[:, c]].transpose(2, 1, 0)
+            fitted_taps += w * fitted[:, :, v_idx[:, a], l_idx[:, c]].transpose(2, 1, 0)
+    analytic = np.pi * evaluate(p, nv[:, None, :], nl[:, None, :])
+    combined = analytic + (btf_only - fitted_taps)
+    # the residual where the dome's spacing resolves the fitted layer: damped by how far the
+    # layer's own interpolation over the same taps is from its value (the residual's
+    # interpolation is no better than that), relative to the value plus the fit's floor
+    miss = np.abs(fitted_taps - analytic)
+    floor = EPS_SHARE * np.mean(data, axis=(2, 3)).T[None]  # (1, texels, 3)
+    damped = analytic + (btf_only - fitted_taps) / (1.0 + miss / (np.abs(analytic) + floor))
+    # where the analytic layer's error lies: pairs whose half vector is within peak_deg of the
+    # normal (the coat's and the flakes' highlights) against the rest
+    half = nv + nl
+    near_peak = half[:, 2] / np.linalg.norm(half, axis=-1) > np.cos(np.radians(peak_deg))
+    sq_err = np.sum((analytic - truth) ** 2, axis=(1, 2))
+    report = {"age": age, "resolution": resolution, "texels": n, "fit_columns": columns,
+              "novel_pairs": novel, "fit_s": fit_s, "fit_rel_rmse_median": float(np.median(fit.rel_rmse)),
+              "residual_energy_share": residual_share,
+              "analytic_error_near_peak": {"half_angle_deg": peak_deg, "pairs": int(near_peak.sum()),
+                                           "share_of_squared_error": float(sq_err[near_peak].sum() / sq_err.sum())}}
+    for name, x in (("btf_only", btf_only), ("analytic", analytic), ("analytic_plus_residual", combined),
+                    ("analytic_plus_damped_residual", damped)):
+        report[name] = {"rel_rmse": _rel(x, truth), "far_rel_rmse": _rel(x.mean(1), truth.mean(1))}
+    return report
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--material", default="rust")
@@ -63,55 +125,9 @@ def main() -> None:
     ages = material_ages(args.material, 3)
     age = ages[args.step]
     model = make_material(args.material, args.resolution, seed=args.seed, ages=ages)
-    dome = dome_subset("full")
-    d = dome.vectors
-    btf = material_btf(model, age, dome, dome)  # (3, H, W, V, L)
-    n = args.resolution ** 2
-    data = btf.reshape(3, n, len(d), len(d))
-    rng = np.random.default_rng(args.seed + 1000)
-    chosen = np.sort(rng.choice(n, args.texels, replace=False)) if 0 < args.texels < n else np.arange(n)
-    data, n = data[:, chosen], len(chosen)
-    cols = rng.choice(len(d) ** 2, args.columns, replace=False)
-    vi, li = cols // len(d), cols % len(d)
-    t0 = time.perf_counter()
-    fit = fit_principled(data[:, :, vi, li].transpose(1, 2, 0), d[vi], d[li], iterations=args.iterations)
-    fit_s = time.perf_counter() - t0
-    p = Principled(**{k: x[None] for k, x in fit.params.items()})
-
-    # the residual's share of the data's energy over every dome pair
-    fitted = np.empty_like(data)
-    for v in range(len(d)):
-        fitted[:, :, v, :] = (np.pi * evaluate(p, d[v], d[:, None, :])).transpose(2, 1, 0)
-    residual_share = float(np.sum((data - fitted) ** 2) / np.sum(data.astype(np.float64) ** 2))
-
-    nv, nl = _cap(rng, args.novel), _cap(rng, args.novel)
-    state = model.state(age)
-    truth = np.stack([reflectance(state, nv[k], nl[k:k + 1])[0].reshape(-1, 3)[chosen] for k in range(args.novel)])
-    interp = SphericalInterpolator(dome.vectors, dome.triangles)
-    v_idx, v_w = interp.weights(nv)
-    l_idx, l_w = interp.weights(nl)
-    btf_only = np.zeros((args.novel, n, 3))
-    fitted_taps = np.zeros((args.novel, n, 3))
-    for a in range(3):
-        for c in range(3):
-            w = (v_w[:, a] * l_w[:, c])[:, None, None]
-            btf_only += w * data[:, :, v_idx[:, a], l_idx[:, c]].transpose(2, 1, 0)
-            fitted_taps += w * fitted[:, :, v_idx[:, a], l_idx[:, c]].transpose(2, 1, 0)
-    analytic = np.pi * evaluate(p, nv[:, None, :], nl[:, None, :])
-    combined = analytic + (btf_only - fitted_taps)
-    # the residual where the dome's spacing resolves the fitted layer: damped by how far the
-    # layer's own interpolation over the same taps is from its value (the residual's
-    # interpolation is no better than that), relative to the value plus the fit's floor
-    miss = np.abs(fitted_taps - analytic)
-    floor = EPS_SHARE * np.mean(data, axis=(2, 3)).T[None]  # (1, texels, 3)
-    damped = analytic + (btf_only - fitted_taps) / (1.0 + miss / (np.abs(analytic) + floor))
-    report = {"material": args.material, "seed": args.seed, "age": age, "resolution": args.resolution, "texels": n,
-              "fit_columns": args.columns,
-              "novel_pairs": args.novel, "fit_s": fit_s, "fit_rel_rmse_median": float(np.median(fit.rel_rmse)),
-              "residual_energy_share": residual_share}
-    for name, x in (("btf_only", btf_only), ("analytic", analytic), ("analytic_plus_residual", combined),
-                    ("analytic_plus_damped_residual", damped)):
-        report[name] = {"rel_rmse": _rel(x, truth), "far_rel_rmse": _rel(x.mean(1), truth.mean(1))}
+    report = {"material": args.material, "seed": args.seed, **measure(
+        model, age, args.resolution, args.seed, args.columns, args.texels, args.novel, args.iterations)}
+    n, fit_s, residual_share = report["texels"], report["fit_s"], report["residual_energy_share"]
     if args.json:
         print(json.dumps(report, indent=1))
     else:
