@@ -5,8 +5,8 @@ lights and samples, per (components, lights). Three figures each: the first rend
 compilation), the second, and the per-sample cost, the difference between a render at 5 x the
 samples and one at the samples, per sample. Every render syncs the scene and compiles its
 shaders again, which dominates at this bench's sizes and not in a production frame, so the
-per-sample ratio is the cost of shading. On the node path also a layered package (format
-version 4): the same factors as the residual under an analytic layer of random inputs (render
+per-sample ratio is the cost of shading. Also a layered package (format version 4; on the
+OSL path not with --quick): the same factors as the residual under an analytic layer of random inputs (render
 cost does not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8), once
 whole and at Detail 0 (the layer alone, issue 19's "analytic only"), between two steps and at a
 measured age. EEVEE: first and second render and the per-sample cost vs components. All in one
@@ -124,7 +124,7 @@ def main() -> None:
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
                     "principled_per_sample_s": base_per, "btf_per_sample_s": btf_per, "ratio_per_sample": btf_per / base_per,
                     "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
-                if engine == "cycles":  # the OSL path does not render a layered package
+                if engine == "cycles" or not args.quick:  # --quick: the node path's layer only (< 1 min)
                     layered = import_package(layered_pkg, comps, lights, engine)
                     layered["tvbtf_age"] = 5.0
                     _assign(sphere, layered)

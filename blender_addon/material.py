@@ -187,6 +187,21 @@ def _wire_osl(mat, slots):
         links.new(sub.outputs[0], script.inputs[f"Intensity{k}"])
     for k in range(len(slots) + 1, OSL_LIGHTS + 1):
         script.inputs[f"Intensity{k}"].default_value = (0.0, 0.0, 0.0, 1.0)
+    # a layered package: the Script node renders the residual under the rig, and the node
+    # group's Principled layer (its Layer output) is added to it, lit by every light and the world
+    group_node = tree.nodes.get("TV-BTF")
+    layered = group_node is not None and "Layer" in group_node.outputs
+    if "Layered" in script.inputs:  # a Script node saved before the input existed had no layered package
+        script.inputs["Layered"].default_value = int(layered)
+    surface = script.outputs["Emission"]
+    if layered:
+        add = helper("ShaderNodeAddShader")
+        links.new(surface, add.inputs[0])
+        links.new(group_node.outputs["Layer"], add.inputs[1])
+        surface = add.outputs[0]
+    osl_out = tree.nodes.get("TV-BTF OSL output")
+    if osl_out is not None:
+        links.new(surface, osl_out.inputs["Surface"])
     _drive_from_age(mat, script.inputs["Age"])
     for name in CONTROLS:  # one set of controls: the node group's
         _drive_from_age(mat, script.inputs[name], f'node_tree.nodes["TV-BTF"].inputs["{name}"].default_value')
@@ -352,11 +367,6 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
     progress(0.2)
     try:
         m = pkg.manifest
-        if m.analytic and cycles_path == "OSL":
-            from .tvbtf_format.errors import PackageError
-
-            raise PackageError(package_path, "has an analytic layer (format version 4), which the OSL shader does not "
-                                             "render: import it with the node path (Cycles and EEVEE)")
         name = name or m.material_name
         pixels, layout = atlas_pixels(pkg, components)
     finally:
@@ -386,8 +396,6 @@ def create_material(package_path: str, components: int = 4, max_lights: int = 4,
         script.mode = "INTERNAL"
         script.script = osl_text()
         script.location = (-300, -300)
-        if "Emission" in script.outputs:
-            tree.links.new(script.outputs["Emission"], osl_out.inputs["Surface"])
         scene.cycles.shading_system = True  # the OSL path needs it; the node path is unaffected
     mat["tvbtf_package"] = bpy.path.relpath(package_path) if bpy.data.filepath else package_path
     mat["tvbtf_atlas"] = image

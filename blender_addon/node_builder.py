@@ -352,6 +352,10 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     s_sharp.min_value, s_sharp.max_value = 0.05, 20.0
     s_sharp.description = "Warped interpolation: how abruptly changing texels change (1: as measured)"
     iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
+    if layout.get("analytic"):
+        # the Principled layer alone, for the OSL path, whose Script node renders the residual
+        s_layer = iface.new_socket("Layer", in_out="OUTPUT", socket_type="NodeSocketShader")
+        s_layer.description = "The analytic layer alone (its Principled BSDFs), without the residual's emission"
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
@@ -415,6 +419,7 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
     if layered:
         total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N)
+        g.link(total, gout.inputs["Layer"])
         residual_on = g.math("MINIMUM", g.math("MAXIMUM", detail, 0.0), 1.0)
     else:
         diffuse_scale = g.vmath("SCALE", albedo, None)

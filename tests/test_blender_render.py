@@ -70,12 +70,16 @@ def test_fidelity_lambert_and_decoder(engine):
         assert all(c["rel_rmse"] < 1e-3 for c in principled["cases"] if c["case"] not in sharp), principled
     else:
         assert "principled" not in report
-    if engine == "cycles":
+    if engine != "eevee":
         # the node group's Principled layer and residual against the decoder: measured 9.1e-5 to
-        # 9.8e-5 over six cases (Detail 0 among them), so 1e-3; the issue asks 1.5 %
+        # 9.8e-5 over six cases (Detail 0 among them), so 1e-3; the issue asks 1.5 %. On the OSL
+        # path the Script node renders the residual beside the group's layer: 9.1e-5 to 1.1e-4
         analytic = report["analytic"]
         assert len(analytic["cases"]) == 6 and all(c["pixels"] > 3000 for c in analytic["cases"])
         assert report["analytic_rel_rmse"] < 1e-3, analytic
+    else:
+        assert "analytic" not in report
+    if engine == "cycles":
         # under bpy's city HDRI, no lamps, against the model's Monte Carlo integral (standard
         # error measured 0.07-0.36 %): the layer measured 3.1 % (bare steel) and 7.6 % (rust,
         # 40 min: the layer has no self-shadowing and the residual needs the rig), 10.8 % at 40 min
@@ -88,7 +92,7 @@ def test_fidelity_lambert_and_decoder(engine):
         for layered, btf in zip(*([c for c in env["cases"] if c["package"] == k] for k in ("layered", "btf_only"))):
             assert layered["env_rel_err"] < btf["env_rel_err"] / 2, (layered, btf)
     else:
-        assert "analytic" not in report
+        assert "environment" not in report
 
 
 @needs_bpy
@@ -129,11 +133,25 @@ def test_render_refuses_bad_options(tmp_path, random_zip):
     assert proc.returncode == 2 and "--resolution" in proc.stderr
     proc = tvbtf("render", tmp_path / "missing.tvbtf", tmp_path / "o")
     assert proc.returncode == 2 and "missing.tvbtf" in proc.stderr
+
+
+@needs_bpy
+def test_render_layered_package_on_the_osl_path(tmp_path):
+    """A layered package (format version 4) renders on the OSL path too: the Script node gives
+    the residual, the node group's Layer output the Principled layer (held to the decoder in
+    test_fidelity_lambert_and_decoder[osl])."""
     from tvbtf.render.blender_render import layered_package
 
-    layered = layered_package(tmp_path / "layered.tvbtf")  # format version 4: node path only
-    proc = tvbtf("render", layered, tmp_path / "o", "--engine", "osl", "--samples", "1", "--resolution", "16x16")
-    assert proc.returncode == 2 and "OSL shader does not" in proc.stderr and "Traceback" not in proc.stderr
+    layered = layered_package(tmp_path / "layered.tvbtf")
+    out = OUTPUT / "render_layered_osl"
+    proc = tvbtf("render", layered, out, "--engine", "osl", "--samples", "1", "--resolution", "32x32",
+                 "--ages", "5", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import cv2
+
+    frames = sorted(out.glob("frame_5*.png"))
+    assert frames, list(out.iterdir())
+    assert cv2.imread(str(frames[0])).mean() > 5  # lit, not black
 
 
 @needs_bpy

@@ -134,14 +134,22 @@ def test_manifest_has_no_placeholder_links():
 
 
 @needs_bpy
-def test_a_saved_file_renders_the_same_on_another_machine(tmp_path, random_zip):
+@pytest.mark.parametrize("kind", ["btf", "layered"])
+def test_a_saved_file_renders_the_same_on_another_machine(tmp_path, random_zip, kind):
     """Import into an unsaved file, render, save; move the .blend alone to another folder,
     delete everything else (the user folder too), open it in a fresh process with a fresh
     user folder: without the extension (node path) and with it (OSL path, whose cache file
-    must come back from the packed atlas)."""
+    must come back from the packed atlas). Also a layered package (format version 4), whose
+    OSL material adds the node group's Principled layer to the Script node's residual."""
+    if kind == "layered":
+        from tvbtf.render.blender_render import layered_package
+
+        package = layered_package(tmp_path / "layered.tvbtf")
+    else:
+        package = random_zip
     here = tmp_path / "here"
     here.mkdir()
-    before, _ = run_script("save-for-another-machine", random_zip, here, home=tmp_path / "home-here")
+    before, _ = run_script("save-for-another-machine", package, here, home=tmp_path / "home-here")
     there = tmp_path / "there"
     there.mkdir()
     for name in ("nodes.blend", "osl.blend"):

@@ -195,7 +195,8 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
       blocks like a spatial one, RGBA = the step's map channels 4b .. 4b + 3 (Base Color and
       Metallic; Roughness, Specular IOR Level, Anisotropic, Anisotropic Rotation; Coat Weight,
       Coat Roughness). Read bilinearly at uv, as the decoder reads the maps. The directory
-      does not list them: the OSL shader does not render the layer.
+      does not list them: the node group renders the layer on both paths (on the OSL path
+      through its Layer output, beside the Script node's residual).
     Shared (outside the bands, above them): "cells_views" / "cells_lights": 4 x n blocks
     (column k = weight row k, column 3 = vertex indices, cell n at y + n); "ids_views" /
     "ids_lights": the cell-id maps (size x size, bottom row = y of -1 on the disc).

@@ -294,9 +294,6 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     if "warped" in interpolations and not pkg.has_time_warp:
         raise TvbtfError(package, "has no time-warp maps: warped interpolation needs a package written with them "
                                   "(format version 2, tvbtf compress/process/synth)")
-    if engine == "osl" and pkg.has_analytic:
-        raise TvbtfError(package, "has an analytic layer (format version 4), which the OSL shader does not render: "
-                                  "render it with --engine cycles (the node path) or eevee")
     measured = [float(s.age) for s in manifest.steps]
     ages = measured if not ages else [float(a) for a in ages]
     outdir.mkdir(parents=True, exist_ok=True)
@@ -599,8 +596,9 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
                    anisotropic: bool = True) -> dict:
     """The node group's analytic layer (format version 4) against the reference decoder: a flat
     layered_package under a sun, which lights its Principled BSDFs directly while the residual
-    is the rig's emission, each pixel compared with the decoder (relative RMSE per case). The
-    node path only: the OSL shader does not render the layer. anisotropic: as layered_package."""
+    is the rig's emission, each pixel compared with the decoder (relative RMSE per case). On
+    the OSL path the Script node renders the residual and the node group's Layer output the
+    layer. anisotropic: as layered_package."""
     from ..package.decode import Decoder
     from ..package.io import open_package
 
@@ -807,11 +805,11 @@ def fidelity(engine: str, workdir: Path) -> dict:
 
         report["principled"] = principled_check(workdir, engine)
         report["principled_rel_rmse"] = report["principled"]["principled_rel_rmse"]
-    if engine == "cycles":
-        # the node group's analytic layer (format version 4) against the decoder; the OSL shader
-        # does not render the layer, and EEVEE's Principled BSDF is not Cycles' (docs/principled.md)
+        # the analytic layer (format version 4) and its residual against the decoder; EEVEE's
+        # Principled BSDF is not Cycles' (docs/principled.md)
         report["analytic"] = analytic_check(workdir, engine)
         report["analytic_rel_rmse"] = report["analytic"]["analytic_rel_rmse"]
+    if engine == "cycles":
         # under an HDRI and no lamps, against the material model's Monte Carlo integral there
         report["environment"] = environment_check(workdir, engine)
         report["env_rel_err"] = report["environment"]["env_rel_err"]
