@@ -352,7 +352,8 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     s_sharp.min_value, s_sharp.max_value = 0.05, 20.0
     s_sharp.description = "Warped interpolation: how abruptly changing texels change (1: as measured)"
     iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
-    if layout.get("analytic"):
+    layered = bool(layout.get("analytic"))
+    if layered:
         # the Principled layer alone, for the OSL path, whose Script node renders the residual
         s_layer = iface.new_socket("Layer", in_out="OUTPUT", socket_type="NodeSocketShader")
         s_layer.description = "The analytic layer alone (its Principled BSDFs), without the residual's emission"
@@ -402,7 +403,6 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     view_cells, view_weights = g.combine(*vi), g.combine(*vw)
     debug = {"view": view, "view_weights": view_weights, "view_cells": view_cells, "normal": N, "tangent": T}
 
-    layered = bool(layout.get("analytic"))
     # world light: a Diffuse BSDF of the texel's average albedo, blended between the two steps;
     # a package with an analytic layer has its Principled BSDFs instead, lit by every light
     # (the rig's too) and the world, and its factors (the residual) stay emissions under the

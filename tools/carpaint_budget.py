@@ -40,7 +40,8 @@ VARIANTS = ("model", "flat_flakes", "no_flakes", "no_coat", "no_flakes_no_coat")
 
 class AlteredCarPaint:
     """A car paint model with one of its parts changed (VARIANTS); the Material interface that
-    principled_novel.measure and material_btf use."""
+    principled_novel.measure and material_btf use. flat_flakes flattens `base`'s own flake
+    normals (its state() reads them), so pass a model made for this wrapper."""
 
     def __init__(self, base, variant: str):
         if variant not in VARIANTS:
