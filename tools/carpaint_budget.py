@@ -72,6 +72,9 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=8)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
+    if unknown:
+        ap.error(f"--variants: unknown {', '.join(unknown)} (one of {', '.join(VARIANTS)})")
     ages = material_ages("carpaint", 3)
     rows = []
     for seed in map(int, args.seeds.split(",")):
