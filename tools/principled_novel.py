@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 from tvbtf.common.directions import dome_subset, spherical_to_vectors  # noqa: E402
 from tvbtf.format.interp import SphericalInterpolator  # noqa: E402
 from tvbtf.shading.fit import EPS_SHARE, fit_principled  # noqa: E402
+from tvbtf.shading.layer import fit_columns  # noqa: E402
 from tvbtf.shading.principled import Principled, evaluate  # noqa: E402
 from tvbtf.simulation.materials import make_material, material_ages, reflectance  # noqa: E402
 from tvbtf.simulation.synth import material_btf  # noqa: E402
@@ -48,9 +49,11 @@ def _rel(a, b) -> float:
 
 
 def measure(model, age: float, resolution: int, seed: int, columns: int = 1500, texels: int = 0,
-            novel: int = 200, iterations: int = 40, peak_deg: float = 6.0) -> dict:
+            novel: int = 200, iterations: int = 40, peak_deg: float = 6.0, package_columns: bool = False) -> dict:
     """The report for one material model at one age (what main prints); `model` is any object
-    with the Material interface (tools/carpaint_budget.py passes altered car paints)."""
+    with the Material interface (tools/carpaint_budget.py passes altered car paints).
+    package_columns: the fit sees the columns a package's fit sees (tvbtf.shading.layer.fit_columns:
+    half of them nearest the mirror direction), not `columns` drawn at random."""
     dome = dome_subset("full")
     d = dome.vectors
     btf = material_btf(model, age, dome, dome)  # (3, H, W, V, L)
@@ -59,7 +62,9 @@ def measure(model, age: float, resolution: int, seed: int, columns: int = 1500, 
     rng = np.random.default_rng(seed + 1000)
     chosen = np.sort(rng.choice(n, texels, replace=False)) if 0 < texels < n else np.arange(n)
     data, n = data[:, chosen], len(chosen)
-    cols = rng.choice(len(d) ** 2, columns, replace=False)
+    cols = rng.choice(len(d) ** 2, columns, replace=False)  # drawn either way: the novel pairs stay the same
+    if package_columns:
+        cols = fit_columns(d, d, columns)
     vi, li = cols // len(d), cols % len(d)
     t0 = time.perf_counter()
     fit = fit_principled(data[:, :, vi, li].transpose(1, 2, 0), d[vi], d[li], iterations=iterations)
