@@ -39,6 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 
 from tvbtf.quality.holdout import holdout  # noqa: E402
+from tvbtf.simulation.materials import LOBE_SHAPES, default_lobes  # noqa: E402
 
 MATERIALS = ("rust", "carpaint")
 STEP_COUNTS = (3, 4, 5)
@@ -57,24 +58,25 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def synth_package(cache: Path, material: str, seed: int, steps: int, resolution: int) -> Path:
+def synth_package(cache: Path, material: str, seed: int, steps: int, resolution: int, lobes: str) -> Path:
     from tvbtf.common.directions import dome_subset
     from tvbtf.package.io import write_package
     from tvbtf.simulation.materials import make_material, material_ages
     from tvbtf.simulation.synth import synth_content
 
-    out = cache / f"synth-{material}-r{resolution}-s{seed}-n{steps}" / "package.tvbtf"
+    out = cache / f"synth-{material}-{lobes}-r{resolution}-s{seed}-n{steps}" / "package.tvbtf"
     if not out.exists():
         ages = material_ages(material, steps)
         d = dome_subset("tiny")
-        content = synth_content(make_material(material, resolution, seed=seed, ages=ages), ages, d, d, COMPONENTS)
+        content = synth_content(make_material(material, resolution, seed=seed, ages=ages, lobes=lobes), ages, d, d,
+                                COMPONENTS)
         out.parent.mkdir(parents=True, exist_ok=True)
         write_package(out, content)
     return out
 
 
-def processed_package(cache: Path, material: str, seed: int, steps: int, cached_only: bool) -> Path | None:
-    case = cache / f"processed-{material}-s{seed}-n{steps}"
+def processed_package(cache: Path, material: str, seed: int, steps: int, lobes: str, cached_only: bool) -> Path | None:
+    case = cache / f"processed-{material}-{lobes}-s{seed}-n{steps}"
     out = case / "package.tvbtf"
     if out.exists() or cached_only:
         return out if out.exists() else None
@@ -84,7 +86,7 @@ def processed_package(cache: Path, material: str, seed: int, steps: int, cached_
     tvbtf = [sys.executable, "-m", "tvbtf.cli"]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent / "backend"))
     for command in (["simulate", str(footage), "--material", material, "--dome", "tiny", "--resolution",
-                     str(RESOLUTION), "--steps", str(steps), "--seed", str(seed)],
+                     str(RESOLUTION), "--steps", str(steps), "--seed", str(seed), "--lobes", lobes],
                     ["process", str(footage), str(out), "--resolution", str(RESOLUTION), "--components",
                      str(COMPONENTS)]):
         proc = subprocess.run(tvbtf + command, env=env, capture_output=True, text=True)
@@ -131,6 +133,9 @@ def main() -> None:
     ap.add_argument("--kinds", default="synth,processed")
     ap.add_argument("--cache", type=Path, default=None, help="package cache (default: a temporary folder)")
     ap.add_argument("--cached-only", action="store_true", help="skip processed packages not in the cache")
+    ap.add_argument("--lobes", default=None, choices=LOBE_SHAPES,
+                    help="rust's steel and car paint's flakes (default: the simulator's, beckmann; issue 22's "
+                         "validation set was run on ggx)")
     args = ap.parse_args()
     seeds, kinds = parse_seeds(args.seeds), args.kinds.split(",")
     step_counts = [int(s) for s in args.steps.split(",")]
@@ -149,14 +154,16 @@ def main() -> None:
         for seed in seeds:
             for material in materials:
                 for steps in step_counts:
+                    lobes = args.lobes or default_lobes(material)
                     if kind == "synth":
-                        package = synth_package(cache, material, seed, steps, resolution)
+                        package = synth_package(cache, material, seed, steps, resolution, lobes)
                     else:
-                        package = processed_package(cache, material, seed, steps, args.cached_only)
+                        package = processed_package(cache, material, seed, steps, lobes, args.cached_only)
                     if package is None:
                         continue
                     for row in holdouts(package, steps):
-                        cases.append({"kind": kind, "material": material, "seed": seed, "steps": steps, **row})
+                        cases.append({"kind": kind, "material": material, "lobes": lobes, "seed": seed, "steps": steps,
+                                      **row})
                         if not args.json:
                             print(f"{kind:9s} {material:8s} seed {seed:2d} {steps} steps hold-out {row['holdout']}: "
                                   f"linear {row['linear']['psnr_db']:6.2f} dB / {row['linear']['ssim']:.3f}  "

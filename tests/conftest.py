@@ -90,11 +90,14 @@ def micro_footage(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def sim_footage(tmp_path_factory) -> Path:
     """A tiny simulated dome: rust, 3 aging steps, 16 x 16 texels, 4 exposures, DNG raws; the
-    sample stays where it is in its holder (the registration must not invent motion)."""
+    sample stays where it is in its holder (the registration must not invent motion). GGX
+    steel, not the simulator's default Beckmann: the rectified images' accuracy (a PSNR per image,
+    against that image's own peak) needs signal in every image, and a Beckmann steel's tail is
+    black far from its mirror direction, so that bare steel's images measure the noise alone."""
     from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path_factory.mktemp("sim") / "footage"
-    simulate(out, SimConfig(material="rust", dome="tiny", steps=3, resolution=16, seed=0,
+    simulate(out, SimConfig(material="rust", lobes="ggx", dome="tiny", steps=3, resolution=16, seed=0,
                             sample_shift_mm=0.0, sample_rotation_deg=0.0))
     return out
 

@@ -128,3 +128,17 @@ def test_lobe_shapes_are_a_choice_of_rust_and_car_paint_only():
         make_material("lambert", 4, lobes="beckmann")
     with pytest.raises(ValueError, match="unknown lobe shape"):
         make_material("rust", 4, lobes="phong")
+
+
+def test_the_default_lobes_are_outside_the_fits_model():
+    """Issue 19: rust's steel and car paint's flakes are Beckmann unless GGX is asked for, and
+    footage records the lobes it was made with (the other materials have no choice)."""
+    from tvbtf.simulation.simulate import SimConfig
+
+    for name in ("rust", "carpaint"):
+        assert make_material(name, 4).lobes == "beckmann" == make_material(name, 4, lobes=None).lobes
+        assert make_material(name, 4, lobes="ggx").lobes == "ggx"
+        assert SimConfig(material=name).lobes == "beckmann"
+        assert SimConfig(material=name, lobes="ggx").lobes == "ggx"
+    for name in ("lambert", "ggx"):
+        assert make_material(name, 4).lobes == "ggx" == SimConfig(material=name).lobes

@@ -115,7 +115,7 @@ def test_the_fit_recovers_the_simulators_bare_steel():
     from tvbtf.simulation.materials import make_material
     from tvbtf.simulation.synth import material_btf
 
-    rust = make_material("rust", 8, seed=11, ages=(0.0, 35.0, 70.0))
+    rust = make_material("rust", 8, seed=11, ages=(0.0, 35.0, 70.0), lobes="ggx")  # not the default Beckmann
     full = dome_subset("full")
     btf = material_btf(rust, 0.0, full, full)  # (3, H, W, V, L)
     rng = np.random.default_rng(0)

@@ -191,8 +191,9 @@ def test_a_bggr_dome_calibrates_and_rectifies_like_an_rggb_one(tmp_path):
     from tvbtf.simulation.simulate import SimConfig, simulate
 
     out = tmp_path / "footage"
-    simulate(out, SimConfig(material="rust", dome="tiny", steps=1, resolution=16, exposures=4, seed=0, cfa="BGGR",
-                            sample_shift_mm=0.0, sample_rotation_deg=0.0))
+    # GGX steel as in conftest's processed footage, whose bounds these are (its docstring says why)
+    simulate(out, SimConfig(material="rust", lobes="ggx", dome="tiny", steps=1, resolution=16, exposures=4, seed=0,
+                            cfa="BGGR", sample_shift_mm=0.0, sample_rotation_deg=0.0))
     assert load_footage(out).sensor.cfa == "BGGR"
     cal = calibrate(out)
     import acquisition_bounds as bounds

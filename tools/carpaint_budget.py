@@ -50,7 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from principled_novel import measure  # noqa: E402
-from tvbtf.simulation.materials import make_material, material_ages  # noqa: E402
+from tvbtf.simulation.materials import LOBE_SHAPES, make_material, material_ages  # noqa: E402
 
 VARIANTS = ("model", "flat_flakes", "no_flakes", "no_coat", "no_flakes_no_coat")
 COATS = ("principled", "schlick_add", "schlick_view", "schlick_exact")
@@ -142,6 +142,8 @@ def main() -> None:
     ap.add_argument("--steps", default="0,2", help="of the material's three default steps (0, 50, 100 washes)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--coat", default="principled", choices=COATS, help="the fit's coat (see above)")
+    ap.add_argument("--lobes", default=None, choices=LOBE_SHAPES, help="the flakes' (default beckmann, the "
+                                                                       "simulator's; stop 34's budget was ggx)")
     ap.add_argument("--resolution", type=int, default=8)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -153,7 +155,8 @@ def main() -> None:
     for seed in map(int, args.seeds.split(",")):
         for step in map(int, args.steps.split(",")):
             for variant in args.variants.split(","):
-                model = AlteredCarPaint(make_material("carpaint", args.resolution, seed=seed, ages=ages), variant)
+                model = AlteredCarPaint(make_material("carpaint", args.resolution, seed=seed, ages=ages,
+                                                      lobes=args.lobes), variant)
                 with swapped_coat(args.coat):
                     r = {"seed": seed, "variant": variant, "coat": args.coat,
                          **measure(model, ages[step], args.resolution, seed)}

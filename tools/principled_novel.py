@@ -33,7 +33,7 @@ from tvbtf.format.interp import SphericalInterpolator  # noqa: E402
 from tvbtf.shading.fit import EPS_SHARE, fit_principled  # noqa: E402
 from tvbtf.shading.layer import fit_columns  # noqa: E402
 from tvbtf.shading.principled import Principled, evaluate  # noqa: E402
-from tvbtf.simulation.materials import make_material, material_ages, reflectance  # noqa: E402
+from tvbtf.simulation.materials import LOBE_SHAPES, make_material, material_ages, reflectance  # noqa: E402
 from tvbtf.simulation.synth import material_btf  # noqa: E402
 
 MAX_THETA = 75.0
@@ -124,14 +124,18 @@ def main() -> None:
     ap.add_argument("--texels", type=int, default=0, help="a random subset of this many texels (0: all)")
     ap.add_argument("--novel", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=40)
+    ap.add_argument("--lobes", default=None, choices=LOBE_SHAPES, help="of rust and car paint (default: beckmann, "
+                                                                       "the simulator's; the docs' first tables are ggx)")
+    ap.add_argument("--package-columns", action="store_true", help="fit on the columns a package's fit sees")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
     ages = material_ages(args.material, 3)
     age = ages[args.step]
-    model = make_material(args.material, args.resolution, seed=args.seed, ages=ages)
+    model = make_material(args.material, args.resolution, seed=args.seed, ages=ages, lobes=args.lobes)
     report = {"material": args.material, "seed": args.seed, **measure(
-        model, age, args.resolution, args.seed, args.columns, args.texels, args.novel, args.iterations)}
+        model, age, args.resolution, args.seed, args.columns, args.texels, args.novel, args.iterations,
+        package_columns=args.package_columns)}
     n, fit_s, residual_share = report["texels"], report["fit_s"], report["residual_energy_share"]
     if args.json:
         print(json.dumps(report, indent=1))

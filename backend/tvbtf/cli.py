@@ -202,11 +202,12 @@ def convert(
     _console().print(f"wrote {out}")
 
 
-def _material_with_lobes(material: str, lobes: str, resolution: int, **params):
-    """make_material with --lobes checked (an unknown shape, or one given to lambert / ggx)."""
+def _material_with_lobes(material: str, lobes: str | None, resolution: int, **params):
+    """make_material with --lobes checked (an unknown shape, or one given to lambert / ggx); None
+    is the material's default."""
     from .simulation.materials import LOBE_SHAPES, make_material
 
-    if lobes not in LOBE_SHAPES:
+    if lobes is not None and lobes not in LOBE_SHAPES:
         raise TvbtfError("--lobes", f"{lobes!r} is not one of {', '.join(LOBE_SHAPES)}")
     try:
         return make_material(material, resolution, lobes=lobes, **params)
@@ -227,8 +228,9 @@ def synth(
     roughness: float = typer.Option(0.3, min=0.001, max=1.0, help="GGX roughness (alpha) of ggx."),
     size_mm: float = typer.Option(50.0, min=0.1, help="Physical size of the sample in mm."),
     seed: int = typer.Option(0, help="Random seed of the material's texture and aging."),
-    lobes: str = typer.Option("ggx", help="Distribution of rust's steel and car paint's flakes: ggx (what the "
-                                         "Principled BSDF is) or beckmann (outside it: the fit leaves a residual)."),
+    lobes: Optional[str] = typer.Option(None, help="Distribution of rust's steel and car paint's flakes: beckmann "
+                                                   "(their default: outside the Principled BSDF, the fit leaves a "
+                                                   "residual) or ggx (what the Principled BSDF is)."),
     analytic: bool = typer.Option(False, "--analytic", help="Fit a Principled BSDF per texel and step and "
                                                             "compress the residual (format version 4)."),
     fit_columns: int = typer.Option(2000, min=20, help="With --analytic: (view, light) pairs the fit sees "
@@ -292,8 +294,9 @@ def simulate(
     raw: str = typer.Option("dng", help="Raw file type: dng (Bayer, 16-bit), png, tiff (16-bit mosaic) or exr."),
     cfa: str = typer.Option("RGGB", help="The sensor's Bayer pattern: RGGB, BGGR, GRBG or GBRG."),
     seed: int = typer.Option(0, help="Random seed: same seed and options give the same bytes."),
-    lobes: str = typer.Option("ggx", help="Distribution of rust's steel and car paint's flakes: ggx or beckmann "
-                                         "(outside the Principled BSDF the fit stage uses)."),
+    lobes: Optional[str] = typer.Option(None, help="Distribution of rust's steel and car paint's flakes: beckmann "
+                                                   "(their default: outside the Principled BSDF the fit stage uses) "
+                                                   "or ggx."),
     image_size: Optional[str] = typer.Option(None, help="Camera image WIDTHxHEIGHT (default: max(320, 6R) x 3/4 of it)."),
     holder_shift: float = typer.Option(0.5, min=0.0, help="Holder placement error between steps, mm (standard deviation)."),
     holder_rotation: float = typer.Option(0.5, min=0.0, help="Holder rotation error between steps, degrees."),

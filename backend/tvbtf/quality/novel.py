@@ -59,7 +59,7 @@ def reference_material(reference: str, manifest):
             raise TvbtfError("--reference", f"{reference!r} is not model:NAME:SEED[:LOBES] with NAME one of "
                                             f"{', '.join(MATERIALS)} and LOBES one of {', '.join(LOBE_SHAPES)}")
         name, seed, resolution = parts[1], int(parts[2]), manifest.width
-        lobes = parts[3] if len(parts) == 4 else "ggx"
+        lobes = parts[3] if len(parts) == 4 else None  # the material's default
     else:
         path = Path(reference) / "ground_truth" / "truth.json"
         if not path.is_file():

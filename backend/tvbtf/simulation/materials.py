@@ -24,6 +24,10 @@ MATERIALS = ("lambert", "ggx", "rust", "carpaint")
 # Microfacet distributions of the rust's steel and the car paint's flakes. "beckmann" puts them
 # outside what the Principled BSDF (GGX) can express, so the fitted layer leaves a residual.
 LOBE_SHAPES = ("ggx", "beckmann")
+# Rust's steel and car paint's flakes are Beckmann unless asked otherwise: GGX with Schlick Fresnel is
+# what the Principled BSDF's metal layer is, so a fit to GGX lobes would be near exact only because the
+# simulator and the fit share that model (issue 19); Beckmann's shape is outside it
+DEFAULT_LOBES = "beckmann"
 
 
 @dataclass
@@ -287,7 +291,7 @@ class Rust(Material):
     STEEL_F0 = (0.56, 0.57, 0.58)
     RUST_ALBEDO = (0.40, 0.16, 0.055)
 
-    def __init__(self, resolution=64, size_mm=50.0, seed=0, nuclei=28, ages=None, lobes="ggx", **_):
+    def __init__(self, resolution=64, size_mm=50.0, seed=0, nuclei=28, ages=None, lobes=DEFAULT_LOBES, **_):
         super().__init__(resolution, size_mm, seed, lobes)
         rng = np.random.default_rng([seed, 1])
         r = self.resolution
@@ -352,7 +356,7 @@ class CarPaint(Material):
     SCRATCHES_PER_STEP = 7
     WEATHER_WASHES = 25.0  # time constant of a groove's marring (1 - exp(-washes since / it))
 
-    def __init__(self, resolution=64, size_mm=50.0, seed=0, ages=None, lobes="ggx", **_):
+    def __init__(self, resolution=64, size_mm=50.0, seed=0, ages=None, lobes=DEFAULT_LOBES, **_):
         super().__init__(resolution, size_mm, seed, lobes)
         rng = np.random.default_rng([seed, 2])
         r = self.resolution
@@ -430,10 +434,18 @@ def material_ages(name: str, steps: int | None = None) -> tuple[float, ...]:
     return tuple(float(a) for a in np.round(np.linspace(0.0, end, steps), 6))
 
 
+def default_lobes(name: str) -> str:
+    """The lobe shape a material gets when none is asked for (DEFAULT_LOBES where it has a choice)."""
+    return DEFAULT_LOBES if name in ("rust", "carpaint") else "ggx"
+
+
 def make_material(name: str, resolution: int = 64, seed: int = 0, size_mm: float = 50.0, **params) -> Material:
+    """params as the material's class takes them; lobes None (or left out) is default_lobes(name)."""
     classes = {"lambert": Lambert, "ggx": GGX, "rust": Rust, "carpaint": CarPaint}
     if name not in classes:
         raise ValueError(f"unknown material {name!r}; choose one of {', '.join(classes)}")
-    if params.get("lobes", "ggx") != "ggx" and name not in ("rust", "carpaint"):
+    if params.get("lobes") is None:
+        params["lobes"] = default_lobes(name)
+    if params["lobes"] != "ggx" and name not in ("rust", "carpaint"):
         raise ValueError(f"lobe shapes are a choice of rust and carpaint, not of {name!r}")
     return classes[name](resolution=resolution, size_mm=size_mm, seed=seed, **params)

@@ -42,7 +42,7 @@ from ..format.errors import TvbtfError
 from ..acquisition.geometry import camera_centre, intersect_plane, intrinsics, look_at, pixel_rays, project, rotation_about, \
     small_rotation
 from ..acquisition.holder import HolderScene
-from .materials import make_material, material_ages, reflectance, shadow_map
+from .materials import default_lobes, make_material, material_ages, reflectance, shadow_map
 from ..common.parallel import run_tasks, worker_count
 
 TRUTH_DIR = "ground_truth"
@@ -76,7 +76,7 @@ class SimConfig:
     """Options of `tvbtf simulate` (see its --help)."""
 
     material: str = "rust"
-    lobes: str = "ggx"  # the steel's and flakes' distribution (materials.LOBE_SHAPES)
+    lobes: str | None = None  # the steel's and flakes' distribution (materials.LOBE_SHAPES); None: the material's default
     dome: str = "tiny"
     steps: int | None = None
     resolution: int = 32
@@ -115,6 +115,11 @@ class SimConfig:
     def without_effects(self, keep: tuple[str, ...] = ()) -> "SimConfig":
         """This configuration with every effect the pipeline does not share turned off, except `keep`."""
         return replace(self, **{k: v for k, v in EFFECTS_OFF.items() if k not in keep})
+
+    def __post_init__(self):
+        # recorded resolved, so truth.json names the lobes the footage was made with
+        if self.lobes is None:
+            self.lobes = default_lobes(self.material)
 
     def image_size(self) -> tuple[int, int]:
         w = self.image_width or max(320, 6 * self.resolution)
