@@ -794,6 +794,12 @@ def fidelity(engine: str, workdir: Path) -> dict:
     t0 = time.perf_counter()
     lam = lambert_check(workdir, engine)
     lam_world = lambert_check(workdir, engine, world=0.5)
+    # the analytic layer (format version 4) and its residual against the decoder, before the
+    # decoder check: on the OSL path a layered material rendered after the BTF-only one in the
+    # same process rendered a band of rows thousands of times too bright in some runs (cause not
+    # found; docs/blender.md, "Known problems"); alone, or first, it never did in 20 runs.
+    # EEVEE's Principled BSDF is not Cycles' (docs/principled.md)
+    analytic = analytic_check(workdir, engine) if engine in ("cycles", "osl") else None
     dec = decoder_check(workdir, engine)
     report = {"engine": engine, "lambert_rel_err": max(lam["lambert_rel_err"], lam_world["lambert_rel_err"]),
               "decoder_rel_rmse": dec["decoder_rel_rmse"], "lambert": lam, "lambert_world": lam_world,
@@ -805,10 +811,8 @@ def fidelity(engine: str, workdir: Path) -> dict:
 
         report["principled"] = principled_check(workdir, engine)
         report["principled_rel_rmse"] = report["principled"]["principled_rel_rmse"]
-        # the analytic layer (format version 4) and its residual against the decoder; EEVEE's
-        # Principled BSDF is not Cycles' (docs/principled.md)
-        report["analytic"] = analytic_check(workdir, engine)
-        report["analytic_rel_rmse"] = report["analytic"]["analytic_rel_rmse"]
+        report["analytic"] = analytic
+        report["analytic_rel_rmse"] = analytic["analytic_rel_rmse"]
     if engine == "cycles":
         # under an HDRI and no lamps, against the material model's Monte Carlo integral there
         report["environment"] = environment_check(workdir, engine)
