@@ -797,7 +797,7 @@ def fidelity(engine: str, workdir: Path) -> dict:
     # the analytic layer (format version 4) and its residual against the decoder, before the
     # decoder check: on the OSL path a layered material rendered after the BTF-only one in the
     # same process rendered a band of rows thousands of times too bright in some runs (cause not
-    # found; docs/blender.md, "Known problems"); alone, or first, it never did in 20 runs.
+    # found; docs/blender.md, "Known limits"); alone, or first, it never did in 20 runs.
     # EEVEE's Principled BSDF is not Cycles' (docs/principled.md)
     analytic = analytic_check(workdir, engine) if engine in ("cycles", "osl") else None
     dec = decoder_check(workdir, engine)
