@@ -50,15 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from principled_novel import measure  # noqa: E402
-from tvbtf.simulation.materials import LOBE_SHAPES, make_material, material_ages  # noqa: E402
+from tvbtf.simulation.materials import LOBE_SHAPES, SurfaceState, _schlick, make_material, material_ages  # noqa: E402
 
 VARIANTS = ("model", "flat_flakes", "no_flakes", "no_coat", "no_flakes_no_coat")
 COATS = ("principled", "schlick_add", "schlick_view", "schlick_exact")
-COAT_F0 = 0.04  # the simulator's (materials.SurfaceState.coat_f0)
-
-
-def _schlick_np(cos):
-    return COAT_F0 + (1 - COAT_F0) * (1 - np.clip(cos, 0, 1)) ** 5
+COAT_F0 = SurfaceState.coat_f0  # the simulator's coat (0.04)
 
 
 def _dimming(coat: str, w, view_z, light_z, schlick):
@@ -75,14 +71,13 @@ def swapped_coat(coat: str):
     """principled_novel's numpy evaluation and the fit's torch model with the coat swapped (see
     --coat); restored on leaving."""
     import principled_novel
-    from tvbtf.shading import fit as fit_module
     from tvbtf.shading import principled as ref
-    from tvbtf.shading import principled_torch as pt
+    from tvbtf.shading import principled_torch as pt  # the fit's model calls pt.evaluate
 
     if coat == "principled":
         yield
         return
-    evaluate_np, evaluate_torch = principled_novel.evaluate, fit_module.principled_torch.evaluate
+    evaluate_np, evaluate_torch = principled_novel.evaluate, pt.evaluate
 
     def numpy_layer(p, view, light):
         a = p.arrays()
@@ -92,7 +87,7 @@ def swapped_coat(coat: str):
         ca = np.clip(a["coat_roughness"], 0, 1) ** 2
         lobe = ref.ggx_reflection(view, light, ca, ca, lambda c: ref.fresnel_f82_tint(c, np.full(3, COAT_F0), np.ones(3)))
         base = ref.evaluate(replace(p, coat_weight=0.0), view, light)
-        return base * _dimming(coat, w, view[..., 2:3], light[..., 2:3], _schlick_np) + w * lobe
+        return base * _dimming(coat, w, view[..., 2:3], light[..., 2:3], lambda c: _schlick(COAT_F0, c)) + w * lobe
 
     def torch_layer(view, light, base_color, coat_weight, coat_roughness, **inputs):
         as_t = lambda x: torch.as_tensor(x, dtype=view.dtype, device=view.device)  # noqa: E731
@@ -103,11 +98,11 @@ def swapped_coat(coat: str):
         schlick = lambda c: COAT_F0 + (1 - COAT_F0) * (1 - c.clamp(0, 1)) ** 5  # noqa: E731
         return base * _dimming(coat, w, view[..., 2:3], light[..., 2:3], schlick) + w * lobe
 
-    principled_novel.evaluate, fit_module.principled_torch.evaluate = numpy_layer, torch_layer
+    principled_novel.evaluate, pt.evaluate = numpy_layer, torch_layer
     try:
         yield
     finally:
-        principled_novel.evaluate, fit_module.principled_torch.evaluate = evaluate_np, evaluate_torch
+        principled_novel.evaluate, pt.evaluate = evaluate_np, evaluate_torch
 
 
 class AlteredCarPaint:

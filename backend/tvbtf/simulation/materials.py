@@ -28,6 +28,7 @@ LOBE_SHAPES = ("ggx", "beckmann")
 # what the Principled BSDF's metal layer is, so a fit to GGX lobes would be near exact only because the
 # simulator and the fit share that model (issue 19); Beckmann's shape is outside it
 DEFAULT_LOBES = "beckmann"
+WITH_LOBE_CHOICE = ("rust", "carpaint")  # the materials whose lobes LOBE_SHAPES chooses
 
 
 @dataclass
@@ -436,7 +437,7 @@ def material_ages(name: str, steps: int | None = None) -> tuple[float, ...]:
 
 def default_lobes(name: str) -> str:
     """The lobe shape a material gets when none is asked for (DEFAULT_LOBES where it has a choice)."""
-    return DEFAULT_LOBES if name in ("rust", "carpaint") else "ggx"
+    return DEFAULT_LOBES if name in WITH_LOBE_CHOICE else "ggx"
 
 
 def make_material(name: str, resolution: int = 64, seed: int = 0, size_mm: float = 50.0, **params) -> Material:
@@ -446,6 +447,6 @@ def make_material(name: str, resolution: int = 64, seed: int = 0, size_mm: float
         raise ValueError(f"unknown material {name!r}; choose one of {', '.join(classes)}")
     if params.get("lobes") is None:
         params["lobes"] = default_lobes(name)
-    if params["lobes"] != "ggx" and name not in ("rust", "carpaint"):
+    if params["lobes"] != "ggx" and name not in WITH_LOBE_CHOICE:
         raise ValueError(f"lobe shapes are a choice of rust and carpaint, not of {name!r}")
     return classes[name](resolution=resolution, size_mm=size_mm, seed=seed, **params)
