@@ -6,7 +6,8 @@ compilation), the second, and the per-sample cost, the difference between a rend
 samples and one at the samples, per sample. Every render syncs the scene and compiles its
 shaders again, which dominates at this bench's sizes and not in a production frame, so the
 per-sample ratio is the cost of shading. Also a layered package (format version 4; on the
-OSL path not with --quick): the same factors as the residual under an analytic layer of random inputs (render
+OSL path not with --quick; with each coat, the Schlick one on the node path only): the same factors as the
+residual under an analytic layer of random inputs (render
 cost does not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8), once
 whole and at Detail 0 (the layer alone, issue 19's "analytic only"), between two steps and at a
 measured age. EEVEE: first and second render and the per-sample cost vs components. All in one
@@ -58,6 +59,11 @@ def main() -> None:
     content.analytic = [random_maps(32, 32, rng) for _ in content.steps]
     layered_pkg = work / "rust-layered.tvbtf"
     write_package(layered_pkg, content, overwrite=True)
+    from tvbtf.format.schema import SCHLICK_COAT_MODEL
+
+    content.analytic_model = SCHLICK_COAT_MODEL  # the same maps read as the Schlick-coat model
+    schlick_pkg = work / "rust-layered-schlick.tvbtf"
+    write_package(schlick_pkg, content, overwrite=True)
     size = (96, 96) if args.quick else (192, 192)
     samples = 4 if args.quick else 16
     configs = [(4, 1), (8, 4)] if args.quick else [(2, 1), (4, 1), (8, 1), (16, 1), (4, 4), (8, 4), (16, 4)]
@@ -124,8 +130,12 @@ def main() -> None:
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
                     "principled_per_sample_s": base_per, "btf_per_sample_s": btf_per, "ratio_per_sample": btf_per / base_per,
                     "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
-                if engine == "cycles" or not args.quick:  # --quick: the node path's layer only (< 1 min)
-                    layered = import_package(layered_pkg, comps, lights, engine)
+                # --quick: the node path's layer only (< 1 min); the Schlick coat (a second Principled
+                # BSDF per step) on the node path only
+                for prefix, path in (("", layered_pkg), ("schlick_", schlick_pkg)):
+                    if not (engine == "cycles" or (not args.quick and not prefix)):
+                        continue
+                    layered = import_package(path, comps, lights, engine)
                     layered["tvbtf_age"] = 5.0
                     _assign(sphere, layered)
                     group = layered.node_tree.nodes["TV-BTF"]
@@ -134,11 +144,11 @@ def main() -> None:
                     alone, alone_per = timed(scene)
                     layered["tvbtf_age"] = 10.0  # a measured age: Cycles folds the other step away
                     _, measured_per = timed(scene)
-                    row.update(layered_s=whole, layered_ratio_second=whole[1] / base[1], analytic_only_s=alone,
-                               analytic_only_ratio_second=alone[1] / base[1],
-                               layered_ratio_per_sample=whole_per / base_per,
-                               analytic_only_ratio_per_sample=alone_per / base_per,
-                               analytic_only_measured_age_ratio_per_sample=measured_per / base_per)
+                    row.update({f"{prefix}layered_s": whole, f"{prefix}layered_ratio_second": whole[1] / base[1],
+                                f"{prefix}analytic_only_s": alone, f"{prefix}analytic_only_ratio_second": alone[1] / base[1],
+                                f"{prefix}layered_ratio_per_sample": whole_per / base_per,
+                                f"{prefix}analytic_only_ratio_per_sample": alone_per / base_per,
+                                f"{prefix}analytic_only_measured_age_ratio_per_sample": measured_per / base_per})
                 results["cycles"].append(row)
         if args.eevee:
             for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
@@ -163,7 +173,11 @@ def main() -> None:
                   f"{r['ratio_second']:.2f} second; {r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s"
                   + (f"; per sample: layered / Principled = {r['layered_ratio_per_sample']:.2f}, analytic only (Detail 0) "
                      f"{r['analytic_only_ratio_per_sample']:.2f} between steps, "
-                     f"{r['analytic_only_measured_age_ratio_per_sample']:.2f} at a measured age" if "layered_s" in r else ""))
+                     f"{r['analytic_only_measured_age_ratio_per_sample']:.2f} at a measured age" if "layered_s" in r else "")
+                  + (f"; Schlick coat: layered {r['schlick_layered_ratio_per_sample']:.2f}, analytic only "
+                     f"{r['schlick_analytic_only_ratio_per_sample']:.2f} between steps, "
+                     f"{r['schlick_analytic_only_measured_age_ratio_per_sample']:.2f} at a measured age"
+                     if "schlick_layered_s" in r else ""))
         for r in results["eevee"]:
             print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
                   f"(Principled {r['principled_s'][1]:.2f} s); per sample {1e3 * r['per_sample_s']:.1f} ms "

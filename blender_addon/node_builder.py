@@ -24,6 +24,8 @@ import os
 
 import bpy
 
+from .tvbtf_format.schema import ANALYTIC_MODEL, SCHLICK_COAT_F0, SCHLICK_COAT_MODEL
+
 GROUP_PREFIX = "TV-BTF "
 
 
@@ -258,11 +260,42 @@ def _warp_weight(g: Graph, image, layout, u, v, band_y, t, warped, sharpness):
     return g.math("MULTIPLY_ADD", warped, g.math("SUBTRACT", ramp, t), t)
 
 
-def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N):
+def _principled(g: Graph, T, N, inputs: dict, constants=()):
+    """A Principled BSDF in the configuration the layer is fitted in (docs/principled.md)."""
+    bsdf = g.node("ShaderNodeBsdfPrincipled", distribution="GGX")
+    for socket, value in (("IOR", 1.5), ("Coat IOR", 1.5), ("Diffuse Roughness", 0.0), ("Alpha", 1.0),
+                          ("Subsurface Weight", 0.0), ("Transmission Weight", 0.0), ("Sheen Weight", 0.0),
+                          ("Emission Strength", 0.0), ("Thin Film Thickness", 0.0), ("Coat Weight", 0.0),
+                          *constants):
+        bsdf.inputs[socket].default_value = value
+    for socket in ("Specular Tint", "Coat Tint"):
+        bsdf.inputs[socket].default_value = (1.0, 1.0, 1.0, 1.0)
+    for socket, src in (*inputs.items(), ("Tangent", T), ("Normal", N), ("Coat Normal", N)):
+        g.link(src, bsdf.inputs[socket])
+    return bsdf.outputs[0]
+
+
+def _scaled(g: Graph, shader, scale):
+    """shader x scale (in [0, 1]): a Mix Shader whose second input is left empty."""
+    mix = g.node("ShaderNodeMixShader")
+    g.link(g.math("SUBTRACT", 1.0, scale), mix.inputs[0])
+    g.link(shader, mix.inputs[1])
+    return mix.outputs[0]
+
+
+def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, cos_view):
     """The analytic layer (format version 4): per step a Principled BSDF (GGX, reflection only,
     docs/principled.md) of the inputs read bilinearly at uv from the step's analytic blocks,
-    the two steps mixed by the later one's weight; the decoder's tvbtf.shading.layer."""
+    the two steps mixed by the later one's weight; the decoder's tvbtf.shading.layer.
+
+    The Schlick-coat model (SCHLICK_COAT_MODEL) has the BSDF's coat off, dims it by
+    1 - w F(cos_view) and adds w times a second, metallic Principled BSDF of Base Color 0.04 and
+    white Specular Tint (its F82-tint Fresnel is then Schlick's), w = Coat Weight."""
     W, H = layout["resolution"]
+    schlick = layout.get("analytic_model", ANALYTIC_MODEL) == SCHLICK_COAT_MODEL
+    if schlick:  # F(cos view) = 0.04 + 0.96 (1 - cos)^5
+        fresnel = g.math("MULTIPLY_ADD", g.math("POWER", g.math("SUBTRACT", 1.0, cos_view, clamp=True), 5.0),
+                         1.0 - SCHLICK_COAT_F0, SCHLICK_COAT_F0)
     bsdfs = []
     for k_step in range(2):
         texels = []
@@ -274,19 +307,16 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N):
         (base, metallic), (rest, rotation), (coat, _) = texels
         roughness, level, anisotropic = g.separate(rest)
         coat_weight, coat_roughness, _ = g.separate(coat)
-        bsdf = g.node("ShaderNodeBsdfPrincipled", distribution="GGX")
-        for socket, value in (("IOR", 1.5), ("Coat IOR", 1.5), ("Diffuse Roughness", 0.0), ("Alpha", 1.0),
-                              ("Subsurface Weight", 0.0), ("Transmission Weight", 0.0), ("Sheen Weight", 0.0),
-                              ("Emission Strength", 0.0), ("Thin Film Thickness", 0.0)):
-            bsdf.inputs[socket].default_value = value
-        for socket in ("Specular Tint", "Coat Tint"):
-            bsdf.inputs[socket].default_value = (1.0, 1.0, 1.0, 1.0)
-        for socket, src in (("Base Color", base), ("Metallic", metallic), ("Roughness", roughness),
-                            ("Specular IOR Level", level), ("Anisotropic", anisotropic),
-                            ("Anisotropic Rotation", rotation), ("Coat Weight", coat_weight),
-                            ("Coat Roughness", coat_roughness), ("Tangent", T), ("Normal", N), ("Coat Normal", N)):
-            g.link(src, bsdf.inputs[socket])
-        bsdfs.append(bsdf.outputs[0])
+        inputs = {"Base Color": base, "Metallic": metallic, "Roughness": roughness, "Specular IOR Level": level,
+                  "Anisotropic": anisotropic, "Anisotropic Rotation": rotation}
+        if not schlick:
+            bsdfs.append(_principled(g, T, N, {**inputs, "Coat Weight": coat_weight, "Coat Roughness": coat_roughness}))
+            continue
+        below = _scaled(g, _principled(g, T, N, inputs), g.math("SUBTRACT", 1.0, g.math("MULTIPLY", coat_weight, fresnel)))
+        lobe = _principled(g, T, N, {"Roughness": coat_roughness},
+                           (("Metallic", 1.0), ("Anisotropic", 0.0),
+                            ("Base Color", (SCHLICK_COAT_F0, SCHLICK_COAT_F0, SCHLICK_COAT_F0, 1.0))))
+        bsdfs.append(_add_shader(g, below, _scaled(g, lobe, coat_weight)))
     mix = g.node("ShaderNodeMixShader")
     g.link(later, mix.inputs[0])
     g.link(bsdfs[0], mix.inputs[1])
@@ -370,7 +400,7 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     along = g.dot(T0, N)
     T = g.normalize(g.vmath("SUBTRACT", T0, g.vmath("MULTIPLY", N, g.combine(along, along, along))))
     B = g.vmath("CROSS_PRODUCT", N, T)
-    view, _ = _to_tangent(g, geo.outputs["Incoming"], T, B, N)
+    view, cos_view = _to_tangent(g, geo.outputs["Incoming"], T, B, N)
     u, v, _ = g.separate(gin.outputs["Vector"])
     u, v = g.math("FRACT", u), g.math("FRACT", v)
 
@@ -418,7 +448,7 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         g.link(step_weight[k_step], scaled.node.inputs["Scale"])
         albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
     if layered:
-        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N)
+        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N, cos_view)
         g.link(total, gout.inputs["Layer"])
         residual_on = g.math("MINIMUM", g.math("MAXIMUM", detail, 0.0), 1.0)
     else:

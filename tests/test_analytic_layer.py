@@ -12,10 +12,11 @@ import pytest
 from tvbtf.cli import main
 from tvbtf.common.directions import dome_subset
 from tvbtf.format.errors import PackageError
+from tvbtf.format.schema import ANALYTIC_MODEL, ANALYTIC_MODELS, SCHLICK_COAT_MODEL
 from tvbtf.package.decode import Decoder
 from tvbtf.package.io import open_package, write_package
 from tvbtf.quality.novel import novel_eval
-from tvbtf.shading.layer import MAP_CHANNELS, tabulate
+from tvbtf.shading.layer import COATS, MAP_CHANNELS, tabulate
 from tvbtf.simulation.materials import make_material, material_ages
 from tvbtf.simulation.synth import material_btf, random_content, synth_content
 
@@ -30,12 +31,18 @@ def test_maps_round_trip_and_bad_maps_are_refused(tmp_path):
     content = random_content(width=6, height=5, steps=(0.0, 10.0), components=3)
     rng = np.random.default_rng(3)
     content.analytic = [_random_maps(rng, 5, 6) for _ in range(2)]
-    write_package(tmp_path / "p.tvbtf", content)
-    with open_package(tmp_path / "p.tvbtf") as pkg:
-        assert pkg.manifest.format_version == 4 and pkg.has_analytic
-        pkg.check_all()
-        for s in range(2):
-            np.testing.assert_array_equal(pkg.analytic(s), content.analytic[s])
+    for model in ANALYTIC_MODELS:  # each model is written and read back as itself
+        content.analytic_model = model
+        write_package(tmp_path / "p.tvbtf", content, overwrite=True)
+        with open_package(tmp_path / "p.tvbtf") as pkg:
+            assert pkg.manifest.format_version == 4 and pkg.has_analytic and pkg.analytic_model == model
+            pkg.check_all()
+            for s in range(2):
+                np.testing.assert_array_equal(pkg.analytic(s), content.analytic[s])
+    content.analytic_model = "phong"
+    with pytest.raises(ValueError, match="unknown analytic model 'phong'"):
+        write_package(tmp_path / "phong", content)
+    content.analytic_model = ANALYTIC_MODEL
     # without a layer the same content is still written as an older version
     content.analytic = None
     write_package(tmp_path / "old", content)
@@ -65,16 +72,17 @@ def test_a_tampered_map_is_refused(tmp_path):
         pkg.analytic(0)  # and again on loading
 
 
-@pytest.fixture(scope="module")
-def carpaint_layered():
+@pytest.fixture(scope="module", params=list(COATS))
+def carpaint_layered(request):
     """Car paint on the tiny dome, 2 x 2 texels (the fit's cost is per texel), two steps, the
-    layer fitted and the residual at full rank (4 components: no PCA loss), so the decode at
-    the dome's pairs must be the data."""
+    layer fitted (with each coat) and the residual at full rank (4 components: no PCA loss), so
+    the decode at the dome's pairs must be the data."""
     d = dome_subset("tiny")
     ages = material_ages("carpaint", 2)
     material = make_material("carpaint", 2, seed=12, ages=ages)
     report: list = []
-    content = synth_content(material, ages, d, d, 4, analytic=True, report=report)
+    content = synth_content(material, ages, d, d, 4, analytic=True, report=report, coat=request.param)
+    assert content.analytic_model == COATS[request.param]
     return material, ages, content, report
 
 
@@ -110,30 +118,36 @@ def test_the_layer_evaluated_between_measured_directions_is_the_bsdf(carpaint_la
     with open_package(path) as pkg:
         exact = Decoder(pkg).decode_image(view, light, ages[0])
         tab = Decoder(pkg, analytic="tabulated").decode_image(view, light, ages[0])
-        layer = tabulate(pkg.analytic(0).reshape(-1, 10), view[None], light[None])[:, 0, 0].reshape(2, 2, 3)
+        layer = tabulate(pkg.analytic(0).reshape(-1, 10), view[None], light[None],
+                         pkg.analytic_model)[:, 0, 0].reshape(2, 2, 3)
         m = pkg.manifest
         dec = Decoder(pkg)
         idx, w = dec.angular_taps(view[None], light[None])
-        taps = tabulate(pkg.analytic(0).reshape(-1, 10), m.views.vectors, m.lights.vectors).reshape(4, -1, 3)
+        taps = tabulate(pkg.analytic(0).reshape(-1, 10), m.views.vectors, m.lights.vectors,
+                        pkg.analytic_model).reshape(4, -1, 3)
         layer_interp = np.einsum("t,ntc->nc", w[0], taps[:, idx[0]]).reshape(2, 2, 3)
     np.testing.assert_allclose(exact - tab, layer - layer_interp, atol=2e-5)
     assert np.abs(layer - layer_interp).max() > 1e-3  # the point is not a trivial one
 
 
-@pytest.mark.parametrize("material, most", [("lambert", 1e-4), ("ggx", 0.05)])
-def test_novel_directions_gain_over_the_btf(tmp_path, material, most):
+@pytest.mark.parametrize("material, coat, most, share", [("lambert", "schlick", 1e-4, 0.25),
+                                                         ("ggx", "principled", 0.05, 0.25), ("ggx", "schlick", 0.1, 0.7)])
+def test_novel_directions_gain_over_the_btf(tmp_path, material, coat, most, share):
     """A Lambertian is a Principled BSDF (Specular IOR Level 0): exact between the dome's pairs
-    (measured 1.2e-7 far, 0 per texel); the simulator's GGX (Schlick Fresnel) nearly so (1.9 %
-    against the BTF's 19.2 %). The BTF alone interpolates between 25 directions."""
+    (measured 1.2e-7 far, 0 per texel). The simulator's "ggx" adds a GGX lobe (Schlick Fresnel)
+    to a base it does not dim: Principled's coat comes near it (measured 2.1 % against the BTF's
+    14.1 %), the Schlick coat, which dims the base by the view's Fresnel, less so (7.8 %: the
+    fit on 25 directions takes a metallic lobe instead of the coat's). The BTF alone
+    interpolates between 25 directions."""
     d = dome_subset("tiny")
     model = make_material(material, 2, seed=0)
-    content = synth_content(model, [0.0], d, d, 4, analytic=True)
+    content = synth_content(model, [0.0], d, d, 4, analytic=True, coat=coat)
     path = write_package(tmp_path / "p", content)
     report = novel_eval(path, f"model:{material}:0", 60, seed=4)
     row = report["ages"][0]
-    assert report["analytic_layer"] and row["measured"]
+    assert report["analytic_layer"] == COATS[coat] and row["measured"]
     assert row["package"]["rel_rmse"] < most, row
-    assert row["package"]["rel_rmse"] < 0.25 * row["btf_only"]["rel_rmse"], row
+    assert row["package"]["rel_rmse"] < share * row["btf_only"]["rel_rmse"], row
     assert row["btf_only"]["rel_rmse"] > 0.02, row
     assert row["package"]["de2000_mean"] < row["btf_only"]["de2000_mean"], row
 
@@ -174,7 +188,7 @@ def test_export_btf_writes_the_whole_appearance(carpaint_layered, tmp_path, caps
     (lambda d: d["analytic"].__setitem__("channels", ["r"] * 10), ["analytic.channels"]),
     (lambda d: d["analytic"]["steps"].pop(), ["analytic.steps", "one per step"]),
     (lambda d: d["analytic"]["steps"][1].__setitem__("step", 0), ["analytic.steps[1].step"]),
-    (lambda d: d["analytic"].__setitem__("model", "phong"), ["analytic.model"]),
+    (lambda d: d["analytic"].__setitem__("model", "phong"), ["analytic.model", "phong", SCHLICK_COAT_MODEL]),
 ])
 def test_a_bad_analytic_manifest_is_refused(tmp_path, edit, words):
     content = random_content(width=4, height=4, steps=(0.0, 10.0), components=2)

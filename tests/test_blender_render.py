@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from tvbtf.format.schema import ANALYTIC_MODELS
+
 ROOT = Path(__file__).resolve().parent.parent
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy (Blender module) not installed")
 OUTPUT = ROOT / "test-output"
@@ -71,11 +73,15 @@ def test_fidelity_lambert_and_decoder(engine):
     else:
         assert "principled" not in report
     if engine != "eevee":
-        # the node group's Principled layer and residual against the decoder: measured 9.1e-5 to
-        # 9.8e-5 over six cases (Detail 0 among them), so 1e-3; the issue asks 1.5 %. On the OSL
-        # path the Script node renders the residual beside the group's layer: 9.1e-5 to 1.1e-4
+        # the node group's Principled layer and residual against the decoder, six cases (Detail 0
+        # among them) per analytic model: measured 9.1e-5 to 9.8e-5 with Principled's coat and
+        # 9.0e-5 to 1.0e-4 with the Schlick coat, so 1e-3; the issue asks 1.5 %. (The two models
+        # differ by 0.9 % on the package's near-mirror case, so a graph of the wrong one fails.)
+        # On the OSL path the Script node renders the residual beside the group's layer: 9.1e-5
+        # to 1.1e-4
         analytic = report["analytic"]
-        assert len(analytic["cases"]) == 6 and all(c["pixels"] > 3000 for c in analytic["cases"])
+        assert len(analytic["cases"]) == 12 and all(c["pixels"] > 3000 for c in analytic["cases"])
+        assert {c["model"] for c in analytic["cases"]} == set(ANALYTIC_MODELS)
         assert report["analytic_rel_rmse"] < 1e-3, analytic
     else:
         assert "analytic" not in report

@@ -49,7 +49,8 @@ def test_residual_plus_layer_is_the_data_at_every_column(fitted):
     views, lights = np.asarray(data["views"]), np.asarray(data["lights"])
     sums, energy = np.load(root / "residual" / "column_sums.npy"), np.load(root / "residual" / "column_energy.npy")
     for s, names in enumerate(data["matrices"]):
-        layer = layer_at_columns(maps[s], views, lights, np.arange(data["columns"])).reshape(data["rows"], -1, 3)
+        layer = layer_at_columns(maps[s], views, lights, np.arange(data["columns"]),
+                                 res["analytic"]["model"]).reshape(data["rows"], -1, 3)
         for c, name in enumerate(names):
             m = _rows(str(root / "matrices" / name), 0, data["rows"])
             r = _rows(str(root / "residual" / res["matrices"][s][c]), 0, data["rows"])
@@ -127,3 +128,26 @@ def test_fit_refuses_its_own_output_and_a_torn_map(fitted, tmp_path, tvbtf_cli):
     (tmp_path / "residual" / "analytic_S01.npy").write_bytes(b"\x93NUMPY torn")
     out = tvbtf_cli("compress", str(tmp_path / "residual"), str(tmp_path / "p.tvbtf"))
     assert out.returncode != 0 and "analytic_S01.npy" in out.stderr and not (tmp_path / "p.tvbtf").exists()
+
+
+def test_a_finished_fit_of_another_coat_is_not_reused_and_a_bad_coat_is_refused(fitted, tmp_path, tvbtf_cli):
+    """The fit records its model; the package made from it carries that model; `process
+    --analytic` refuses a work folder whose finished fit is of another coat than asked, and a
+    coat that is neither is refused before any work."""
+    from tvbtf.format.errors import TvbtfError
+    from tvbtf.package.io import open_package
+    from tvbtf.shading.fit_stage import check_finished_fit
+    from tvbtf.shading.layer import COATS, DEFAULT_COAT
+
+    root, doc = fitted
+    assert doc["analytic"]["model"] == COATS[DEFAULT_COAT]
+    check_finished_fit(root / "residual", DEFAULT_COAT)  # the same coat: reused
+    other = next(c for c in COATS if c != DEFAULT_COAT)
+    with pytest.raises(TvbtfError, match=f"--coat {other}"):
+        check_finished_fit(root / "residual", other)
+    out = tvbtf_cli("compress", str(root / "residual"), str(tmp_path / "p.tvbtf"))
+    assert out.returncode == 0, out.stderr
+    with open_package(tmp_path / "p.tvbtf") as pkg:
+        assert pkg.analytic_model == COATS[DEFAULT_COAT]
+    out = tvbtf_cli("fit", str(root / "matrices"), str(tmp_path / "f"), "--coat", "lacquer")
+    assert out.returncode != 0 and "--coat" in out.stderr and "lacquer" in out.stderr and not (tmp_path / "f").exists()

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from tvbtf.common.directions import spherical_to_vectors
-from tvbtf.shading.principled import E_NODES, Principled, evaluate, ggx_e_tables
+from tvbtf.shading.principled import (
+    E_NODES, MODELS, Principled, evaluate, evaluate_schlick_coat, ggx_e_tables, ggx_reflection,
+)
 
 
 def _hemisphere(n: int = 600):
@@ -84,7 +86,8 @@ def test_a_coat_of_index_one_is_no_coat_and_a_coat_dims_the_base():
     assert np.all(tinted[:, 2] < 0.6 * coated[:, 2])
 
 
-def test_the_torch_version_computes_the_same():
+@pytest.mark.parametrize("model", list(MODELS))
+def test_the_torch_version_computes_the_same(model):
     import torch
 
     from tvbtf.shading import principled_torch
@@ -99,10 +102,33 @@ def test_the_torch_version_computes_the_same():
                   anisotropic=rng.uniform(0.01, 1, n), anisotropic_rotation=rng.uniform(0, 1, n),
                   coat_weight=rng.uniform(0.01, 1, n), coat_roughness=rng.uniform(0.05, 1, n),
                   coat_ior=rng.uniform(1.1, 2.0, n), coat_tint=rng.uniform(0.5, 1, (n, 3)))
-    want = evaluate(Principled(**inputs), v, l)
-    got = principled_torch.evaluate(torch.from_numpy(v), torch.from_numpy(l),
-                                    **{k: torch.from_numpy(x) for k, x in inputs.items()}).numpy()
+    want = MODELS[model](Principled(**inputs), v, l)
+    got = principled_torch.MODELS[model](torch.from_numpy(v), torch.from_numpy(l),
+                                         **{k: torch.from_numpy(x) for k, x in inputs.items()}).numpy()
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_the_schlick_coat_is_the_base_dimmed_by_the_view_plus_a_schlick_lobe():
+    """evaluate_schlick_coat against its definition: Schlick's Fresnel written out here (the
+    model's lobe takes it from the F82-tint Fresnel with a white tint), the dimming by the
+    view's Fresnel alone, and no coat at weight 0."""
+    rng = np.random.default_rng(4)
+    n = 300
+    v = spherical_to_vectors(rng.uniform(0, 80, n), rng.uniform(0, 360, n))
+    l = spherical_to_vectors(rng.uniform(0, 80, n), rng.uniform(0, 360, n))
+    w, r = rng.uniform(0.0, 1.0, (n, 1)), rng.uniform(0.1, 0.6, n)
+    h = (v + l) / np.linalg.norm(v + l, axis=-1, keepdims=True)
+    schlick = lambda c: 0.04 + 0.96 * (1 - c) ** 5  # noqa: E731
+    lobe = ggx_reflection(v, l, r[:, None] ** 2, r[:, None] ** 2,
+                          lambda c: schlick(c) * np.ones(3))  # white, as a dielectric's
+    base = Principled(base_color=rng.uniform(0, 1, (n, 3)), roughness=rng.uniform(0.2, 0.8, n), coat_weight=w[:, 0],
+                      coat_roughness=r, metallic=rng.uniform(0, 1, n))
+    want = evaluate(Principled(**{**base.__dict__, "coat_weight": 0.0}), v, l) * (1 - w * schlick(v[:, 2:3])) + w * lobe
+    np.testing.assert_allclose(evaluate_schlick_coat(base, v, l), want, rtol=1e-12, atol=1e-15)
+    off = Principled(**{**base.__dict__, "coat_weight": 0.0})
+    np.testing.assert_array_equal(evaluate_schlick_coat(off, v, l), evaluate(off, v, l))
+    # and it is not Principled's own coat (exact dielectric Fresnel, albedo-scaled dimming)
+    assert np.abs(evaluate_schlick_coat(base, v, l) - evaluate(base, v, l)).max() > 1e-2
 
 
 def test_the_fit_recovers_the_simulators_bare_steel():

@@ -50,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "backend"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from principled_novel import measure  # noqa: E402
+from tvbtf.format.schema import ANALYTIC_MODEL  # noqa: E402
 from tvbtf.simulation.materials import LOBE_SHAPES, SurfaceState, _schlick, make_material, material_ages  # noqa: E402
 
 VARIANTS = ("model", "flat_flakes", "no_flakes", "no_coat", "no_flakes_no_coat")
@@ -98,11 +99,12 @@ def swapped_coat(coat: str):
         schlick = lambda c: COAT_F0 + (1 - COAT_F0) * (1 - c.clamp(0, 1)) ** 5  # noqa: E731
         return base * _dimming(coat, w, view[..., 2:3], light[..., 2:3], schlick) + w * lobe
 
-    principled_novel.evaluate, pt.evaluate = numpy_layer, torch_layer
+    # the fit (tvbtf.shading.fit.model) takes its model from pt.MODELS by the manifest's name
+    principled_novel.evaluate, pt.evaluate, pt.MODELS[ANALYTIC_MODEL] = numpy_layer, torch_layer, torch_layer
     try:
         yield
     finally:
-        principled_novel.evaluate, pt.evaluate = evaluate_np, evaluate_torch
+        principled_novel.evaluate, pt.evaluate, pt.MODELS[ANALYTIC_MODEL] = evaluate_np, evaluate_torch, evaluate_torch
 
 
 class AlteredCarPaint:

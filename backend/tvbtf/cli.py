@@ -85,8 +85,6 @@ def info(
 
 def package_summary(pkg) -> dict:
     """The figures `tvbtf info --json` reports."""
-    from .format.schema import ANALYTIC_MODEL
-
     m = pkg.manifest
     return {
         "path": str(pkg.path),
@@ -109,7 +107,7 @@ def package_summary(pkg) -> dict:
         "bytes": pkg.bytes_on_disk(),
         "hdr_bytes": m.hdr_bytes(),
         "compression_ratio_hdr": m.hdr_bytes() / pkg.bytes_on_disk(),
-        "analytic_layer": ANALYTIC_MODEL if m.analytic else None,
+        "analytic_layer": m.analytic_model if m.analytic else None,
     }
 
 
@@ -202,6 +200,13 @@ def convert(
     _console().print(f"wrote {out}")
 
 
+def _check_coat(coat: str | None) -> None:
+    from .shading.layer import COATS
+
+    if coat is not None and coat not in COATS:
+        raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
+
+
 def _material_with_lobes(material: str, lobes: str | None, resolution: int, **params):
     """make_material with --lobes checked (an unknown shape, or one given to lambert / ggx); None
     is the material's default."""
@@ -236,6 +241,9 @@ def synth(
     fit_columns: int = typer.Option(2000, min=20, help="With --analytic: (view, light) pairs the fit sees "
                                                        "(at most; half nearest the mirror direction)."),
     device: str = typer.Option("cpu", help="torch device of the fit: cpu or cuda."),
+    coat: Optional[str] = typer.Option(None, help="With --analytic: the layer's coat, schlick (default: a lobe "
+                                                  "with Schlick's Fresnel beside the Principled BSDF, car paint's "
+                                                  "coat) or principled (the BSDF's own coat)."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Build a package straight from a material model at the dome's directions (no footage).
@@ -255,6 +263,7 @@ def synth(
         raise TvbtfError("--material", f"{material!r} is not one of {', '.join(MATERIALS)}")
     if dome not in DOME_SUBSETS:
         raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
+    _check_coat(coat)
     ages = material_ages(material, steps)
     model = _material_with_lobes(material, lobes, resolution, seed=seed, size_mm=size_mm, albedo=albedo,
                                  roughness=roughness, ages=ages)
@@ -270,7 +279,7 @@ def synth(
                                  total=len(ages))
         content = synth_content(model, ages, directions, directions, components,
                                 progress=lambda: progress.advance(task), analytic=analytic,
-                                fit_columns=fit_columns, device=device, report=fitted)
+                                fit_columns=fit_columns, device=device, report=fitted, coat=coat)
     write_package(out, content, overwrite=overwrite)
     for st in fitted:
         _console().print(f"  age {st['age']:g}: Principled fit on {st['fit_columns']} pairs, relative RMSE "
@@ -614,6 +623,9 @@ def fit(
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address; its workers must see "
                                                      "the folders at the same paths."),
     as_json: bool = typer.Option(False, "--json", help="Print the fit's report as JSON."),
+    coat: Optional[str] = typer.Option(None, help="The layer's coat, schlick (default: a lobe "
+                                                  "with Schlick's Fresnel beside the Principled BSDF, car paint's "
+                                                  "coat) or principled (the BSDF's own coat)."),
 ):
     """Fit a Principled BSDF per texel and step to assembled matrices and write the residual
     as matrices; `tvbtf compress OUT PKG` then makes a layered package (docs/principled.md)."""
@@ -626,7 +638,7 @@ def fit(
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("Principled fit per texel block", total=None)
         doc = fit_matrices(matrices, out, columns, device, workers, scheduler,
-                           progress=lambda done, total: progress.update(task, completed=done, total=total))
+                           progress=lambda done, total: progress.update(task, completed=done, total=total), coat=coat)
     if as_json:
         print(json.dumps(doc["analytic"], indent=1))
         return
@@ -652,6 +664,9 @@ def process(
     analytic: bool = typer.Option(False, "--analytic", help="Fit a Principled BSDF per texel and step (the fit "
                                                             "stage) and compress the residual (format version 4)."),
     skip_bad: bool = typer.Option(False, help="Record unusable shots and cameras instead of stopping."),
+    coat: Optional[str] = typer.Option(None, help="With --analytic: the layer's coat, schlick (default: a lobe "
+                                                  "with Schlick's Fresnel beside the Principled BSDF, car paint's "
+                                                  "coat) or principled (the BSDF's own coat)."),
     material: Optional[str] = typer.Option(None, help="Material name (default: the footage folder's name)."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786) for "
                                                      "every stage; its workers must see the folders at the same paths."),
@@ -664,6 +679,7 @@ def process(
     from .process import STAGES, process as run
 
     budget = _memory(memory_budget, "--memory-budget")
+    _check_coat(coat)
     columns = (TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"))
     with Progress(*columns, console=_console()) as progress:
         tasks = {name: progress.add_task(name, total=1, state="waiting") for name in STAGES
@@ -683,7 +699,7 @@ def process(
 
         report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
                      material, overwrite, not no_register, stage_progress=update, scheduler=scheduler,
-                     budget_scope="process", analytic=analytic)
+                     budget_scope="process", analytic=analytic, coat=coat)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

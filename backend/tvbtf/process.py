@@ -76,11 +76,13 @@ def _start_over(work: Path) -> None:
 def process(footage_dir, out, components: int = 16, resolution: int = 64, work=None, workers: int = 0,
             memory_budget: int = 2 << 30, method: str = "auto", device: str = "cpu", skip_bad: bool = False,
             material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
-            scheduler=None, budget_scope: str = "buffers", analytic: bool = False, fit_device: str | None = None) -> dict:
+            scheduler=None, budget_scope: str = "buffers", analytic: bool = False, fit_device: str | None = None,
+            coat: str | None = None) -> dict:
     """Run every stage not yet done; returns the compression report with the stage timings.
     memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process").
     analytic: fit the Principled layer per texel and step (the fit stage) and compress the
-    residual, a layered package (format version 4); fit_device its torch device (default `device`)."""
+    residual, a layered package (format version 4); fit_device its torch device (default `device`),
+    coat the analytic model's coat (tvbtf.shading.layer.COATS, default DEFAULT_COAT)."""
     import time
 
     from .compression.assemble import MATRICES_NAME, assemble
@@ -144,11 +146,13 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
               lambda: assemble(rect, mats, memory_budget, progress=progress_for("assemble"), budget_scope=budget_scope,
                                scheduler=scheduler))
         residual = work / "residual"
-        from .shading.fit_stage import fit_matrices
+        from .shading.fit_stage import check_finished_fit, fit_matrices
 
+        if analytic and (residual / MATRICES_NAME).exists():
+            check_finished_fit(residual, coat)  # a finished fit of another coat is not reused silently
         stage("fit", (residual / MATRICES_NAME).exists() or not analytic,
               lambda: fit_matrices(mats, residual, device=fit_device or device, workers=workers,
-                                   scheduler=scheduler, progress=progress_for("fit")))
+                                   scheduler=scheduler, progress=progress_for("fit"), coat=coat))
         # read before the package exists: once it is written, process only returns
         # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
         # samples clipped at every exposure level, rectify's A = 0: rectified.json)

@@ -112,7 +112,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
         factors=factors, material_description=description,
         time_warp=estimate_warps(whole, unmeasured=doc.get("unmeasured_columns", ())) if len(factors) > 1 else None,
-        analytic=analytic,
+        analytic=analytic, **({"analytic_model": doc["analytic"]["model"]} if analytic is not None else {}),
         unmeasured_columns=doc.get("unmeasured_columns", ()))
     write_package(out, content, overwrite=overwrite)
     if isinstance(scheduler, str) and client is not None:

@@ -273,6 +273,8 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
     entries = {"spatial": [[None] * blocks for _ in range(3)], "angular": [[None] * blocks for _ in range(3)]}
     if load_analytic is not None:
         entries["analytic"] = [None] * 3
+        # which model the node group builds per step (schema.ANALYTIC_MODELS)
+        layout["analytic_model"] = manifest.analytic_model
     for (key, _), pos in zip(band_items[0], band_origins):
         if len(key) == 3:
             entries[key[0]][key[1]][key[2]] = pos

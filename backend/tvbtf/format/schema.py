@@ -147,6 +147,15 @@ ANALYTIC_DEFINITION = (
     "white; normal the surface's; tangent the frame's x axis, turned by Anisotropic Rotation), its inputs "
     "read bilinearly at uv from the step's map; value = pi * f * cos(theta_light) of that BSDF + the "
     "factors' value (the residual), interpolated between steps with the same weights")
+# the second model: a coat with Schlick's Fresnel beside the BSDF (car paint's coat, which
+# Principled's own coat, with the exact dielectric Fresnel, cannot match; docs/principled.md)
+SCHLICK_COAT_MODEL = "principled-ggx-reflection-schlick-coat-1"
+SCHLICK_COAT_F0 = 0.04  # the coat's Fresnel at normal incidence (car paint's, a dielectric of IOR 1.5)
+SCHLICK_COAT_DEFINITION = (
+    "As principled-ggx-reflection-1 with that BSDF's Coat Weight 0, times 1 - w F(cos theta_view), plus w times "
+    "a GGX lobe (height-correlated Smith, no energy compensation) of roughness Coat Roughness and Fresnel "
+    "F(cos theta_h); F(c) = 0.04 + 0.96 (1 - c)^5 (Schlick's), w = Coat Weight")
+ANALYTIC_MODELS = {ANALYTIC_MODEL: ANALYTIC_DEFINITION, SCHLICK_COAT_MODEL: SCHLICK_COAT_DEFINITION}
 # the map's channels in order (pack_components blocks of 4: Base Color and Metallic, Roughness to
 # Anisotropic Rotation, the coat's two and two unused)
 ANALYTIC_CHANNELS = ("base_color_r", "base_color_g", "base_color_b", "metallic", "roughness", "specular_ior_level",
@@ -187,6 +196,7 @@ class Manifest:
     # every exposure for some texels in some step): the compression filled them in
     unmeasured_columns: tuple[int, ...] = ()
     analytic: tuple[AnalyticEntry, ...] = ()  # one per step (format version 4), or none
+    analytic_model: str = ANALYTIC_MODEL  # one of ANALYTIC_MODELS
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -473,10 +483,12 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
             if list(unmeasured) != sorted(set(unmeasured)):
                 f.fail("time_warp.unmeasured_columns", "must be increasing column indices, each once")
 
-    analytic = []
+    analytic, analytic_model = [], ANALYTIC_MODEL
     if "analytic" in data:
         layer = f.obj(data["analytic"], "analytic", {"model", "definition", "channels", "steps"})
-        f.const(layer["model"], "analytic.model", ANALYTIC_MODEL)
+        if layer["model"] not in ANALYTIC_MODELS:
+            f.fail("analytic.model", f"must be one of {', '.join(map(repr, ANALYTIC_MODELS))}, not {_show(layer['model'])}")
+        analytic_model = layer["model"]
         f.text(layer["definition"], "analytic.definition")
         if layer["channels"] != list(ANALYTIC_CHANNELS):
             f.fail("analytic.channels", f"must be {list(ANALYTIC_CHANNELS)}")
@@ -493,6 +505,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
         factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
         unmeasured_columns=unmeasured, analytic=tuple(analytic),
+        analytic_model=analytic_model,
     )
 
 
@@ -666,7 +679,7 @@ def manifest_to_dict(m: Manifest) -> dict:
         if m.unmeasured_columns:
             doc["time_warp"]["unmeasured_columns"] = [int(c) for c in m.unmeasured_columns]
     if m.analytic:
-        doc["analytic"] = {"model": ANALYTIC_MODEL, "definition": ANALYTIC_DEFINITION,
+        doc["analytic"] = {"model": m.analytic_model, "definition": ANALYTIC_MODELS[m.analytic_model],
                            "channels": list(ANALYTIC_CHANNELS),
                            "steps": [{"step": a.step, "file": ref(a.file)} for a in m.analytic]}
     return doc

@@ -118,11 +118,12 @@ class Decoder:
         maps = self.package.analytic(step)
         inputs = np.einsum("nt,ntk->nk", sp_w, maps.reshape(-1, maps.shape[-1])[sp_idx])
         if self.analytic == "exact":
-            return evaluate_maps(inputs, _unit(view_dir), _unit(light_dir))
+            return evaluate_maps(inputs, _unit(view_dir), _unit(light_dir), self.package.analytic_model)
         m = self.manifest
         n_l = len(m.lights)
         view_at, light_at = m.views.vectors[ang_idx // n_l], m.lights.vectors[ang_idx % n_l]  # (n, 9, 3)
-        return np.einsum("nt,ntc->nc", ang_w, evaluate_maps(inputs[:, None], view_at, light_at))
+        return np.einsum("nt,ntc->nc", ang_w, evaluate_maps(inputs[:, None], view_at, light_at,
+                                                            self.package.analytic_model))
 
     def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
         """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""

@@ -23,9 +23,9 @@ from ..common.images import read_rgba, write_rgba
 from ..format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
 from ..format.errors import PackageError, TvbtfError
 from ..format.schema import (
-    ANALYTIC_CHANNELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry, FileRef, Manifest, TimeStep, WarpEntry,
-    analytic_map_problem, component_stack_shape, manifest_to_dict, pack_components, packed_image_size, parse_manifest,
-    unpack_components, warp_map_problem,
+    ANALYTIC_CHANNELS, ANALYTIC_MODEL, ANALYTIC_MODELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry,
+    FileRef, Manifest, TimeStep, WarpEntry, analytic_map_problem, component_stack_shape, manifest_to_dict,
+    pack_components, packed_image_size, parse_manifest, unpack_components, warp_map_problem,
 )
 
 # Zip members keep a fixed timestamp so that the same content gives the same bytes.
@@ -79,6 +79,8 @@ class PackageContent:
     # per step, (H, W, 10) Principled inputs (schema.ANALYTIC_CHANNELS, tvbtf.shading.layer); the
     # factors then hold the residual (format version 4). None: no analytic layer
     analytic: Sequence[np.ndarray] | None = None
+    # which model the maps are inputs of (schema.ANALYTIC_MODELS; tvbtf.shading.principled.MODELS)
+    analytic_model: str = ANALYTIC_MODEL
 
 
 def _file_name(step: int, channel: str, role: str) -> str:
@@ -148,6 +150,8 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
             raise ValueError(f"{len(content.analytic)} analytic maps for {len(content.steps)} time steps")
         if tuple(content.channels) != ("R", "G", "B"):
             raise ValueError(f"an analytic layer needs the channels R, G, B, not {list(content.channels)}")
+        if content.analytic_model not in ANALYTIC_MODELS:
+            raise ValueError(f"unknown analytic model {content.analytic_model!r} (one of {', '.join(ANALYTIC_MODELS)})")
         for s, maps in enumerate(content.analytic):
             maps = np.asarray(maps, dtype=np.float32)
             problem = analytic_map_problem(maps, (height, width))
@@ -162,7 +166,7 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
         steps=tuple(content.steps), channels=tuple(content.channels), factors=tuple(entries),
         generator=f"tvbtf {__version__}", time_warp=tuple(warps),
         unmeasured_columns=tuple(sorted({int(c) for c in content.unmeasured_columns})) if warps else (),
-        analytic=tuple(layers),
+        analytic=tuple(layers), analytic_model=content.analytic_model,
     )
     text = json.dumps(manifest_to_dict(manifest), indent=1, allow_nan=False) + "\n"
     parse_manifest(json.loads(text), f"{dest}/{MANIFEST_NAME}")  # refuse to write what we could not read
@@ -259,6 +263,11 @@ class Package:
     @property
     def has_analytic(self) -> bool:
         return bool(self.manifest.analytic)
+
+    @property
+    def analytic_model(self) -> str:
+        """The model the analytic maps are inputs of (schema.ANALYTIC_MODELS)."""
+        return self.manifest.analytic_model
 
     def analytic(self, step: int) -> np.ndarray:
         """(H, W, 10) float64 Principled inputs of step `step` (schema.ANALYTIC_CHANNELS, format

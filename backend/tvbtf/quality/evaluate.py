@@ -378,7 +378,7 @@ def evaluate_package(package_path, reference_dir, plots_dir=None, error_componen
                     from ..shading.layer import layer_at_columns
 
                     layer = layer_at_columns(pkg.analytic(s), m.views.vectors, m.lights.vectors,
-                                             v * n_l + np.arange(n_l)).transpose(2, 0, 1, 3)
+                                             v * n_l + np.arange(n_l), pkg.analytic_model).transpose(2, 0, 1, 3)
                 for ch in range(3):
                     fc = f[ch]
                     r_ch = ref[..., ch]

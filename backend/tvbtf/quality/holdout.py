@@ -90,7 +90,8 @@ class _Steps:
         if self.package.has_analytic:  # the factors are the residual: the step is the layer plus them
             from ..shading.layer import layer_at_columns
 
-            values = values + layer_at_columns(self.package.analytic(step), self.views, self.lights, self.columns)
+            values = values + layer_at_columns(self.package.analytic(step), self.views, self.lights, self.columns,
+                                               self.package.analytic_model)
         return values
 
 

@@ -133,7 +133,7 @@ def novel_eval(package_path, reference: str, count: int, seed: int = 0, mode: st
                     row[name] = _figures(est.reshape(count, q, 3).astype(np.float64), truth)
             rows.append(row)
     out = {"package": str(package_path), "reference": str(reference), "pairs": count, "seed": seed,
-           "max_theta_deg": MAX_THETA, "interpolation": mode, "analytic_layer": pkg.has_analytic, "ages": rows}
+           "max_theta_deg": MAX_THETA, "interpolation": mode, "analytic_layer": pkg.analytic_model if pkg.has_analytic else None, "ages": rows}
     for which, measured in (("measured", True), ("between", False)):
         chosen = [r for r in rows if r["measured"] == measured]
         if chosen:

@@ -570,11 +570,13 @@ ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail: measur
 )
 
 
-def layered_package(path: Path, anisotropic: bool = True) -> Path:
+def layered_package(path: Path, anisotropic: bool = True, model: str | None = None) -> Path:
     """A package with an analytic layer whose every input varies: random maps (roughness and
     coat roughness >= 0.2, where Cycles' float32 GGX is exact to 1e-3, docs/principled.md) over
     the random residual factors of synth.random_content, two steps (0 and 10 min), 6 x 5 texels.
-    anisotropic=False: Anisotropic 0 everywhere (EEVEE renders no anisotropy)."""
+    anisotropic=False: Anisotropic 0 everywhere (EEVEE renders no anisotropy). model: the
+    analytic model (schema.ANALYTIC_MODELS; default Principled's own coat)."""
+    from ..format.schema import ANALYTIC_MODEL
     from ..package.io import write_package
     from ..simulation.synth import random_content
     from ..shading.layer import RENDERABLE_RANGES, random_maps
@@ -589,21 +591,36 @@ def layered_package(path: Path, anisotropic: bool = True) -> Path:
     if not anisotropic:
         ranges += (("anisotropic", 0.0, 0.0),)
     content.analytic = [random_maps(5, 6, rng, ranges) for _ in content.steps]
+    content.analytic_model = model or ANALYTIC_MODEL
     return write_package(path, content, overwrite=True)
 
 
 def analytic_check(workdir: Path, engine: str, resolution: int = 96, components: int = 4, samples: int = 1,
                    anisotropic: bool = True) -> dict:
+    """analytic_model_check of each analytic model (schema.ANALYTIC_MODELS), the cases of both in
+    one report (each case names its model)."""
+    from ..format.schema import ANALYTIC_MODELS
+
+    cases = []
+    for model in ANALYTIC_MODELS:
+        cases += analytic_model_check(workdir, engine, model, resolution, components, samples, anisotropic)["cases"]
+    return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
+
+
+def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int = 96, components: int = 4,
+                         samples: int = 1, anisotropic: bool = True) -> dict:
     """The node group's analytic layer (format version 4) against the reference decoder: a flat
     layered_package under a sun, which lights its Principled BSDFs directly while the residual
     is the rig's emission, each pixel compared with the decoder (relative RMSE per case). On
     the OSL path the Script node renders the residual and the node group's Layer output the
     layer. anisotropic: as layered_package."""
+    from ..format.schema import SCHLICK_COAT_MODEL
     from ..package.decode import Decoder
     from ..package.io import open_package
 
     workdir.mkdir(parents=True, exist_ok=True)
-    pkg_path = layered_package(workdir / "layered.tvbtf", anisotropic)
+    tag = "schlick_" if model == SCHLICK_COAT_MODEL else ""  # Principled's coat: the names of before
+    pkg_path = layered_package(workdir / f"layered{tag.rstrip('_') and '_schlick'}.tvbtf", anisotropic, model)
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
@@ -615,15 +632,15 @@ def analytic_check(workdir: Path, engine: str, resolution: int = 96, components:
     for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
         got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
-                                         workdir / f"analytic_{engine}_case{k}.exr", resolution)
+                                         workdir / f"analytic_{tag}{engine}_case{k}.exr", resolution)
         inside = _sample_mask(uv)
         want = np.zeros_like(got)
         chosen = dec if detail is None else layer_only  # Detail 0: the layer alone
         want[inside] = chosen.decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
-        exposure = _png(workdir / f"analytic_{engine}_case{k}_decoder.png", want)
-        _png(workdir / f"analytic_{engine}_case{k}_render.png", got, exposure)
+        exposure = _png(workdir / f"analytic_{tag}{engine}_case{k}_decoder.png", want)
+        _png(workdir / f"analytic_{tag}{engine}_case{k}_render.png", got, exposure)
         rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
-        cases.append({"view": view, "light": light, "age": age, "detail": detail, "rel_rmse": rel,
+        cases.append({"model": model, "view": view, "light": light, "age": age, "detail": detail, "rel_rmse": rel,
                       "pixels": int(inside.sum())})
     group.inputs["Detail"].default_value = float(components)
     return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_limits
 
+from ..format.schema import ANALYTIC_MODEL
 from . import principled_torch
 
 FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotropic", "anisotropic_rotation",
@@ -77,13 +78,14 @@ def _inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
             "coat_roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 9])}
 
 
-def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor) -> torch.Tensor:
+def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor,
+          analytic_model: str = ANALYTIC_MODEL) -> torch.Tensor:
     """Reflectance factors (B, C, 3) of raw parameters (B, 10) at the columns' views and
-    lights (C, 3)."""
+    lights (C, 3), of one of schema.ANALYTIC_MODELS."""
     p = _inputs(raw)
     colour = lambda x: x[:, None, :]  # noqa: E731
     scalar = lambda x: x[:, None]  # noqa: E731
-    return math.pi * principled_torch.evaluate(
+    return math.pi * principled_torch.MODELS[analytic_model](
         views[None], lights[None], base_color=colour(p["base_color"]),
         metallic=scalar(p["metallic"]), roughness=scalar(p["roughness"]),
         specular_ior_level=scalar(p["specular_ior_level"]), anisotropic=scalar(p["anisotropic"]),
@@ -114,15 +116,15 @@ def _log_data(data, eps):
     return torch.log(data.clamp_min(0.0) + eps)
 
 
-def _residuals(raw, log_data, weight, eps, views, lights):
+def _residuals(raw, log_data, weight, eps, views, lights, analytic_model):
     """(B, C, 3): the weighted log errors, whose squares' mean is the loss; log_data is
     _log_data(data, eps), 0-weighted where not measured."""
-    return weight.sqrt() * (torch.log(model(raw, views, lights) + eps) - log_data)
+    return weight.sqrt() * (torch.log(model(raw, views, lights, analytic_model) + eps) - log_data)
 
 
-def _cost(raw, log_data, weight, eps, views, lights):
+def _cost(raw, log_data, weight, eps, views, lights, analytic_model):
     """(B,) each texel's sum of squared weighted log errors."""
-    return _residuals(raw, log_data, weight, eps, views, lights).pow(2).flatten(1).sum(1)
+    return _residuals(raw, log_data, weight, eps, views, lights, analytic_model).pow(2).flatten(1).sum(1)
 
 
 PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
@@ -131,24 +133,24 @@ START_COLUMNS = 200  # about as many columns (every k-th of the sorted ones) tel
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
 
 
-def _jacobian(raw, log_data, weight, eps, views, lights):
+def _jacobian(raw, log_data, weight, eps, views, lights, analytic_model):
     """Residuals (B, C, 3) and their Jacobian (B, C, 3, 10) by one-sided finite differences:
     texels are independent, so one extra evaluation per parameter, that parameter moved in
     every texel at once, gives a column of every texel's Jacobian (torch's forward-mode AD did
     the same 7 x slower here). A colour channel of the model depends on its own base colour
     alone (the diffuse term and the metal's F82 Fresnel are per channel), so the three base
     colours move together in one evaluation."""
-    r = _residuals(raw, log_data, weight, eps, views, lights)
+    r = _residuals(raw, log_data, weight, eps, views, lights, analytic_model)
     jac = torch.zeros(*r.shape, raw.shape[1], dtype=r.dtype, device=r.device)
     moved = raw.clone()
     moved[:, 0:3] += FD_STEP
-    diff = (_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP
+    diff = (_residuals(moved, log_data, weight, eps, views, lights, analytic_model) - r) / FD_STEP
     for k in range(3):
         jac[..., k, k] = diff[..., k]
     for k in range(3, raw.shape[1]):
         moved = raw.clone()
         moved[:, k] += FD_STEP
-        jac[..., k] = (_residuals(moved, log_data, weight, eps, views, lights) - r) / FD_STEP
+        jac[..., k] = (_residuals(moved, log_data, weight, eps, views, lights, analytic_model) - r) / FD_STEP
     return r, jac
 
 
@@ -156,7 +158,7 @@ CONVERGED = 1e-7  # relative decrease of a texel's error below which its fit is 
 DAMPING_MAX = 1e7
 
 
-def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
+def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, analytic_model):
     """Per-texel damped Gauss-Newton on the log residuals: each texel keeps its own damping,
     takes a step only where it lowers that texel's error, and leaves the batch once a step
     gains less than CONVERGED of its error or its damping saturates (the rest iterate on:
@@ -164,7 +166,7 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
     count = weight.flatten(1).sum(1).clamp_min(1.0)
     n, k = raw.shape
     damping = torch.full((n,), 1e-2, dtype=raw.dtype, device=raw.device)
-    r, jac = _jacobian(raw, log_data, weight, eps, views, lights)
+    r, jac = _jacobian(raw, log_data, weight, eps, views, lights, analytic_model)
     r, jac = r.flatten(1), jac.flatten(1, 2)
     cost = (r * r).sum(1)
     eye = torch.eye(k, dtype=raw.dtype, device=raw.device)
@@ -180,7 +182,7 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
         a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
         trial = raw[active] + torch.linalg.solve(a, -jtr[..., None])[..., 0]
         sub = (log_data[active], weight[active], eps[active])
-        cost_new = _cost(trial, *sub, views, lights)
+        cost_new = _cost(trial, *sub, views, lights, analytic_model)
         better = torch.isfinite(cost_new) & (cost_new < cost[active])
         gain = torch.where(better, (cost[active] - cost_new) / cost[active].clamp_min(1e-300), torch.zeros_like(cost_new))
         damping[active] = torch.where(better, damping[active] / 3.0, damping[active] * 4.0).clamp(1e-7, DAMPING_MAX)
@@ -188,7 +190,8 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations):
         if len(moved):
             raw[moved] = trial[better]
             cost[moved] = cost_new[better]
-            r_m, j_m = _jacobian(raw[moved], log_data[moved], weight[moved], eps[moved], views, lights)
+            r_m, j_m = _jacobian(raw[moved], log_data[moved], weight[moved], eps[moved], views, lights,
+                                 analytic_model)
             r[moved], jac[moved] = r_m.flatten(1), j_m.flatten(1, 2)
         done = (better & (gain < CONVERGED)) | (damping[active] >= DAMPING_MAX)
         active = active[~done]
@@ -213,15 +216,19 @@ def _one_torch_thread(device: torch.device):
 
 
 def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
-                   *, iterations: int = 40, batch: int = 128, device: str = "cpu") -> PrincipledFit:
+                   *, iterations: int = 40, batch: int = 128, device: str = "cpu",
+                   model: str = ANALYTIC_MODEL) -> PrincipledFit:
     """values (N, C, 3) reflectance factors at C columns, each a view and a light (C, 3), unit
     vectors in the sample frame (x the tangent the anisotropy turns from); measured (C,) or
-    (N, C) bool, False where a value is not a measurement. Deterministic."""
+    (N, C) bool, False where a value is not a measurement; model: one of schema.ANALYTIC_MODELS
+    (the Principled BSDF, or it with a Schlick coat). Deterministic."""
+    if model not in principled_torch.MODELS:
+        raise ValueError(f"unknown analytic model {model!r} (one of {', '.join(principled_torch.MODELS)})")
     with _one_torch_thread(torch.device(device)):
-        return _fit(values, views, lights, measured, iterations, batch, device)
+        return _fit(values, views, lights, measured, iterations, batch, device, model)
 
 
-def _fit(values, views, lights, measured, iterations, batch, device) -> PrincipledFit:
+def _fit(values, views, lights, measured, iterations, batch, device, analytic_model) -> PrincipledFit:
     dtype = torch.float64
     dev = torch.device(device)
     v_t = torch.as_tensor(views, dtype=dtype, device=dev)
@@ -252,21 +259,22 @@ def _fit(values, views, lights, measured, iterations, batch, device) -> Principl
             early = min(PRUNE_AFTER, iterations)
             few = torch.arange(0, vals.shape[1], max(1, vals.shape[1] // START_COLUMNS), device=dev)
             raw, _ = _levenberg_marquardt(raw, rep(log_data[:, few]), rep(weight[:, few]), rep(eps), v_t[few],
-                                          l_t[few], early)
+                                          l_t[few], early, analytic_model)
             # each texel's best start on every column (one evaluation) goes on over them all: ten
             # iterations on a few columns can leave the basin that wins ahead of the rest (going on
             # with the two best cost twice the time and chose no better on seed 5)
-            loss = _cost(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t)
+            loss = _cost(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t, analytic_model)
             loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(s, -1)
             best = loss.argsort(0)[0]  # (B,)
             chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
-            chosen, _ = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early)
+            chosen, _ = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early,
+                                            analytic_model)
             # from that basin, the error relative to the texel's level (see REFINE_EPS_SHARE); where the
             # model is exact it stays where it is
             eps_level = (REFINE_EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
             chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
-                                                REFINE_ITERATIONS)
-            fitted = model(chosen, v_t, l_t)
+                                                REFINE_ITERATIONS, analytic_model)
+            fitted = model(chosen, v_t, l_t, analytic_model)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
             rel.append(torch.sqrt(err / ref).cpu().numpy())

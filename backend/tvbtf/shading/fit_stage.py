@@ -42,18 +42,23 @@ def fitted_folder(doc: dict) -> bool:
 
 
 def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "cpu", workers: int = 0,
-                 scheduler=None, progress=None) -> dict:
+                 scheduler=None, progress=None, coat: str | None = None) -> dict:
     """Fit the layer to every step of `matrices_dir` and write the residual matrices folder `out`
     (resumable); returns its matrices.json. columns: (view, light) pairs a texel's fit sees
     (tvbtf.shading.layer.fit_columns), at most the dome's. workers: local processes (0: one
-    per core; one on a CUDA device, which batches the texels itself)."""
+    per core; one on a CUDA device, which batches the texels itself). coat: the analytic model's
+    coat (tvbtf.shading.layer.COATS; default DEFAULT_COAT)."""
     import zarr
 
     from ..compression.assemble import load_matrices
     from ..common.parallel import run_tasks, worker_count
     from ..compression.compress import check_mask, check_matrix
-    from ..format.schema import ANALYTIC_MODEL
-    from .layer import FIT_COLUMNS
+    from .layer import COATS, DEFAULT_COAT, FIT_COLUMNS
+
+    coat = coat or DEFAULT_COAT
+    if coat not in COATS:
+        raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
+    model = COATS[coat]
 
     doc = load_matrices(matrices_dir)
     if fitted_folder(doc):
@@ -78,7 +83,7 @@ def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "c
         if doc.get("clipped"):
             check_mask(root / doc["clipped"][s], rows, cols)
     columns = int(columns or FIT_COLUMNS)
-    settings = {"matrices": str(root), "columns": columns, "fit_texels": FIT_TEXELS}
+    settings = {"matrices": str(root), "columns": columns, "fit_texels": FIT_TEXELS, "model": model}
     progress_dir = out / PROGRESS_DIR
     progress_dir.mkdir(parents=True, exist_ok=True)
     marker = progress_dir / "settings.json"
@@ -102,26 +107,26 @@ def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "c
     total = steps * len(blocks)
     if progress:
         progress(done, total)
-    init = (str(root), str(out.resolve()), doc, columns, device)
+    init = (str(root), str(out.resolve()), doc, columns, device, model)
     workers = 1 if device.startswith("cuda") else worker_count(workers)
     for _ in run_tasks(_fit_block, todo, workers, _fit_init, init, scheduler=scheduler):
         done += 1
         if progress:
             progress(done, total)
-    return _finish(doc, root, out, blocks, columns, ANALYTIC_MODEL, r)
+    return _finish(doc, root, out, blocks, columns, model, r)
 
 
 _STATE: dict = {}
 
 
-def _fit_init(root: str, out: str, doc: dict, columns: int, device: str) -> None:
+def _fit_init(root: str, out: str, doc: dict, columns: int, device: str, model: str) -> None:
     from .layer import fit_columns
 
     views, lights = np.asarray(doc["views"], np.float64), np.asarray(doc["lights"], np.float64)
     unmeasured = np.zeros(doc["columns"], bool)
     unmeasured[list(doc.get("unmeasured_columns", ()))] = True
     _STATE.update(root=Path(root), out=Path(out), doc=doc, views=views, lights=lights, unmeasured=unmeasured,
-                  fit_columns=fit_columns(views, lights, columns), device=device)
+                  fit_columns=fit_columns(views, lights, columns), device=device, model=model)
 
 
 def _fit_block(task: tuple) -> dict:
@@ -143,13 +148,13 @@ def _fit_block(task: tuple) -> dict:
     cols = st["fit_columns"]
     vi, li = cols // n_l, cols % n_l
     fit = fit_principled(values[:, cols], st["views"][vi], st["lights"][li], measured[:, cols], batch=r1 - r0,
-                         device=st["device"])
+                         device=st["device"], model=st["model"])
     maps = params_to_maps(fit.params, r1 - r0, 1).reshape(r1 - r0, -1)
     texel_maps = maps[:, None, :]  # (n, 1, 10): layer_at_columns takes an image of maps
     residual = np.empty_like(values)
     for c0 in range(0, values.shape[1], 4096):  # the layer a few thousand columns at a time (float64 temporaries)
         c1 = min(values.shape[1], c0 + 4096)
-        layer = layer_at_columns(texel_maps, st["views"], st["lights"], np.arange(c0, c1))
+        layer = layer_at_columns(texel_maps, st["views"], st["lights"], np.arange(c0, c1), st["model"])
         residual[:, c0:c1] = values[:, c0:c1] - layer[:, 0]
     for c, name in enumerate(doc["matrices"][s]):
         zarr.open_array(str(out / name), mode="r+")[r0:r1] = residual[..., c]
@@ -223,11 +228,26 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
     return result
 
 
+def check_finished_fit(folder, coat: str | None) -> None:
+    """TvbtfError unless the finished fit in `folder` is of `coat`'s model (default DEFAULT_COAT)."""
+    from .layer import COATS, DEFAULT_COAT
+
+    coat = coat or DEFAULT_COAT
+    doc = json.loads((Path(folder) / MATRICES_NAME).read_text())
+    model = doc.get("analytic", {}).get("model")
+    if COATS.get(coat) != model:
+        raise TvbtfError(folder, f"holds a finished fit of the analytic model {model!r}, not --coat {coat}'s "
+                                 f"({COATS.get(coat)!r}); remove it to fit again")
+
+
 def load_layer(doc: dict) -> list[np.ndarray]:
     """The (H, W, 10) maps of a fitted matrices folder's steps (doc from load_matrices), checked."""
-    from ..format.schema import analytic_map_problem
+    from ..format.schema import ANALYTIC_MODELS, analytic_map_problem
 
     root = Path(doc["root"])
+    if doc["analytic"].get("model") not in ANALYTIC_MODELS:
+        raise TvbtfError(root / MATRICES_NAME, f"analytic.model {doc['analytic'].get('model')!r} is not one of "
+                                               f"{', '.join(ANALYTIC_MODELS)}")
     r = doc["resolution"][0]
     maps = []
     for name in doc["analytic"]["maps"]:

@@ -18,7 +18,14 @@ from __future__ import annotations
 import numpy as np
 
 from ..format.schema import ANALYTIC_CHANNELS as MAP_CHANNELS
-from .principled import Principled, evaluate
+from ..format.schema import ANALYTIC_MODEL, ANALYTIC_MODELS, SCHLICK_COAT_MODEL
+from .principled import MODELS, Principled
+
+# what `tvbtf synth/fit/process --coat` names: Principled's own coat, or a coat with Schlick's
+# Fresnel beside the BSDF (tvbtf.shading.principled.evaluate_schlick_coat)
+COATS = {"principled": ANALYTIC_MODEL, "schlick": SCHLICK_COAT_MODEL}
+DEFAULT_COAT = "schlick"
+DEFAULT_MODEL = COATS[DEFAULT_COAT]
 
 SCALARS = MAP_CHANNELS[3:]
 # a fit sees at most this many (view, light) columns: its cost grows with them, and a full
@@ -41,13 +48,21 @@ def maps_to_principled(maps: np.ndarray) -> Principled:
     return Principled(base_color=maps[..., 0:3], **scalars)
 
 
-def evaluate_maps(maps: np.ndarray, view: np.ndarray, light: np.ndarray) -> np.ndarray:
+def model_of(model: str):
+    """The numpy evaluation (Principled, view, light) -> f cos of a manifest's analytic model."""
+    if model not in ANALYTIC_MODELS:
+        raise ValueError(f"unknown analytic model {model!r} (one of {', '.join(ANALYTIC_MODELS)})")
+    return MODELS[model]
+
+
+def evaluate_maps(maps: np.ndarray, view: np.ndarray, light: np.ndarray, model: str) -> np.ndarray:
     """Reflectance factors pi f cos (..., 3) of map values (..., 10) at unit directions (..., 3)."""
-    return np.pi * evaluate(maps_to_principled(maps), view, light)
+    return np.pi * model_of(model)(maps_to_principled(maps), view, light)
 
 
-def tabulate(maps: np.ndarray, views: np.ndarray, lights: np.ndarray) -> np.ndarray:
+def tabulate(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, model: str) -> np.ndarray:
     """(N, V, L, 3) float32: the layer of N texels' map values (N, 10) at every (view, light) pair."""
+    evaluate = model_of(model)
     maps = np.asarray(maps).reshape(-1, len(MAP_CHANNELS))
     out = np.empty((len(maps), len(views), len(lights), 3), np.float32)
     p = maps_to_principled(maps[:, None])
@@ -72,29 +87,33 @@ def fit_columns(views: np.ndarray, lights: np.ndarray, count: int = FIT_COLUMNS,
 
 
 def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
-              columns: int = FIT_COLUMNS, device: str = "cpu", batch: int = 128) -> tuple[np.ndarray, dict]:
+              columns: int = FIT_COLUMNS, device: str = "cpu", batch: int = 128,
+              model: str = DEFAULT_MODEL) -> tuple[np.ndarray, dict]:
     """Fit the layer to N texels' reflectance factors values (N, V * L, 3) at the dome's
     views (V, 3) and lights (L, 3); measured (V * L,) False at columns that are not
-    measurements. Returns the (N, 10) map values and a report (columns seen, median and worst
+    measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS). Returns the (N, 10)
+    map values and a report (columns seen, median and worst
     relative RMSE of the fit over those columns)."""
     from .fit import fit_principled
 
+    model_of(model)  # a clear error before any work
     cols = fit_columns(views, lights, columns)
     vi, li = cols // len(lights), cols % len(lights)
     fit = fit_principled(values[:, cols], views[vi], lights[li], None if measured is None else measured[cols],
-                         batch=batch, device=device)
+                         batch=batch, device=device, model=model)
     maps = params_to_maps(fit.params, len(values), 1).reshape(len(values), -1)
     return maps, {"fit_columns": int(len(cols)), "fit_rel_rmse_median": float(np.median(fit.rel_rmse)),
                   "fit_rel_rmse_worst": float(np.max(fit.rel_rmse))}
 
 
-def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, columns: np.ndarray) -> np.ndarray:
+def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, columns: np.ndarray,
+                     model: str) -> np.ndarray:
     """(H, W, len(columns), 3) float64: the layer of an (H, W, 10) map at flat (view * L + light)
     columns of the dome's views (V, 3) and lights (L, 3)."""
     h, w, k = maps.shape
     columns = np.asarray(columns)
     p = maps_to_principled(maps.reshape(-1, 1, k))
-    out = np.pi * evaluate(p, views[columns // len(lights)][None], lights[columns % len(lights)][None])
+    out = np.pi * model_of(model)(p, views[columns // len(lights)][None], lights[columns % len(lights)][None])
     return out.reshape(h, w, len(columns), 3)
 
 

@@ -30,10 +30,12 @@ factor, is pi times it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
 import numpy as np
+
+from ..format.schema import ANALYTIC_MODEL, SCHLICK_COAT_F0, SCHLICK_COAT_MODEL
 
 WEIGHT_CUTOFF = 1e-5  # Cycles skips closures lighter than this (kernel/svm/types.h)
 ROUGHNESS_SQ_THRESHOLD = 2e-10  # alpha_x * alpha_y at or below it: a mirror with no eval
@@ -351,3 +353,44 @@ def evaluate(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndar
 
     total += base * weight * np.maximum(light[..., 2:3], 0.0) / np.pi
     return total
+
+
+# ----------------------------------------------------------------------------- the Schlick coat
+
+# The second analytic model (format version 4's "principled-ggx-reflection-schlick-coat-1",
+# docs/principled.md, "A coat with Schlick's Fresnel"): Principled's own coat cannot take
+# Schlick's Fresnel, which car paint's coat has, so the coat is a lobe of its own beside the
+# BSDF above (whose coat is then off):
+#   base(view, light) * (1 - w F(cos view)) + w * GGX lobe with F82-tint Fresnel (F0 0.04, white tint)
+# w = Coat Weight, the lobe's roughness Coat Roughness, F Schlick's at F0 0.04 of the shading
+# normal's cosine. The lobe is a second Principled BSDF (Metallic 1, Base Color 0.04, Specular
+# Tint white: its F82-tint Fresnel is then Schlick's), the dimming a Mix Shader by w F with one
+# input empty: both render in Cycles and EEVEE. The dimming takes the view's Fresnel only; the
+# light's, which a BSDF node graph cannot express, is left to the residual.
+
+
+def schlick_fresnel(cos_i, f0=SCHLICK_COAT_F0):
+    return f0 + (1.0 - f0) * np.clip(1.0 - np.asarray(cos_i, np.float64), 0.0, 1.0) ** 5
+
+
+def evaluate_schlick_coat(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """f * cos(theta_light), (..., 3), of the Schlick-coat model: `params` read as for
+    `evaluate`, Coat Weight and Coat Roughness being the Schlick coat's (Coat IOR and Coat Tint
+    unused)."""
+    p = params.arrays()
+    view = np.asarray(view, np.float64)
+    light = np.asarray(light, np.float64)
+    shape = np.broadcast_shapes(view.shape[:-1], light.shape[:-1], *(a.shape[:-1] for a in p.values()))
+    view, light = np.broadcast_to(view, shape + (3,)), np.broadcast_to(light, shape + (3,))
+    w = np.clip(p["coat_weight"], 0.0, 1.0)
+    rough = np.clip(p["coat_roughness"], 0.0, 1.0) ** 2
+    base = evaluate(replace(params, coat_weight=0.0), view, light)
+    f0, white = np.full(3, SCHLICK_COAT_F0), np.ones(3)
+    lobe = ggx_reflection(view, light, rough, rough, lambda c: fresnel_f82_tint(c, f0, white))
+    # Cycles skips a closure lighter than WEIGHT_CUTOFF
+    lobe = np.where(w > WEIGHT_CUTOFF, w * lobe, 0.0)
+    return base * (1.0 - w * schlick_fresnel(np.abs(view[..., 2:3]))) + lobe
+
+
+# the analytic models by the name the package's manifest gives them
+MODELS = {ANALYTIC_MODEL: evaluate, SCHLICK_COAT_MODEL: evaluate_schlick_coat}

@@ -174,3 +174,21 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
     weight = torch.where(has_spec, _layering(weight * (tinted + (1.0 - tinted) * s), weight), weight)
 
     return total + base * weight * light[..., 2:3].clamp_min(0.0) / math.pi
+
+
+def evaluate_schlick_coat(view: torch.Tensor, light: torch.Tensor, base_color, coat_weight=0.0, coat_roughness=0.03,
+                          **inputs) -> torch.Tensor:
+    """The Schlick-coat model (tvbtf.shading.principled.evaluate_schlick_coat): `evaluate` with
+    its coat off, dimmed by 1 - w F(view), plus w times a GGX lobe of Schlick's Fresnel."""
+    t = lambda x: _as(x, view)  # noqa: E731
+    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
+    w = scalar(coat_weight).clamp(0.0, 1.0)
+    a = scalar(coat_roughness).clamp(0.0, 1.0) ** 2
+    f0, white = t([ref.SCHLICK_COAT_F0] * 3), t([1.0] * 3)
+    lobe = ggx_reflection(view, light, a, a, lambda c: fresnel_f82_tint(c, f0, white))
+    base = evaluate(view, light, base_color, coat_weight=0.0, **inputs)
+    fresnel = ref.SCHLICK_COAT_F0 + (1.0 - ref.SCHLICK_COAT_F0) * (1.0 - view[..., 2:3].abs()).clamp(0.0, 1.0) ** 5
+    return base * (1.0 - w * fresnel) + w * lobe
+
+
+MODELS = {ref.ANALYTIC_MODEL: evaluate, ref.SCHLICK_COAT_MODEL: evaluate_schlick_coat}

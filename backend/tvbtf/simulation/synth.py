@@ -27,16 +27,22 @@ def material_btf(material: Material, age: float, views: DirectionSet, lights: Di
 
 def synth_content(material: Material, ages, views: DirectionSet, lights: DirectionSet, components: int,
                   progress=None, analytic: bool = False, fit_columns: int | None = None, device: str = "cpu",
-                  report: list | None = None) -> PackageContent:
+                  report: list | None = None, coat: str | None = None) -> PackageContent:
     """PackageContent of `material` at `ages`, exact rank-`components` PCA per step and channel.
 
     analytic: fit a Principled BSDF per texel and step (tvbtf.shading.layer) and compress the
     residual instead (format version 4); the time warp is still estimated from the whole
-    appearance's PCA. `report`, when given, gets one dict per step (the fit's figures and the
+    appearance's PCA; coat: the analytic model's coat (tvbtf.shading.layer.COATS, default
+    DEFAULT_COAT). `report`, when given, gets one dict per step (the fit's figures and the
     residual's share of the step's energy)."""
     from ..compression.compress import factorize_dense
     from ..compression.warp import estimate_warps
 
+    from ..shading.layer import COATS, DEFAULT_COAT
+
+    coat = coat or DEFAULT_COAT
+    if coat not in COATS:
+        raise ValueError(f"unknown coat {coat!r} (one of {', '.join(COATS)})")
     factors, whole, layers = [], [], []
     for age in ages:
         btf = material_btf(material, age, views, lights)
@@ -47,8 +53,8 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
             _, h, w, nv, nl = btf.shape
             values = btf.reshape(3, h * w, nv * nl).transpose(1, 2, 0)
             maps, fitted = fit_layer(values, views.vectors, lights.vectors, columns=fit_columns or FIT_COLUMNS,
-                                     device=device)
-            residual = btf - tabulate(maps, views.vectors, lights.vectors).transpose(3, 0, 1, 2).reshape(btf.shape)
+                                     device=device, model=COATS[coat])
+            residual = btf - tabulate(maps, views.vectors, lights.vectors, COATS[coat]).transpose(3, 0, 1, 2).reshape(btf.shape)
             fitted["residual_energy_share"] = float(np.sum(residual.astype(np.float64) ** 2)
                                                     / max(np.sum(btf.astype(np.float64) ** 2), 1e-300))
             factors.append([factorize_dense(channel, components) for channel in residual])
@@ -66,7 +72,7 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
         time_unit=material.unit, steps=[TimeStep(float(a), f"{a:g} {material.unit}") for a in ages],
         factors=factors, material_description=f"{material.description()} (tvbtf synth, seed {material.seed})",
         time_warp=estimate_warps(whole) if len(whole) > 1 else None,
-        analytic=layers if analytic else None,
+        analytic=layers if analytic else None, analytic_model=COATS[coat],
     )
 
 
