@@ -4,7 +4,9 @@ Each texel's row of reflectance factors (pi f cos) over the measured (view, ligh
 fitted by the node's inputs that a texel's appearance needs: Base Color, Metallic, Roughness,
 Specular IOR Level, Anisotropic, Anisotropic Rotation, Coat Weight and Coat Roughness. IOR and
 Coat IOR stay 1.5 and the tints white, since Specular IOR Level and the weights already
-scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart.
+scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart. The same inputs
+fit either analytic model (`model`: the BSDF's own coat, or the Schlick coat beside it, where
+Coat Weight and Coat Roughness are that coat's; tvbtf.shading.layer).
 
 - The error is logarithmic, log(model + eps) - log(data + eps), eps a small share of the
   texel's mean: a highlight 100 x the diffuse level and a dark texel's shading both count,

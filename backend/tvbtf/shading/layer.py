@@ -10,7 +10,11 @@ between them.
 The maps are what Blender's Principled BSDF node takes (docs/principled.md gives the
 configuration: GGX, reflection only, IOR and Coat IOR 1.5, white tints, tangent from the UV
 map). Read bilinearly at a uv, as an image texture with Linear interpolation is, the inputs
-are interpolated, not the BSDFs.
+are interpolated, not the BSDFs. Two models read the same maps (schema.ANALYTIC_MODELS, the
+manifest's `analytic.model`): the Principled BSDF with its own coat, and the Principled BSDF
+with a coat of Schlick's Fresnel beside it (tvbtf.shading.principled.evaluate_schlick_coat),
+which is what a new fit makes unless asked otherwise (DEFAULT_COAT). Every function that
+evaluates maps takes the model they are inputs of.
 """
 
 from __future__ import annotations
@@ -91,9 +95,9 @@ def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measure
               model: str = DEFAULT_MODEL) -> tuple[np.ndarray, dict]:
     """Fit the layer to N texels' reflectance factors values (N, V * L, 3) at the dome's
     views (V, 3) and lights (L, 3); measured (V * L,) False at columns that are not
-    measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS). Returns the (N, 10)
-    map values and a report (columns seen, median and worst
-    relative RMSE of the fit over those columns)."""
+    measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS). Returns the
+    (N, 10) map values and a report (columns seen, median and worst relative RMSE of the fit
+    over those columns)."""
     from .fit import fit_principled
 
     model_of(model)  # a clear error before any work
