@@ -201,10 +201,9 @@ def convert(
 
 
 def _check_coat(coat: str | None) -> None:
-    from .shading.layer import COATS
+    from .shading.layer import coat_model
 
-    if coat is not None and coat not in COATS:
-        raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
+    coat_model(coat)  # TvbtfError before any work
 
 
 def _material_with_lobes(material: str, lobes: str | None, resolution: int, **params):

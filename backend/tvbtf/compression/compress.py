@@ -75,7 +75,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
     from .assemble import load_matrices
     from ..common.directions import direction_set
     from ..format.errors import TvbtfError
-    from ..format.schema import TimeStep
+    from ..format.schema import ANALYTIC_MODEL, TimeStep
     from ..package.io import PackageContent, write_package
     from .pca import set_threads
     from .warp import estimate_warps
@@ -112,7 +112,7 @@ def compress_matrices(matrices_dir, out, components: int, method: str = "auto", 
         time_unit=doc["time"]["unit"], steps=[TimeStep(float(st["age"]), st["label"]) for st in doc["time"]["steps"]],
         factors=factors, material_description=description,
         time_warp=estimate_warps(whole, unmeasured=doc.get("unmeasured_columns", ())) if len(factors) > 1 else None,
-        analytic=analytic, **({"analytic_model": doc["analytic"]["model"]} if analytic is not None else {}),
+        analytic=analytic, analytic_model=doc["analytic"]["model"] if analytic is not None else ANALYTIC_MODEL,
         unmeasured_columns=doc.get("unmeasured_columns", ()))
     write_package(out, content, overwrite=overwrite)
     if isinstance(scheduler, str) and client is not None:

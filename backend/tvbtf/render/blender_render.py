@@ -619,8 +619,9 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
     from ..package.io import open_package
 
     workdir.mkdir(parents=True, exist_ok=True)
-    tag = "schlick_" if model == SCHLICK_COAT_MODEL else ""  # Principled's coat: the names of before
-    pkg_path = layered_package(workdir / f"layered{tag.rstrip('_') and '_schlick'}.tvbtf", anisotropic, model)
+    schlick = model == SCHLICK_COAT_MODEL
+    tag = "schlick_" if schlick else ""  # Principled's coat: the file names of before
+    pkg_path = layered_package(workdir / ("layered_schlick.tvbtf" if schlick else "layered.tvbtf"), anisotropic, model)
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)

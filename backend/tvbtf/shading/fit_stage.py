@@ -53,12 +53,9 @@ def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "c
     from ..compression.assemble import load_matrices
     from ..common.parallel import run_tasks, worker_count
     from ..compression.compress import check_mask, check_matrix
-    from .layer import COATS, DEFAULT_COAT, FIT_COLUMNS
+    from .layer import FIT_COLUMNS, coat_model
 
-    coat = coat or DEFAULT_COAT
-    if coat not in COATS:
-        raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
-    model = COATS[coat]
+    model = coat_model(coat)
 
     doc = load_matrices(matrices_dir)
     if fitted_folder(doc):
@@ -230,14 +227,14 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
 
 def check_finished_fit(folder, coat: str | None) -> None:
     """TvbtfError unless the finished fit in `folder` is of `coat`'s model (default DEFAULT_COAT)."""
-    from .layer import COATS, DEFAULT_COAT
+    from .layer import DEFAULT_COAT, coat_model
 
-    coat = coat or DEFAULT_COAT
+    wanted = coat_model(coat)
     doc = json.loads((Path(folder) / MATRICES_NAME).read_text())
     model = doc.get("analytic", {}).get("model")
-    if COATS.get(coat) != model:
-        raise TvbtfError(folder, f"holds a finished fit of the analytic model {model!r}, not --coat {coat}'s "
-                                 f"({COATS.get(coat)!r}); remove it to fit again")
+    if model != wanted:
+        raise TvbtfError(folder, f"holds a finished fit of the analytic model {model!r}, not --coat "
+                                 f"{coat or DEFAULT_COAT}'s ({wanted!r}); remove it to fit again")
 
 
 def load_layer(doc: dict) -> list[np.ndarray]:

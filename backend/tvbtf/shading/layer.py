@@ -31,6 +31,17 @@ COATS = {"principled": ANALYTIC_MODEL, "schlick": SCHLICK_COAT_MODEL}
 DEFAULT_COAT = "schlick"
 DEFAULT_MODEL = COATS[DEFAULT_COAT]
 
+
+def coat_model(coat: str | None) -> str:
+    """The analytic model a `--coat` name stands for (None: DEFAULT_COAT); TvbtfError naming
+    --coat for any other name."""
+    from ..format.errors import TvbtfError
+
+    coat = coat or DEFAULT_COAT
+    if coat not in COATS:
+        raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
+    return COATS[coat]
+
 SCALARS = MAP_CHANNELS[3:]
 # a fit sees at most this many (view, light) columns: its cost grows with them, and a full
 # dome's 22,801 add little over a couple of thousand (half of them nearest the mirror

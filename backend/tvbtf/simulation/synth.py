@@ -38,11 +38,9 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
     from ..compression.compress import factorize_dense
     from ..compression.warp import estimate_warps
 
-    from ..shading.layer import COATS, DEFAULT_COAT
+    from ..shading.layer import coat_model
 
-    coat = coat or DEFAULT_COAT
-    if coat not in COATS:
-        raise ValueError(f"unknown coat {coat!r} (one of {', '.join(COATS)})")
+    model = coat_model(coat)
     factors, whole, layers = [], [], []
     for age in ages:
         btf = material_btf(material, age, views, lights)
@@ -53,15 +51,16 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
             _, h, w, nv, nl = btf.shape
             values = btf.reshape(3, h * w, nv * nl).transpose(1, 2, 0)
             maps, fitted = fit_layer(values, views.vectors, lights.vectors, columns=fit_columns or FIT_COLUMNS,
-                                     device=device, model=COATS[coat])
-            residual = btf - tabulate(maps, views.vectors, lights.vectors, COATS[coat]).transpose(3, 0, 1, 2).reshape(btf.shape)
+                                     device=device, model=model)
+            layer = tabulate(maps, views.vectors, lights.vectors, model)
+            residual = btf - layer.transpose(3, 0, 1, 2).reshape(btf.shape)
             fitted["residual_energy_share"] = float(np.sum(residual.astype(np.float64) ** 2)
                                                     / max(np.sum(btf.astype(np.float64) ** 2), 1e-300))
             factors.append([factorize_dense(channel, components) for channel in residual])
             layers.append(maps.reshape(h, w, -1))
             if report is not None:
                 report.append({"age": float(age), **fitted})
-            del residual, values
+            del residual, values, layer
         else:
             factors.append(whole[-1])
         del btf
@@ -72,7 +71,7 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
         time_unit=material.unit, steps=[TimeStep(float(a), f"{a:g} {material.unit}") for a in ages],
         factors=factors, material_description=f"{material.description()} (tvbtf synth, seed {material.seed})",
         time_warp=estimate_warps(whole) if len(whole) > 1 else None,
-        analytic=layers if analytic else None, analytic_model=COATS[coat],
+        analytic=layers if analytic else None, analytic_model=model,
     )
 
 
