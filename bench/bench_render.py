@@ -13,7 +13,13 @@ whole and at Detail 0 (the layer alone, issue 19's "analytic only"), between two
 measured age. EEVEE: first and second render and the per-sample cost vs components. All in one
 process, ratios against the baseline run here.
 
-    python bench/bench_render.py [--quick] [--json] [--eevee]
+--layer times the analytic layer alone (Detail 0), each coat, between two steps and at a
+measured age, against a Principled BSDF (default inputs, and every lobe on), and nothing else: the least of three renders at each
+sample count, 160 x 160, the baseline timed again before each repeat. The full run's short
+renders put its per-sample layer figures within about 0.5 of each other from run to run; this
+mode's repeats agree to about 0.1.
+
+    python bench/bench_render.py [--quick] [--json] [--eevee] [--layer]
 """
 
 from __future__ import annotations
@@ -34,7 +40,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="Fewer configurations (under a minute).")
     ap.add_argument("--json", action="store_true", help="Print the figures as JSON.")
     ap.add_argument("--eevee", action="store_true", help="Also time EEVEE (slow on software GL).")
+    ap.add_argument("--layer", action="store_true",
+                    help="Time only the analytic layer (Detail 0) of each coat, with repeats (see above).")
     args = ap.parse_args()
+    if args.layer:
+        return layer_cost(args)
 
     import bpy
 
@@ -130,8 +140,8 @@ def main() -> None:
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
                     "principled_per_sample_s": base_per, "btf_per_sample_s": btf_per, "ratio_per_sample": btf_per / base_per,
                     "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
-                # --quick: the node path's layer only (< 1 min); the Schlick coat (a second Principled
-                # BSDF per step) on the node path only
+                # --quick: the node path's layer only (< 1 min); the Schlick coat (a Metallic BSDF
+                # beside the Principled one per step) on the node path only
                 for prefix, path in (("", layered_pkg), ("schlick_", schlick_pkg)):
                     if not (engine == "cycles" or (not args.quick and not prefix)):
                         continue
@@ -182,6 +192,93 @@ def main() -> None:
             print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
                   f"(Principled {r['principled_s'][1]:.2f} s); per sample {1e3 * r['per_sample_s']:.1f} ms "
                   f"(Principled {1e3 * r['principled_per_sample_s']:.1f} ms)")
+
+
+def layer_cost(args) -> None:
+    """--layer: per-sample cost of the analytic layer alone (Detail 0) of each analytic model,
+    between two steps (both steps' BSDFs evaluated) and at a measured age, / a Principled BSDF
+    of default inputs (a diffuse and a dielectric lobe) and / one with Metallic, Anisotropic and
+    Coat Weight 0.5 (every lobe a layer's texel has), on the same sphere and lights (Cycles,
+    node path)."""
+    import bpy
+    import numpy as np
+
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.format.schema import ANALYTIC_MODELS
+    from tvbtf.package.io import write_package
+    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
+    from tvbtf.shading.layer import random_maps
+    from tvbtf.simulation.materials import make_material
+    from tvbtf.simulation.synth import synth_content
+
+    work = Path(tempfile.mkdtemp(prefix="tvbtf-bench-layer-"))
+    d = dome_subset("small")
+    content = synth_content(make_material("rust", 32, seed=1, ages=(0.0, 10.0)), (0.0, 10.0), d, d, 4)
+    rng = np.random.default_rng(6)
+    content.analytic = [random_maps(32, 32, rng) for _ in content.steps]  # cost does not depend on values
+    packages = {}
+    for model in ANALYTIC_MODELS:
+        content.analytic_model = model
+        packages[model] = write_package(work / f"layer{len(packages)}.tvbtf", content, overwrite=True)
+    size, samples, more = (160, 160), 16, 6
+    repeats, light_counts = (1, (1,)) if args.quick else (2, (1, 4))
+
+    def render(scene, n):
+        scene.cycles.samples = n
+        scene.render.filepath = str(work / "frame.exr")
+        t0 = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        return time.perf_counter() - t0
+
+    def per_sample(scene):
+        render(scene, samples)  # compiles the shaders
+        short = min(render(scene, samples) for _ in range(3))
+        long = min(render(scene, more * samples) for _ in range(3))
+        return max(long - short, 1e-9) / ((more - 1) * samples)
+
+    rows = []
+    with blender_output_to_stderr():
+        for lights in light_counts:
+            scene = reset_blender("cycles", samples, size)
+            sphere = build_scene("sphere")[0]
+            for k in range(1, lights):
+                light = bpy.data.objects.new(f"Extra{k}", bpy.data.lights.new(f"Extra{k}", "POINT"))
+                light.data.energy = 300.0
+                light.location = (4.0 * (-1) ** k, -3.0 + k, 3.0)
+                scene.collection.objects.link(light)
+            principled = bpy.data.materials.new("principled")
+            principled.use_nodes = True
+            # the like-for-like baseline: every lobe the layer's texels have on (the maps are random
+            # over [0, 1], so a texel is partly metallic, anisotropic and coated)
+            every_lobe = bpy.data.materials.new("principled_every_lobe")
+            every_lobe.use_nodes = True
+            bsdf = next(n for n in every_lobe.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+            for socket in ("Metallic", "Anisotropic", "Coat Weight"):
+                bsdf.inputs[socket].default_value = 0.5
+            materials = {}
+            for model, path in packages.items():
+                materials[model] = import_package(path, 4, lights, "cycles")
+                materials[model].node_tree.nodes["TV-BTF"].inputs["Detail"].default_value = 0.0
+            for repeat in range(repeats):
+                _assign(sphere, principled)
+                base = per_sample(scene)
+                _assign(sphere, every_lobe)
+                base_every = per_sample(scene)
+                for model, mat in materials.items():
+                    for where, age in (("between_steps", 5.0), ("measured_age", 10.0)):
+                        mat["tvbtf_age"] = age
+                        _assign(sphere, mat)
+                        cost = per_sample(scene)
+                        rows.append({"model": model, "lights": lights, "repeat": repeat, "age": where,
+                                     "principled_per_sample_s": base, "ratio_per_sample": cost / base,
+                                     "every_lobe_per_sample_s": base_every, "ratio_every_lobe": cost / base_every})
+    if args.json:
+        print(json.dumps({"resolution": list(size), "samples": [samples, more * samples], "layer": rows}, indent=1))
+    else:
+        for r in rows:
+            print(f"{r['model']} lights={r['lights']} {r['age']}: analytic only / Principled = "
+                  f"{r['ratio_per_sample']:.2f} per sample, / a Principled BSDF with every lobe on "
+                  f"{r['ratio_every_lobe']:.2f} (repeat {r['repeat']})")
 
 
 if __name__ == "__main__":

@@ -275,6 +275,21 @@ def _principled(g: Graph, T, N, inputs: dict, constants=()):
     return bsdf.outputs[0]
 
 
+def _schlick_lobe(g: Graph, T, N, roughness):
+    """The Schlick coat's lobe: a Metallic BSDF (GGX, F82 tint) of Base Color 0.04 and white Edge
+    Tint, whose F82-tint Fresnel is then Schlick's of F0 0.04. Cycles sets it up as the
+    Principled BSDF's metal lobe (the same F82-tint closure), and it is one closure where a
+    second Principled BSDF is a node of every lobe."""
+    lobe = g.node("ShaderNodeBsdfMetallic", distribution="GGX", fresnel_type="F82")
+    lobe.inputs["Base Color"].default_value = (SCHLICK_COAT_F0, SCHLICK_COAT_F0, SCHLICK_COAT_F0, 1.0)
+    lobe.inputs["Edge Tint"].default_value = (1.0, 1.0, 1.0, 1.0)
+    lobe.inputs["Anisotropy"].default_value = 0.0
+    lobe.inputs["Thin Film Thickness"].default_value = 0.0
+    for socket, src in (("Roughness", roughness), ("Tangent", T), ("Normal", N)):
+        g.link(src, lobe.inputs[socket])
+    return lobe.outputs[0]
+
+
 def _scaled(g: Graph, shader, scale):
     """shader x scale (in [0, 1]): a Mix Shader whose second input is left empty."""
     mix = g.node("ShaderNodeMixShader")
@@ -289,8 +304,8 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, 
     the two steps mixed by the later one's weight; the decoder's tvbtf.shading.layer.
 
     The Schlick-coat model (SCHLICK_COAT_MODEL) has the BSDF's coat off, dims it by
-    1 - w F(cos_view) and adds w times a second, metallic Principled BSDF of Base Color 0.04 and
-    white Specular Tint (its F82-tint Fresnel is then Schlick's), w = Coat Weight."""
+    1 - w F(cos_view) and adds w times a Metallic BSDF of Base Color 0.04 and white Edge Tint
+    (its F82-tint Fresnel is then Schlick's, _schlick_lobe), w = Coat Weight."""
     W, H = layout["resolution"]
     schlick = layout.get("analytic_model", ANALYTIC_MODEL) == SCHLICK_COAT_MODEL
     if schlick:  # F(cos view) = 0.04 + 0.96 (1 - cos)^5
@@ -313,10 +328,7 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, 
             bsdfs.append(_principled(g, T, N, {**inputs, "Coat Weight": coat_weight, "Coat Roughness": coat_roughness}))
             continue
         below = _scaled(g, _principled(g, T, N, inputs), g.math("SUBTRACT", 1.0, g.math("MULTIPLY", coat_weight, fresnel)))
-        lobe = _principled(g, T, N, {"Roughness": coat_roughness},
-                           (("Metallic", 1.0), ("Anisotropic", 0.0),
-                            ("Base Color", (SCHLICK_COAT_F0, SCHLICK_COAT_F0, SCHLICK_COAT_F0, 1.0))))
-        bsdfs.append(_add_shader(g, below, _scaled(g, lobe, coat_weight)))
+        bsdfs.append(_add_shader(g, below, _scaled(g, _schlick_lobe(g, T, N, coat_roughness), coat_weight)))
     mix = g.node("ShaderNodeMixShader")
     g.link(later, mix.inputs[0])
     g.link(bsdfs[0], mix.inputs[1])
