@@ -87,16 +87,22 @@ def test_fidelity_lambert_and_decoder(engine):
         assert "analytic" not in report
     if engine == "cycles":
         # under bpy's city HDRI, no lamps, against the model's Monte Carlo integral (standard
-        # error measured 0.07-0.36 %): the layer measured 3.1 % (bare steel) and 7.6 % (rust,
-        # 40 min: the layer has no self-shadowing and the residual needs the rig), 10.8 % at 40 min
-        # once the fit's second stage weighed the shadowed grazing columns less; the BTF-only
-        # material's Diffuse world term 166 % and 25 %; so 15 % and half the BTF's
+        # error measured 0.08-0.41 %), rust seeds 9-12 measured (stop 37, the check's seed 9):
+        # - each pixel given its texel's maps, the fitted BSDFs themselves: 0.67-3.09 % bare
+        #   steel, 2.93-4.92 % at 40 min, against the BTF-only Diffuse world term's 144-163 % and
+        #   19.6-28.6 %: so 7 % and a quarter of the BTF's
+        # - as built, the maps bilinear: 0.74-3.23 % and 8.3-12.9 % (inputs of unlike texels
+        #   blended are not the blend of their BSDFs), 0.39-0.54 of the BTF's at 40 min: so 18 %
+        #   and 0.75 of it
         env = report["environment"]
         assert len(env["cases"]) == 4 and all(c["pixels"] > 2000 for c in env["cases"]), env
         assert all(c["reference_standard_error"] < 0.005 for c in env["cases"]), env
-        assert report["env_rel_err"] < 0.15, env
+        assert env["white_diffuse_rel_err"] < 0.005, env  # the scene itself: a white Diffuse BSDF
+        assert report["env_rel_err"] < 0.18, env
+        assert env["layered"]["env_texel_maps_rel_err"] < 0.07, env
         for layered, btf in zip(*([c for c in env["cases"] if c["package"] == k] for k in ("layered", "btf_only"))):
-            assert layered["env_rel_err"] < btf["env_rel_err"] / 2, (layered, btf)
+            assert layered["env_texel_maps_rel_err"] < btf["env_texel_maps_rel_err"] / 4, (layered, btf)
+            assert layered["env_rel_err"] < 0.75 * btf["env_rel_err"], (layered, btf)
     else:
         assert "environment" not in report
 

@@ -865,7 +865,10 @@ def fidelity(
     """Self-check of the renderer on this install: a Lambertian package vs a Diffuse BSDF
     (lambert_rel_err), a flat sample vs the reference decoder (decoder_rel_rmse) and, with
     OSL, that sample in the shadow of a box (shadow_rel_rmse); with Cycles and OSL, the numpy
-    Principled BSDF against Blender's on a plane under a point light (principled_rel_rmse)."""
+    Principled BSDF against Blender's on a plane under a point light (principled_rel_rmse) and
+    the node group's analytic layer against the decoder (analytic_rel_rmse); with Cycles, a flat
+    rust sample under bpy's city HDRI against the material model's Monte Carlo integral
+    (env_rel_err; docs/principled.md, "Under an HDRI")."""
     import tempfile
 
     from .render.blender_render import ENGINES, blender_output_to_stderr, fidelity as run_fidelity
@@ -882,9 +885,16 @@ def fidelity(
                   else "")
         principled = (f", Principled BSDF vs numpy {100 * report['principled_rel_rmse']:.3f} %"
                       if "principled_rel_rmse" in report else "")
+        analytic = (f", analytic layer vs the decoder {100 * report['analytic_rel_rmse']:.3f} %"
+                    if "analytic_rel_rmse" in report else "")
+        env = report.get("environment")
+        world = (f"; under the {Path(env['hdri']).stem} HDRI (sample mean, worst age) layered "
+                 f"{100 * env['layered']['env_rel_err']:.1f} % ({100 * env['layered']['env_texel_maps_rel_err']:.1f} % "
+                 f"with each pixel its texel's maps), BTF only {100 * env['btf_only']['env_rel_err']:.1f} %"
+                 if env else "")
         _console().print(f"{engine}: Lambertian vs Diffuse BSDF {100 * report['lambert_rel_err']:.2f} %, "
-                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case){shadow}{principled}; "
-                         f"renders in {folder}")
+                         f"vs the decoder {100 * report['decoder_rel_rmse']:.3f} % (worst case){shadow}{principled}"
+                         f"{analytic}{world}; renders in {folder}")
 
 
 def reflowed(doc: str | None) -> str | None:

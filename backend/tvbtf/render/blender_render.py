@@ -508,6 +508,10 @@ def _shoot(scene, cam, sun, mat, view, light, age: float, path: Path, resolution
 def _pixel_rays(cam, v, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Each pixel's orthographic ray (parallel, along -v): its origin on the camera plane and
     where it meets the sample plane z = 0, both (res, res, 3)."""
+    # matrix_world follows a new location and rotation only once the depsgraph is evaluated: a
+    # camera aimed and not yet rendered still has its old one (the environment case read its
+    # pixels through the camera's previous pose until stop 37, 4 % of them off the sample)
+    _bpy().context.view_layer.update()
     M = np.array(cam.matrix_world)
     right, up, origin = M[:3, 0], M[:3, 1], M[:3, 3]
     s = (np.arange(resolution) + 0.5) / resolution - 0.5
@@ -649,38 +653,43 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
 
 ENV_VIEW = (30.0, 20.0)  # the camera's (theta, phi) in degrees
 ENV_AGES = (0.0, 40.0)  # bare steel, which mirrors the map, and rust over half of it
+ENV_MATERIAL_SEED = 9  # the rust model's seed (no parameter was chosen on it)
 ENV_DRAWS = 60000  # the Monte Carlo's draws per age: 0.1-0.2 % standard error on the mean here
 
 
 def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city", resolution: int = 64,
-                      samples: int = 64, components: int = 8) -> dict:
+                      samples: int = 64, components: int = 8, seed: int = ENV_MATERIAL_SEED) -> dict:
     """A flat rust sample (4 x 4 texels, `tvbtf synth` on the 52-direction dome) under an HDRI
     bpy ships, no lamps, against the Monte Carlo integral of the material model under the same
     map (tvbtf.quality.environment): the layered package (format version 4) and the BTF-only
     one of the same model, side by side. env_rel_err is the relative RMSE over channels of the
     sample's mean radiance (what a distant object shows); env_texel_rel_err takes each texel's
     pixels' mean against its integral. The residual is the rig's emission and there is no rig
-    light, so the layered render is the layer alone; the BTF-only one is its Diffuse world term."""
+    light, so the layered render is the layer alone; the BTF-only one is its Diffuse world term.
+    Each is rendered twice: as built, the maps read bilinearly between texel centres (env_*),
+    and with each pixel given its texel's maps (env_texel_maps_*, _set_map_filter), which is
+    what the model's texels are: the inputs of two unlike texels blended are not the blend of
+    their BSDFs, and at 4 x 4 texels most pixels are such blends."""
     from ..common.directions import dome_subset, spherical_to_vectors
     from ..package.io import write_package
-    from ..quality.environment import ENV_SEED, model_radiance, read_environment
+    from ..quality.environment import ENV_SEED, model_radiance, read_environment, sample_environment
     from ..simulation.materials import make_material
     from ..simulation.synth import synth_content
 
     bpy = _bpy()
     workdir.mkdir(parents=True, exist_ok=True)
-    model = make_material("rust", 4, seed=9, ages=ENV_AGES)
+    model = make_material("rust", 4, seed=seed, ages=ENV_AGES)
     d = dome_subset("small")
-    packages = {"layered": workdir / "env_layered.tvbtf", "btf_only": workdir / "env_btf.tvbtf"}
-    for kind, path in packages.items():
-        if not path.exists():
-            write_package(path, synth_content(model, ENV_AGES, d, d, components, analytic=kind == "layered"),
-                          overwrite=True)
+    packages = {"layered": workdir / f"env_layered_seed{seed}.tvbtf", "btf_only": workdir / f"env_btf_seed{seed}.tvbtf"}
+    for kind, path in packages.items():  # made afresh: packages kept from an older fit would be measured instead
+        write_package(path, synth_content(model, ENV_AGES, d, d, components, analytic=kind == "layered"),
+                      overwrite=True)
     env_file = hdri_path(hdri)
     env = read_environment(env_file)
     view = spherical_to_vectors(*ENV_VIEW)[0]
     truth = {age: model_radiance(model, age, view, env, ENV_DRAWS, seed=ENV_SEED) for age in ENV_AGES}
-    report = {"hdri": str(env_file.name), "view": list(ENV_VIEW), "samples": samples, "draws": ENV_DRAWS, "cases": []}
+    report = {"hdri": str(env_file.name), "view": list(ENV_VIEW), "samples": samples, "draws": ENV_DRAWS,
+              "seed": seed, "cases": []}
     for kind, path in packages.items():
         scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, path)
         bpy.data.objects.remove(sun)  # no lamps: the map alone
@@ -702,32 +711,67 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
         for age in ENV_AGES:
             mat["tvbtf_age"] = float(age)
             bpy.ops.tvbtf.update_lights()
-            got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}.exr"))
-            want_texels, spread = truth[age]
-            want = want_texels[row, col]
-            mean_got, mean_want = got[inside].mean(0), want[inside].mean(0)
-            far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
-            texel_got = np.full((h, w, 3), np.nan)  # each texel's pixels' mean (NaN: no pixel inside)
-            for r, c in np.ndindex(h, w):
-                sel = inside & (row == r) & (col == c)
-                if sel.any():
-                    texel_got[r, c] = got[sel].mean(0)
-            ok = np.isfinite(texel_got).all(-1)
-            texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
-            exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png", np.where(inside[..., None], want, 0))
-            _png(workdir / f"env_{kind}_{engine}_{age:g}_render.png", got, exposure)
-            report["cases"].append({
-                "package": kind, "age": age, "env_rel_err": far, "env_texel_rel_err": texel,
-                "render_mean": mean_got.tolist(), "reference_mean": mean_want.tolist(),
+            case = {"package": kind, "age": age, "pixels": int(inside.sum())}
+            for maps in ("bilinear", "texel"):
+                _set_map_filter(mat, "Linear" if maps == "bilinear" else "Closest")
+                tag = "" if maps == "bilinear" else "_texel_maps"
+                got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}{tag}.exr"))
+                want_texels, spread = truth[age]
+                want = want_texels[row, col]
+                mean_got, mean_want = got[inside].mean(0), want[inside].mean(0)
+                far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
+                texel_got = np.full((h, w, 3), np.nan)  # each texel's pixels' mean (NaN: no pixel inside)
+                for r, c in np.ndindex(h, w):
+                    sel = inside & (row == r) & (col == c)
+                    if sel.any():
+                        texel_got[r, c] = got[sel].mean(0)
+                ok = np.isfinite(texel_got).all(-1)
+                texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
+                exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png",
+                                np.where(inside[..., None], want, 0))
+                _png(workdir / f"env_{kind}_{engine}_{age:g}{tag}_render.png", got, exposure)
+                case.update({f"env{tag}_rel_err": far, f"env{tag}_texel_rel_err": texel,
+                             f"render{tag}_mean": mean_got.tolist()})
+            case.update({
+                "reference_mean": mean_want.tolist(),
                 "reference_standard_error": float(np.sqrt(np.mean((np.sqrt((spread ** 2).mean((0, 1)) / (h * w))
-                                                                   / want_texels.mean((0, 1))) ** 2))),
-                "pixels": int(inside.sum())})
+                                                                   / want_texels.mean((0, 1))) ** 2)))})
+            report["cases"].append(case)
+        _set_map_filter(mat, "Linear")
+    # the scene's own check: a white Diffuse BSDF on the same pixels has the map's irradiance / pi
+    # (a stale camera pose put 4 % of the pixels off the sample until stop 37)
+    dirs, radiance, pdf = sample_environment(env, ENV_DRAWS, ENV_SEED)
+    want = (np.maximum(dirs[:, 2], 0.0)[:, None] / np.pi * radiance / pdf[:, None]).mean(0)
+    white = bpy.data.materials.new("white_diffuse")
+    white.use_nodes = True
+    nodes = white.node_tree.nodes
+    nodes.remove(next(n for n in nodes if n.type == "BSDF_PRINCIPLED"))
+    diffuse = nodes.new("ShaderNodeBsdfDiffuse")
+    diffuse.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    white.node_tree.links.new(diffuse.outputs[0], next(n for n in nodes if n.type == "OUTPUT_MATERIAL").inputs[0])
+    _assign(next(o for o in scene.objects if o.type == "MESH"), white)
+    got, _ = _render(scene, str(workdir / f"env_white_diffuse_{engine}.exr"))
+    report["white_diffuse_rel_err"] = float(np.sqrt(np.mean(((got[inside].mean(0) - want) / want) ** 2)))
     for kind in packages:
         rows = [c for c in report["cases"] if c["package"] == kind]
-        report[kind] = {"env_rel_err": max(c["env_rel_err"] for c in rows),
-                        "env_texel_rel_err": max(c["env_texel_rel_err"] for c in rows)}
+        report[kind] = {key: max(c[key] for c in rows) for key in
+                        ("env_rel_err", "env_texel_rel_err", "env_texel_maps_rel_err", "env_texel_maps_texel_rel_err")}
     report["env_rel_err"] = report["layered"]["env_rel_err"]
     return report
+
+
+def _set_map_filter(mat, interpolation: str):
+    """The filter of every image lookup of a TV-BTF material's own node group: "Linear" as
+    built (the analytic maps' inputs interpolated between texel centres, as the decoder reads
+    them), or "Closest", which gives each pixel its texel's inputs. Only the environment case
+    sets Closest, to hold the fitted BSDFs themselves to a model whose texels are constant; with
+    no rig light the group's other lookups (the residual's) weigh nothing, and at a measured age
+    the warp's nothing either."""
+    for node in mat.node_tree.nodes["TV-BTF"].node_tree.nodes:
+        if node.type == "TEX_IMAGE" and node.interpolation in ("Linear", "Closest"):
+            if node.get("tvbtf_filter") is None:
+                node["tvbtf_filter"] = node.interpolation  # as built
+            node.interpolation = interpolation if node["tvbtf_filter"] == "Linear" else node["tvbtf_filter"]
 
 
 def _box_hit(origins: np.ndarray, direction: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
