@@ -19,7 +19,7 @@ sample count, 160 x 160, the baseline timed again before each repeat. The full r
 renders put its per-sample layer figures within about 0.5 of each other from run to run; this
 mode's repeats agree to about 0.1.
 
-    python bench/bench_render.py [--quick] [--json] [--eevee] [--layer]
+    python bench/bench_render.py [--quick] [--json] [--eevee] [--layer] [--partial FILE]
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="Fewer configurations (under a minute).")
     ap.add_argument("--json", action="store_true", help="Print the figures as JSON.")
     ap.add_argument("--eevee", action="store_true", help="Also time EEVEE (slow on software GL).")
+    ap.add_argument("--partial", type=Path, default=None,
+                    help="Rewrite this JSON file with the figures measured so far after each configuration "
+                         "(the full run takes over half an hour; a run stopped early keeps its rows).")
     ap.add_argument("--layer", action="store_true",
                     help="Time only the analytic layer (Detail 0) of each coat, with repeats (see above).")
     args = ap.parse_args()
@@ -113,6 +116,12 @@ def main() -> None:
         return scene, objs[0]
 
     results = {"resolution": list(size), "samples": samples, "cycles": [], "eevee": []}
+
+    def save_partial():
+        if args.partial is not None:
+            tmp = args.partial.with_name(args.partial.name + ".partial")
+            tmp.write_text(json.dumps(results, indent=1))
+            tmp.replace(args.partial)
     with blender_output_to_stderr():
         for engine in ("cycles", "osl"):
             for comps, lights in (configs[:1] if args.quick and engine == "osl" else configs):  # --quick: < 1 min
@@ -160,6 +169,7 @@ def main() -> None:
                                 f"{prefix}analytic_only_ratio_per_sample": alone_per / base_per,
                                 f"{prefix}analytic_only_measured_age_ratio_per_sample": measured_per / base_per})
                 results["cycles"].append(row)
+                save_partial()
         if args.eevee:
             for comps in ([2, 8] if args.quick else [2, 4, 8, 16]):
                 scene, sphere = setup("eevee", 1)
@@ -174,6 +184,7 @@ def main() -> None:
                 results["eevee"].append({"components": comps, "principled_s": base, "first_s": btf[0], "second_s": btf[1],
                                          "principled_per_sample_s": base_per, "per_sample_s": btf_per,
                                          "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])})
+                save_partial()
     if args.json:
         print(json.dumps(results, indent=1))
     else:
