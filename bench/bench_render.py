@@ -17,7 +17,7 @@ process, ratios against the baseline run here.
 measured age, against a Principled BSDF (default inputs, and every lobe on), and nothing else: the least of three renders at each
 sample count, 160 x 160, the baseline timed again before each repeat. The full run's short
 renders put its per-sample layer figures within about 0.5 of each other from run to run; this
-mode's repeats agree to about 0.1.
+mode's repeats agree to about 0.15.
 
     python bench/bench_render.py [--quick] [--json] [--eevee] [--layer] [--partial FILE]
 """
@@ -47,11 +47,15 @@ def main() -> None:
                     help="Time only the analytic layer (Detail 0) of each coat, with repeats (see above).")
     args = ap.parse_args()
     if args.layer:
+        if args.eevee or args.partial:
+            ap.error("--layer times the layer alone in Cycles: without --eevee and --partial")
         return layer_cost(args)
+    if args.partial is not None and not args.partial.parent.is_dir():
+        ap.error(f"--partial: {args.partial.parent} is not a folder")
 
     import bpy
 
-    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
+    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, import_package
     from tvbtf.common.directions import dome_subset
     from tvbtf.simulation.materials import make_material
     from tvbtf.package.io import write_package
@@ -106,14 +110,7 @@ def main() -> None:
         return [first, second], max(long - short, 1e-9) / ((more - 1) * samples)
 
     def setup(engine, lights):
-        scene = reset_blender(engine, samples, size)
-        objs = build_scene("sphere")
-        for k in range(1, lights):
-            light = bpy.data.objects.new(f"Extra{k}", bpy.data.lights.new(f"Extra{k}", "POINT"))
-            light.data.energy = 300.0
-            light.location = (4.0 * (-1) ** k, -3.0 + k, 3.0)
-            scene.collection.objects.link(light)
-        return scene, objs[0]
+        return sphere_scene(engine, samples, size, lights)
 
     results = {"resolution": list(size), "samples": samples, "cycles": [], "eevee": []}
 
@@ -205,6 +202,23 @@ def main() -> None:
                   f"(Principled {1e3 * r['principled_per_sample_s']:.1f} ms)")
 
 
+def sphere_scene(engine: str, samples: int, size, lights: int):
+    """The bench's scene: build_scene's sphere and key light, and lights - 1 point lights
+    more; returns (scene, sphere)."""
+    import bpy
+
+    from tvbtf.render.blender_render import build_scene, reset_blender
+
+    scene = reset_blender(engine, samples, size)
+    sphere = build_scene("sphere")[0]
+    for k in range(1, lights):
+        light = bpy.data.objects.new(f"Extra{k}", bpy.data.lights.new(f"Extra{k}", "POINT"))
+        light.data.energy = 300.0
+        light.location = (4.0 * (-1) ** k, -3.0 + k, 3.0)
+        scene.collection.objects.link(light)
+    return scene, sphere
+
+
 def layer_cost(args) -> None:
     """--layer: per-sample cost of the analytic layer alone (Detail 0) of each analytic model,
     between two steps (both steps' BSDFs evaluated) and at a measured age, / a Principled BSDF
@@ -217,7 +231,7 @@ def layer_cost(args) -> None:
     from tvbtf.common.directions import dome_subset
     from tvbtf.format.schema import ANALYTIC_MODELS
     from tvbtf.package.io import write_package
-    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, build_scene, import_package, reset_blender
+    from tvbtf.render.blender_render import _assign, blender_output_to_stderr, import_package
     from tvbtf.shading.layer import random_maps
     from tvbtf.simulation.materials import make_material
     from tvbtf.simulation.synth import synth_content
@@ -250,13 +264,7 @@ def layer_cost(args) -> None:
     rows = []
     with blender_output_to_stderr():
         for lights in light_counts:
-            scene = reset_blender("cycles", samples, size)
-            sphere = build_scene("sphere")[0]
-            for k in range(1, lights):
-                light = bpy.data.objects.new(f"Extra{k}", bpy.data.lights.new(f"Extra{k}", "POINT"))
-                light.data.energy = 300.0
-                light.location = (4.0 * (-1) ** k, -3.0 + k, 3.0)
-                scene.collection.objects.link(light)
+            scene, sphere = sphere_scene("cycles", samples, size, lights)
             principled = bpy.data.materials.new("principled")
             principled.use_nodes = True
             # the like-for-like baseline: every lobe the layer's texels have on (the maps are random
@@ -280,14 +288,14 @@ def layer_cost(args) -> None:
                         mat["tvbtf_age"] = age
                         _assign(sphere, mat)
                         cost = per_sample(scene)
-                        rows.append({"model": model, "lights": lights, "repeat": repeat, "age": where,
+                        rows.append({"model": model, "lights": lights, "repeat": repeat, "where": where,
                                      "principled_per_sample_s": base, "ratio_per_sample": cost / base,
                                      "every_lobe_per_sample_s": base_every, "ratio_every_lobe": cost / base_every})
     if args.json:
         print(json.dumps({"resolution": list(size), "samples": [samples, more * samples], "layer": rows}, indent=1))
     else:
         for r in rows:
-            print(f"{r['model']} lights={r['lights']} {r['age']}: analytic only / Principled = "
+            print(f"{r['model']} lights={r['lights']} {r['where']}: analytic only / Principled = "
                   f"{r['ratio_per_sample']:.2f} per sample, / a Principled BSDF with every lobe on "
                   f"{r['ratio_every_lobe']:.2f} (repeat {r['repeat']})")
 

@@ -90,18 +90,18 @@ def test_fidelity_lambert_and_decoder(engine):
         # error measured 0.08-0.41 %), rust seeds 9-12 measured (stop 37, the check's seed 9):
         # - each pixel given its texel's maps, the fitted BSDFs themselves: 0.67-3.09 % bare
         #   steel, 2.93-4.92 % at 40 min, against the BTF-only Diffuse world term's 144-163 % and
-        #   19.6-28.6 %: so 7 % and a quarter of the BTF's
+        #   19.6-28.6 % (with Closest maps too): so 7 % and a quarter of the BTF's
         # - as built, the maps bilinear: 0.74-3.23 % and 8.3-12.9 % (inputs of unlike texels
-        #   blended are not the blend of their BSDFs), 0.39-0.54 of the BTF's at 40 min: so 18 %
+        #   blended are not the blend of their BSDFs), 0.39-0.54 of the BTF's at 40 min: so 16 %
         #   and 0.75 of it
         env = report["environment"]
         assert len(env["cases"]) == 4 and all(c["pixels"] > 2000 for c in env["cases"]), env
         assert all(c["reference_standard_error"] < 0.005 for c in env["cases"]), env
         assert env["white_diffuse_rel_err"] < 0.005, env  # the scene itself: a white Diffuse BSDF
-        assert report["env_rel_err"] < 0.18, env
-        assert env["layered"]["env_texel_maps_rel_err"] < 0.07, env
+        assert report["env_rel_err"] < 0.16, env
+        assert env["layered"]["env_closest_rel_err"] < 0.07, env
         for layered, btf in zip(*([c for c in env["cases"] if c["package"] == k] for k in ("layered", "btf_only"))):
-            assert layered["env_texel_maps_rel_err"] < btf["env_texel_maps_rel_err"] / 4, (layered, btf)
+            assert layered["env_closest_rel_err"] < btf["env_closest_rel_err"] / 4, (layered, btf)
             assert layered["env_rel_err"] < 0.75 * btf["env_rel_err"], (layered, btf)
     else:
         assert "environment" not in report

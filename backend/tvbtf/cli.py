@@ -889,7 +889,7 @@ def fidelity(
                     if "analytic_rel_rmse" in report else "")
         env = report.get("environment")
         world = (f"; under the {Path(env['hdri']).stem} HDRI (sample mean, worst age) layered "
-                 f"{100 * env['layered']['env_rel_err']:.1f} % ({100 * env['layered']['env_texel_maps_rel_err']:.1f} % "
+                 f"{100 * env['layered']['env_rel_err']:.1f} % ({100 * env['layered']['env_closest_rel_err']:.1f} % "
                  f"with each pixel its texel's maps), BTF only {100 * env['btf_only']['env_rel_err']:.1f} %"
                  if env else "")
         _console().print(f"{engine}: Lambertian vs Diffuse BSDF {100 * report['lambert_rel_err']:.2f} %, "

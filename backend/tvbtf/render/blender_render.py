@@ -391,6 +391,19 @@ def _with_title(sheet: np.ndarray, title: str, band: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- tvbtf fidelity
 
 
+def _diffuse_material(albedo: float):
+    """A material of one Diffuse BSDF (Lambert: Roughness 0) of grey `albedo`."""
+    bpy = _bpy()
+    mat = bpy.data.materials.new("diffuse")
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    out = next(n for n in mat.node_tree.nodes if n.type == "OUTPUT_MATERIAL")
+    mat.node_tree.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    return mat
+
+
 def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: int = 96, world: float = 0.0) -> dict:
     """A package made from a Lambertian of `albedo` and a Diffuse BSDF of that albedo, same
     point light and camera (and, with `world` > 0, a uniform white world of that strength):
@@ -419,14 +432,7 @@ def lambert_check(workdir: Path, engine: str, albedo: float = 0.5, resolution: i
     # a square seen from 35 degrees under a point light 50 degrees off the normal: every
     # light direction within the measured cap (75 degrees), both sides of the square lit unevenly
     plane = build_scene("plane", camera_dir=(35.0, -90.0), light_dir=(50.0, 30.0), light_power=500.0)[0]
-    reference = bpy.data.materials.new("diffuse")
-    reference.use_nodes = True
-    bsdf = reference.node_tree.nodes.new("ShaderNodeBsdfDiffuse")
-    bsdf.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
-    bsdf.inputs["Roughness"].default_value = 0.0
-    out = next(n for n in reference.node_tree.nodes if n.type == "OUTPUT_MATERIAL")
-    reference.node_tree.links.new(bsdf.outputs[0], out.inputs["Surface"])
-    _assign(plane, reference)
+    _assign(plane, _diffuse_material(albedo))
     want, _ = _render(scene, str(workdir / f"lambert_diffuse_{tag}.exr"))
     mat = import_package(pkg_path, 2, 1, engine)
     _assign(plane, mat)
@@ -667,9 +673,10 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
     pixels' mean against its integral. The residual is the rig's emission and there is no rig
     light, so the layered render is the layer alone; the BTF-only one is its Diffuse world term.
     Each is rendered twice: as built, the maps read bilinearly between texel centres (env_*),
-    and with each pixel given its texel's maps (env_texel_maps_*, _set_map_filter), which is
-    what the model's texels are: the inputs of two unlike texels blended are not the blend of
-    their BSDFs, and at 4 x 4 texels most pixels are such blends."""
+    and with each pixel given its texel's maps (env_closest_*, _set_map_filter), which is what
+    the model's texels are: the inputs of two unlike texels blended are not the blend of their
+    BSDFs, and at 4 x 4 texels most pixels are such blends. white_diffuse_rel_err: a white
+    Diffuse BSDF on the same pixels against the map's irradiance / pi."""
     from ..common.directions import dome_subset, spherical_to_vectors
     from ..package.io import write_package
     from ..quality.environment import ENV_SEED, model_radiance, read_environment, sample_environment
@@ -711,14 +718,17 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
         for age in ENV_AGES:
             mat["tvbtf_age"] = float(age)
             bpy.ops.tvbtf.update_lights()
-            case = {"package": kind, "age": age, "pixels": int(inside.sum())}
-            for maps in ("bilinear", "texel"):
-                _set_map_filter(mat, "Linear" if maps == "bilinear" else "Closest")
-                tag = "" if maps == "bilinear" else "_texel_maps"
+            want_texels, spread = truth[age]
+            want = want_texels[row, col]
+            mean_want = want[inside].mean(0)
+            case = {"package": kind, "age": age, "pixels": int(inside.sum()), "reference_mean": mean_want.tolist(),
+                    "reference_standard_error": float(np.sqrt(np.mean((np.sqrt((spread ** 2).mean((0, 1)) / (h * w))
+                                                                       / want_texels.mean((0, 1))) ** 2)))}
+            exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png", np.where(inside[..., None], want, 0))
+            for tag, interpolation in (("", "Linear"), ("_closest", "Closest")):
+                _set_map_filter(mat, interpolation)
                 got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}{tag}.exr"))
-                want_texels, spread = truth[age]
-                want = want_texels[row, col]
-                mean_got, mean_want = got[inside].mean(0), want[inside].mean(0)
+                mean_got = got[inside].mean(0)
                 far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
                 texel_got = np.full((h, w, 3), np.nan)  # each texel's pixels' mean (NaN: no pixel inside)
                 for r, c in np.ndindex(h, w):
@@ -727,46 +737,33 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
                         texel_got[r, c] = got[sel].mean(0)
                 ok = np.isfinite(texel_got).all(-1)
                 texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
-                exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png",
-                                np.where(inside[..., None], want, 0))
                 _png(workdir / f"env_{kind}_{engine}_{age:g}{tag}_render.png", got, exposure)
-                case.update({f"env{tag}_rel_err": far, f"env{tag}_texel_rel_err": texel,
-                             f"render{tag}_mean": mean_got.tolist()})
-            case.update({
-                "reference_mean": mean_want.tolist(),
-                "reference_standard_error": float(np.sqrt(np.mean((np.sqrt((spread ** 2).mean((0, 1)) / (h * w))
-                                                                   / want_texels.mean((0, 1))) ** 2)))})
+                case.update({f"env{tag}_rel_err": far, f"env{tag}_texel_rel_err": texel, f"render{tag}_mean": mean_got.tolist()})
             report["cases"].append(case)
         _set_map_filter(mat, "Linear")
     # the scene's own check: a white Diffuse BSDF on the same pixels has the map's irradiance / pi
     # (a stale camera pose put 4 % of the pixels off the sample until stop 37)
     dirs, radiance, pdf = sample_environment(env, ENV_DRAWS, ENV_SEED)
     want = (np.maximum(dirs[:, 2], 0.0)[:, None] / np.pi * radiance / pdf[:, None]).mean(0)
-    white = bpy.data.materials.new("white_diffuse")
-    white.use_nodes = True
-    nodes = white.node_tree.nodes
-    nodes.remove(next(n for n in nodes if n.type == "BSDF_PRINCIPLED"))
-    diffuse = nodes.new("ShaderNodeBsdfDiffuse")
-    diffuse.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    white.node_tree.links.new(diffuse.outputs[0], next(n for n in nodes if n.type == "OUTPUT_MATERIAL").inputs[0])
-    _assign(next(o for o in scene.objects if o.type == "MESH"), white)
+    _assign(next(o for o in scene.objects if o.type == "MESH"), _diffuse_material(1.0))
     got, _ = _render(scene, str(workdir / f"env_white_diffuse_{engine}.exr"))
     report["white_diffuse_rel_err"] = float(np.sqrt(np.mean(((got[inside].mean(0) - want) / want) ** 2)))
     for kind in packages:
         rows = [c for c in report["cases"] if c["package"] == kind]
         report[kind] = {key: max(c[key] for c in rows) for key in
-                        ("env_rel_err", "env_texel_rel_err", "env_texel_maps_rel_err", "env_texel_maps_texel_rel_err")}
+                        ("env_rel_err", "env_texel_rel_err", "env_closest_rel_err", "env_closest_texel_rel_err")}
     report["env_rel_err"] = report["layered"]["env_rel_err"]
     return report
 
 
 def _set_map_filter(mat, interpolation: str):
-    """The filter of every image lookup of a TV-BTF material's own node group: "Linear" as
-    built (the analytic maps' inputs interpolated between texel centres, as the decoder reads
-    them), or "Closest", which gives each pixel its texel's inputs. Only the environment case
-    sets Closest, to hold the fitted BSDFs themselves to a model whose texels are constant; with
-    no rig light the group's other lookups (the residual's) weigh nothing, and at a measured age
-    the warp's nothing either."""
+    """The filter of the image lookups that a TV-BTF material's own node group builds Linear
+    (the analytic maps, read between texel centres as the decoder reads them, and the warp's
+    onsets): "Linear" as built, or "Closest", which gives each pixel its texel's inputs. Lookups
+    built Closest (cells and tables) stay so, and the per-channel groups inside (the residual's)
+    are not touched. Only the environment case sets Closest, to hold the fitted BSDFs
+    themselves to a model whose texels are constant; there no rig light carries the residual,
+    and at a measured age the warp weighs nothing."""
     for node in mat.node_tree.nodes["TV-BTF"].node_tree.nodes:
         if node.type == "TEX_IMAGE" and node.interpolation in ("Linear", "Closest"):
             if node.get("tvbtf_filter") is None:
