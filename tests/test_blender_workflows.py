@@ -83,6 +83,9 @@ def test_5_the_rig_follows_the_scene(workflows):
     assert r["deleted_light_slots"] == 1 and len(r["helpers_after_delete"]) == 2
     # a 2 W/m^2 sun outranks a 100 W point light that gives 0.47 W/m^2; then the other way round
     assert r["ranked_rig"] == ["Sun"] and r["reranked_rig"] == ["Key"]
+    # moved by a script and updated at once (tvbtf.update_lights), before any depsgraph
+    # evaluation: ranked where it is now, not where it was
+    assert r["scripted_move_rig"] == ["Sun"], r["scripted_move_rig"]
 
 
 @needs_bpy

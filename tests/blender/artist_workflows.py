@@ -157,6 +157,12 @@ def scenarios(pkg, pkg_same_name):
     sun.data.energy = 0.1  # now the point light is stronger at the sphere: the slot follows
     bpy.context.view_layer.update()
     out["reranked_rig"] = rig_lights(scene)
+    # a script moves the key light far away and asks for the update at once, before anything
+    # has evaluated the depsgraph: the ranking must see where the light is now (0.1 W/m^2 sun
+    # against 100 W at 400 m)
+    key.location = (0.0, -400.0, 1.0)
+    bpy.ops.tvbtf.update_lights()
+    out["scripted_move_rig"] = rig_lights(scene)
 
     # ---- 6: the artist's own light linking on a rigged light
     scene, sphere = fresh()
