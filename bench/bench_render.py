@@ -88,12 +88,7 @@ def main() -> None:
     more = 5  # the per-sample cost: renders at `samples` and at more x samples
 
     def render(scene, n_samples, k):
-        scene.cycles.samples = n_samples
-        scene.eevee.taa_render_samples = n_samples
-        scene.render.filepath = str(work / f"frame{k}.exr")
-        t0 = time.perf_counter()
-        bpy.ops.render.render(write_still=True)
-        return time.perf_counter() - t0
+        return render_seconds(scene, n_samples, work / f"frame{k}.exr")
 
     def timed(scene):
         """[first render (with shader compilation), second render] at `samples`, and the
@@ -202,6 +197,18 @@ def main() -> None:
                   f"(Principled {1e3 * r['principled_per_sample_s']:.1f} ms)")
 
 
+def render_seconds(scene, n_samples: int, path: Path) -> float:
+    """Seconds of one render of `scene` at n_samples (Cycles and EEVEE alike) written to path."""
+    import bpy
+
+    scene.cycles.samples = n_samples
+    scene.eevee.taa_render_samples = n_samples
+    scene.render.filepath = str(path)
+    t0 = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    return time.perf_counter() - t0
+
+
 def sphere_scene(engine: str, samples: int, size, lights: int):
     """The bench's scene: build_scene's sphere and key light, and lights - 1 point lights
     more; returns (scene, sphere)."""
@@ -248,17 +255,12 @@ def layer_cost(args) -> None:
     size, samples, more = (160, 160), 16, 6
     repeats, light_counts = (1, (1,)) if args.quick else (2, (1, 4))
 
-    def render(scene, n):
-        scene.cycles.samples = n
-        scene.render.filepath = str(work / "frame.exr")
-        t0 = time.perf_counter()
-        bpy.ops.render.render(write_still=True)
-        return time.perf_counter() - t0
+    frame = work / "frame.exr"
 
     def per_sample(scene):
-        render(scene, samples)  # compiles the shaders
-        short = min(render(scene, samples) for _ in range(3))
-        long = min(render(scene, more * samples) for _ in range(3))
+        render_seconds(scene, samples, frame)  # compiles the shaders
+        short = min(render_seconds(scene, samples, frame) for _ in range(3))
+        long = min(render_seconds(scene, more * samples, frame) for _ in range(3))
         return max(long - short, 1e-9) / ((more - 1) * samples)
 
     rows = []
