@@ -26,6 +26,7 @@ OSL_FILE = os.path.join(os.path.dirname(__file__), "shader_nodes", "tvbtf_btf.os
 OSL_TEXT = "tvbtf_btf.osl"
 OSL_LIGHTS = 8  # light slots in the OSL shader
 CONTROLS = ("Rate", "Strength", "Detail", "World", "Warped", "Sharpness")  # group inputs the artist sets (Age: a driver)
+SETTINGS = CONTROLS + ("Dither",)  # kept over a rebuild; Dither only the group's layer reads (no OSL input)
 INTERPOLATIONS = ("linear", "warped")
 # the same choice as a Blender enum (the import option and the panel's control)
 INTERPOLATION_ITEMS = (
@@ -226,7 +227,7 @@ def rebuild_group(mat, slots):
     if old is not None and old.get("tvbtf_atlas") == image and "tvbtf_parts" in old:
         parts = node_builder.parts_of(old)
     # the artist's settings on the group node survive a rebuild (Update Lights)
-    kept = {name: node.inputs[name].default_value for name in CONTROLS
+    kept = {name: node.inputs[name].default_value for name in SETTINGS
             if node.node_tree is not None and name in node.inputs}
     group = node_builder.build_group(f"{node_builder.GROUP_PREFIX}{mat.name}", image, layout, slots, parts)
     group["tvbtf_slot_objects"] = _slot_objects(slots)

@@ -298,10 +298,28 @@ def _scaled(g: Graph, shader, scale):
     return mix.outputs[0]
 
 
-def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, cos_view):
+def _dithered_texel(g: Graph, p, r, dither):
+    """Texel coordinate p (texel k spans [k, k + 1)) moved, at Dither 1, to the centre of one of
+    the two texels around it, the further one with its bilinear weight (the random r in [0, 1)
+    below it); a Linear lookup there reads that texel's value alone."""
+    q = g.math("SUBTRACT", p, 0.5)
+    below = g.math("FLOOR", q)
+    pick = g.math("ADD", below, g.math("LESS_THAN", r, g.math("SUBTRACT", q, below)))
+    return g.math("MULTIPLY_ADD", dither, g.math("SUBTRACT", g.math("ADD", pick, 0.5), p), p)
+
+
+def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, cos_view, dither, position):
     """The analytic layer (format version 4): per step a Principled BSDF (GGX, reflection only,
-    docs/principled.md) of the inputs read bilinearly at uv from the step's analytic blocks,
-    the two steps mixed by the later one's weight; the decoder's tvbtf.shading.layer.
+    docs/principled.md) of the inputs read from the step's analytic blocks, the two steps mixed
+    by the later one's weight; the decoder's tvbtf.shading.layer.
+
+    Between texel centres, Dither 1 (the default) has each sample read one of the four texels
+    around uv, picked at random with its bilinear weight by a White Noise of the shading
+    position (every sample of a pixel meets the surface at another point), so the samples
+    average the texels' BSDFs: the decoder's layer_blend "bsdfs", which is what the simulator's
+    material is between its texel centres. Dither 0 reads the inputs bilinearly, blended:
+    smooth at one sample, but half-way between bare steel and rust Metallic 0.5 and the
+    average colour are a lighter BSDF than either (decoder layer_blend "inputs").
 
     The Schlick-coat model (SCHLICK_COAT_MODEL) has the BSDF's coat off, dims it by
     1 - w F(cos_view) and adds w times a Metallic BSDF of Base Color 0.04 and white Edge Tint
@@ -311,13 +329,18 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, 
     if schlick:  # F(cos view) = 0.04 + 0.96 (1 - cos)^5
         fresnel = g.math("MULTIPLY_ADD", g.math("POWER", g.math("SUBTRACT", 1.0, cos_view, clamp=True), 5.0),
                          1.0 - SCHLICK_COAT_F0, SCHLICK_COAT_F0)
+    noise = g.node("ShaderNodeTexWhiteNoise", noise_dimensions="3D")
+    g.link(position, noise.inputs["Vector"])
+    r_u, r_v, _ = g.separate(noise.outputs["Color"])
+    tu = _dithered_texel(g, g.math("MULTIPLY", u, float(W)), r_u, dither)
+    tv = _dithered_texel(g, g.math("MULTIPLY", v, float(H)), r_v, dither)
     bsdfs = []
     for k_step in range(2):
         texels = []
         for b in range(3):
             ax, ay = layout["analytic"][b]
-            x = g.math("MULTIPLY_ADD", u, float(W), ax + 1.0)
-            y = g.math("ADD", g.math("MULTIPLY_ADD", v, float(H), ay + 1.0), band_y[k_step])
+            x = g.math("ADD", tu, ax + 1.0)
+            y = g.math("ADD", g.math("ADD", tv, ay + 1.0), band_y[k_step])
             texels.append(g.lookup(image, x, y, layout["size"], linear=True))
         (base, metallic), (rest, rotation), (coat, _) = texels
         roughness, level, anisotropic = g.separate(rest)
@@ -399,6 +422,13 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         # the Principled layer alone, for the OSL path, whose Script node renders the residual
         s_layer = iface.new_socket("Layer", in_out="OUTPUT", socket_type="NodeSocketShader")
         s_layer.description = "The analytic layer alone (its Principled BSDFs), without the residual's emission"
+        s_dither = iface.new_socket("Dither", in_out="INPUT", socket_type="NodeSocketFloat")
+        s_dither.default_value = 1.0
+        s_dither.min_value, s_dither.max_value = 0.0, 1.0
+        s_dither.description = ("Between texel centres: 1 each sample shades one of the four texels around it, "
+                                "picked by its bilinear weight, so the texels' BSDFs blend (converges with "
+                                "samples); 0 their inputs blend (smooth at one sample, but e.g. half-way "
+                                "between steel and rust a lighter BSDF than either)")
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
@@ -460,7 +490,8 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         g.link(step_weight[k_step], scaled.node.inputs["Scale"])
         albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
     if layered:
-        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N, cos_view)
+        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N, cos_view,
+                                  gin.outputs["Dither"], geo.outputs["Position"])
         g.link(total, gout.inputs["Layer"])
         residual_on = g.math("MINIMUM", g.math("MAXIMUM", detail, 0.0), 1.0)
     else:

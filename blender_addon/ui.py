@@ -97,6 +97,8 @@ class TVBTF_PT_material(bpy.types.Panel):
             col.prop(group.inputs["Strength"], "default_value", text="Strength")
             col.prop(group.inputs["Detail"], "default_value", text="Detail")
             col.prop(group.inputs["World"], "default_value", text="World Light")
+            if "Dither" in group.inputs:  # a package with an analytic layer
+                col.prop(group.inputs["Dither"], "default_value", text="Texel Dither")
             if "Warped" in group.inputs:
                 row = col.row()
                 row.prop(mat, "tvbtf_interpolation", expand=True)

@@ -215,3 +215,47 @@ def test_the_render_checks_layered_package_without_anisotropy(tmp_path):
         assert a[..., k].max() > 0.5 and not b[..., k].any()
         others = [c for c in range(len(MAP_CHANNELS)) if c != k]
         assert np.array_equal(a[..., others], b[..., others])
+
+
+def test_between_texel_centres_the_layer_blends_the_texels_bsdfs(tmp_path):
+    """The decoder's layer between texel centres: the bilinear blend of the four texels' BSDFs
+    (what the simulator's material is, and what the node group's Dither 1 renders on average),
+    or with layer_blend="inputs" the BSDF of their blended inputs (Dither 0); decode_taps gives
+    the four texels' own values, which decode blends by the bilinear weights."""
+    from tvbtf.format.interp import bilinear_taps, texel_centres_uv
+    from tvbtf.render.blender_render import layered_package
+    from tvbtf.shading.layer import evaluate_maps
+
+    pkg = open_package(layered_package(tmp_path / "l.tvbtf"))
+    m = pkg.manifest
+    rng = np.random.default_rng(3)
+    uv = rng.random((300, 2))
+    view, light = np.array([0.2, 0.1, 0.97]), np.array([-0.3, 0.2, 0.93])
+    view, light = view / np.linalg.norm(view), light / np.linalg.norm(light)
+    age = 0.0  # a measured age: the first step's layer alone, plus its residual
+    maps = pkg.analytic(0).reshape(-1, len(MAP_CHANNELS))
+    idx, w = bilinear_taps(uv, m.width, m.height)
+    residual = Decoder(pkg).decode(uv, view, light, age) - Decoder(pkg, residual=False).decode(uv, view, light, age)
+    by_texel = evaluate_maps(maps, view, light, pkg.analytic_model)  # (texels, 3)
+    bsdfs = np.einsum("nt,ntc->nc", w, by_texel[idx])
+    inputs = evaluate_maps(np.einsum("nt,ntk->nk", w, maps[idx]), view, light, pkg.analytic_model)
+    np.testing.assert_allclose(Decoder(pkg, residual=False).decode(uv, view, light, age), bsdfs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(Decoder(pkg, residual=False, layer_blend="inputs").decode(uv, view, light, age), inputs,
+                               rtol=1e-5, atol=1e-6)
+    assert np.abs(bsdfs - inputs).max() > 0.05 * np.abs(bsdfs).max()  # random maps: the two differ
+    for analytic in ("exact", "tabulated"):
+        dec = Decoder(pkg, analytic=analytic)
+        taps, weights = dec.decode_taps(uv, view, light, 5.0)  # between the steps
+        np.testing.assert_allclose(np.einsum("nt,ntc->nc", weights, taps), dec.decode(uv, view, light, 5.0),
+                                   rtol=1e-5, atol=1e-6)
+        assert np.array_equal(weights, w)
+    taps, _ = Decoder(pkg).decode_taps(uv, view, light, age)
+    np.testing.assert_allclose(taps, residual[:, None] + by_texel[idx], rtol=1e-5, atol=1e-5)
+    # at texel centres the blends agree and are decode_image
+    centres = texel_centres_uv(m.width, m.height).reshape(-1, 2)
+    image = Decoder(pkg).decode_image(view, light, 5.0).reshape(-1, 3)
+    for blend in ("bsdfs", "inputs"):
+        np.testing.assert_allclose(Decoder(pkg, layer_blend=blend).decode(centres, view, light, 5.0), image,
+                                   rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match="layer_blend"):
+        Decoder(pkg, layer_blend="nearest")

@@ -73,36 +73,44 @@ def test_fidelity_lambert_and_decoder(engine):
     else:
         assert "principled" not in report
     if engine != "eevee":
-        # the node group's Principled layer and residual against the decoder, six cases (Detail 0
-        # among them) per analytic model: measured 9.1e-5 to 9.8e-5 with Principled's coat and
-        # 9.0e-5 to 1.0e-4 with the Schlick coat, so 1e-3; the issue asks 1.5 %. (The two models
-        # differ by 0.9 % on the package's near-mirror case, so a graph of the wrong one fails.)
-        # On the OSL path the Script node renders the residual beside the group's layer: 9.1e-5
-        # to 1.1e-4
+        # the node group's Principled layer and residual against the decoder, seven cases (Detail
+        # 0 and Dither 0 among them) per analytic model: measured 2e-7 to 8.6e-5 (SVM) and 6.7e-5
+        # to 1.03e-4 (OSL, where the Script node renders the residual beside the group's layer),
+        # so 1e-3; the issue asks 1.5 %. (The two models differ by 0.9 % on the package's
+        # near-mirror case, so a graph of the wrong one fails.)
         analytic = report["analytic"]
-        assert len(analytic["cases"]) == 12 and all(c["pixels"] > 3000 for c in analytic["cases"])
+        assert len(analytic["cases"]) == 14 and all(c["pixels"] > 3000 for c in analytic["cases"])
         assert {c["model"] for c in analytic["cases"]} == set(ANALYTIC_MODELS)
         assert report["analytic_rel_rmse"] < 1e-3, analytic
+        # Dither 1: each pixel (one sample) matches one of its four texels' layers, picked with
+        # the bilinear weights: the picks' z-scores measured within 1.9 (mean 2.5), a
+        # nearest-texel pick scores 12-31 on the pick test
+        dithered = [c for c in analytic["cases"] if c["dither"]]
+        assert len(dithered) == 12 and all(c["dither_clear_pixels"] > 0.9 * c["pixels"] for c in dithered), dithered
+        assert all(len(c["dither_pick_z"]) == 8 and max(map(abs, c["dither_pick_z"])) < 5 for c in dithered), dithered
+        assert all(max(map(abs, c["dither_mean_z"])) < 5 for c in dithered), dithered
     else:
         assert "analytic" not in report
     if engine == "cycles":
         # under bpy's city HDRI, no lamps, against the model's Monte Carlo integral (standard
-        # error measured 0.08-0.41 %), rust seeds 9-12 measured (stop 37, the check's seed 9):
-        # - each pixel given its texel's maps, the fitted BSDFs themselves: 0.67-3.09 % bare
-        #   steel, 2.93-4.92 % at 40 min, against the BTF-only Diffuse world term's 144-163 % and
-        #   19.6-28.6 % (with Closest maps too): so 7 % and a quarter of the BTF's
-        # - as built, the maps bilinear: 0.74-3.23 % and 8.3-12.9 % (inputs of unlike texels
-        #   blended are not the blend of their BSDFs), 0.39-0.54 of the BTF's at 40 min: so 16 %
-        #   and 0.75 of it
+        # error measured 0.08-0.41 %), rust seeds 9-12 measured (stop 38, the check's seed 9):
+        # - as built (Dither 1: each sample one texel's BSDF, picked by its bilinear weight):
+        #   0.67-3.09 % bare steel, 2.96-4.94 % at 40 min, against the BTF-only Diffuse world
+        #   term's 144-163 % and 19.6-28.5 %: so 7 % and a quarter of the BTF's
+        # - each pixel given its texel's maps (Closest), the fitted BSDFs themselves: within
+        #   0.04 points of as built on every seed and age, so 0.5 points apart at most
+        # - Dither 0 (the texels' inputs blended): 0.74-3.23 % and 8.3-12.9 %, 0.39-0.54 of the
+        #   BTF's at 40 min: so 16 % and 0.75 of it
         env = report["environment"]
         assert len(env["cases"]) == 4 and all(c["pixels"] > 2000 for c in env["cases"]), env
         assert all(c["reference_standard_error"] < 0.005 for c in env["cases"]), env
         assert env["white_diffuse_rel_err"] < 0.005, env  # the scene itself: a white Diffuse BSDF
-        assert report["env_rel_err"] < 0.16, env
-        assert env["layered"]["env_closest_rel_err"] < 0.07, env
+        assert report["env_rel_err"] < 0.07, env
+        assert env["layered"]["env_inputs_rel_err"] < 0.16, env
         for layered, btf in zip(*([c for c in env["cases"] if c["package"] == k] for k in ("layered", "btf_only"))):
-            assert layered["env_closest_rel_err"] < btf["env_closest_rel_err"] / 4, (layered, btf)
-            assert layered["env_rel_err"] < 0.75 * btf["env_rel_err"], (layered, btf)
+            assert layered["env_rel_err"] < btf["env_rel_err"] / 4, (layered, btf)
+            assert abs(layered["env_rel_err"] - layered["env_closest_rel_err"]) < 0.005, layered
+            assert layered["env_inputs_rel_err"] < 0.75 * btf["env_rel_err"], (layered, btf)
     else:
         assert "environment" not in report
 

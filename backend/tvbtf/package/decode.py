@@ -8,9 +8,12 @@ are sampled bilinearly at uv like the spatial factors, then tvbtf.format.interp.
 Blender shaders must agree with this function; tests hold them to it.
 
 A package with an analytic layer (format version 4, tvbtf.shading.layer) decodes to that
-layer's Principled BSDF at the query's directions (its inputs read bilinearly at uv) plus the
-factors' value, which is then the residual; both interpolated between steps with the same
-weights. `analytic="tabulated"` evaluates the layer at the nine angular taps instead and
+layer's Principled BSDF at the query's directions plus the factors' value, which is then the
+residual; both interpolated between steps with the same weights. Between texel centres the
+layer is the bilinear blend of the four texels' BSDFs (`layer_blend="bsdfs"`, what the
+simulator's material is and what the node group renders on average with Dither 1, each sample
+shading one texel chosen by those weights), or the BSDF of their blended inputs
+(`layer_blend="inputs"`, the node group with Dither 0). `analytic="tabulated"` evaluates the layer at the nine angular taps instead and
 interpolates it as the residual is: the package's BTF-only decode, i.e. what the same data
 give without the analytic layer's help between the measured directions.
 """
@@ -25,13 +28,15 @@ from .io import ChannelFactors, Package
 _CHUNK = 65536
 MODES = ("linear", "warped")
 ANALYTIC_MODES = ("exact", "tabulated")
+LAYER_BLENDS = ("bsdfs", "inputs")
 
 
 class Decoder:
     """Evaluates a package at arbitrary queries; keeps the interpolators and loaded factors."""
 
     def __init__(self, package: Package, components: int | None = None, mode: str = "linear",
-                 sharpness: float = 1.0, analytic: str = "exact", residual: bool = True):
+                 sharpness: float = 1.0, analytic: str = "exact", residual: bool = True,
+                 layer_blend: str = "bsdfs"):
         from ..format.errors import TvbtfError
 
         self.package = package
@@ -47,11 +52,14 @@ class Decoder:
             raise TvbtfError("--sharpness", f"{sharpness} is not a positive number")
         if analytic not in ANALYTIC_MODES:
             raise TvbtfError("analytic", f"{analytic!r} is not one of {', '.join(ANALYTIC_MODES)}")
+        if layer_blend not in LAYER_BLENDS:
+            raise TvbtfError("layer_blend", f"{layer_blend!r} is not one of {', '.join(LAYER_BLENDS)}")
         if not residual and not package.has_analytic:
             raise TvbtfError(package.path, "has no analytic layer: without its factors nothing is left to decode")
         self.mode = mode
         self.analytic = analytic
         self.residual = residual  # False: the analytic layer alone (the node group's Detail 0)
+        self.layer_blend = layer_blend
         self.sharpness = float(sharpness)
         self.views = SphericalInterpolator(m.views.vectors, m.views.triangles)
         self.lights = (self.views if m.lights.vectors.shape == m.views.vectors.shape
@@ -78,52 +86,83 @@ class Decoder:
     def decode(self, uv, view_dir, light_dir, age) -> np.ndarray:
         """(N, channels) float32 for N queries; uv (N, 2), view_dir/light_dir (N, 3) in the tangent
         frame (normalised here), age (N,) or a scalar in the package's time unit."""
-        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        uv, view_dir, light_dir, age = self._queries(uv, view_dir, light_dir, age)
         n = len(uv)
-        view_dir = np.broadcast_to(np.asarray(view_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
-        light_dir = np.broadcast_to(np.asarray(light_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
-        age = np.broadcast_to(np.asarray(age, dtype=np.float64).reshape(-1), (n,))
         out = np.empty((n, len(self.manifest.channels)), dtype=np.float32)
         for s in range(0, n, _CHUNK):
             e = min(n, s + _CHUNK)
             out[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e])
         return out
 
-    def _decode_chunk(self, uv, view_dir, light_dir, age) -> np.ndarray:
+    def decode_taps(self, uv, view_dir, light_dir, age) -> tuple[np.ndarray, np.ndarray]:
+        """What one sample of the node group with Dither 1 can show: per query, the appearance
+        with the analytic layer of each of the four bilinear texels alone (the residual, steps
+        and directions as decode's), (N, 4, channels) float32, and the bilinear weights (N, 4)
+        by which a sample picks each; decode (layer_blend "bsdfs") is their weighted sum."""
+        from ..format.errors import TvbtfError
+
+        if not self.package.has_analytic:
+            raise TvbtfError(self.package.path, "has no analytic layer: every texel tap gives the same value")
+        uv, view_dir, light_dir, age = self._queries(uv, view_dir, light_dir, age)
+        m = self.manifest
+        out = np.empty((len(uv), 4, len(m.channels)), dtype=np.float32)
+        for s in range(0, len(uv), _CHUNK):
+            e = min(len(uv), s + _CHUNK)
+            out[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e], per_tap=True)
+        return out, bilinear_taps(uv, m.width, m.height)[1]
+
+    def _queries(self, uv, view_dir, light_dir, age):
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        n = len(uv)
+        view_dir = np.broadcast_to(np.asarray(view_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
+        light_dir = np.broadcast_to(np.asarray(light_dir, dtype=np.float64).reshape(-1, 3), (n, 3))
+        age = np.broadcast_to(np.asarray(age, dtype=np.float64).reshape(-1), (n,))
+        return uv, view_dir, light_dir, age
+
+    def _decode_chunk(self, uv, view_dir, light_dir, age, per_tap: bool = False) -> np.ndarray:
+        """(n, channels), or with per_tap (n, 4, channels): each bilinear texel's layer alone."""
         m = self.manifest
         sp_idx, sp_w = bilinear_taps(uv, m.width, m.height)
         ang_idx, ang_w = self.angular_taps(view_dir, light_dir)
         i0, i1, t = temporal_weights(m.ages, age)
         if self.mode == "warped":
             t = self._warped(i0, i1, t, sp_idx, sp_w)
-        out = np.zeros((len(uv), len(m.channels)), dtype=np.float64)
+        out = np.zeros((len(uv), 4, len(m.channels)) if per_tap else (len(uv), len(m.channels)), dtype=np.float64)
         for step in np.union1d(i0[t < 1], i1[t > 0]):
             weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
             rows = np.flatnonzero(weight > 0)
             for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(int(step), ch)
                 value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
-                out[rows, ch] += weight[rows] * value
+                out[rows, ..., ch] += (weight[rows] * value)[:, None] if per_tap else weight[rows] * value
             if self.package.has_analytic:
-                layer = self._layer(int(step), sp_idx[rows], sp_w[rows], view_dir[rows], light_dir[rows],
-                                    ang_idx[rows], ang_w[rows])
-                out[rows] += weight[rows, None] * layer
+                taps = self._layer_taps(int(step), sp_idx[rows], sp_w[rows], view_dir[rows], light_dir[rows],
+                                        ang_idx[rows], ang_w[rows])
+                if per_tap:
+                    out[rows] += weight[rows, None, None] * taps
+                else:
+                    layer = taps[:, 0] if self.layer_blend == "inputs" else np.einsum("nt,ntc->nc", sp_w[rows], taps)
+                    out[rows] += weight[rows, None] * layer
         return out.astype(np.float32)
 
-    def _layer(self, step, sp_idx, sp_w, view_dir, light_dir, ang_idx, ang_w) -> np.ndarray:
-        """(n, 3) the analytic layer of `step`: its inputs bilinear at the texels' taps, the BSDF at
-        the query's directions (exact) or at the angular taps, interpolated (tabulated)."""
+    def _layer_taps(self, step, sp_idx, sp_w, view_dir, light_dir, ang_idx, ang_w) -> np.ndarray:
+        """The analytic layer of `step`, its BSDF at the query's directions (exact) or at the
+        angular taps, interpolated (tabulated): per bilinear texel tap (n, 4, 3) under
+        layer_blend "bsdfs", or (n, 1, 3) of the taps' blended inputs under "inputs"."""
         from ..shading.layer import evaluate_maps
 
         maps = self.package.analytic(step)
-        inputs = np.einsum("nt,ntk->nk", sp_w, maps.reshape(-1, maps.shape[-1])[sp_idx])
+        inputs = maps.reshape(-1, maps.shape[-1])[sp_idx]  # (n, 4, channels)
+        if self.layer_blend == "inputs":
+            inputs = np.einsum("nt,ntk->nk", sp_w, inputs)[:, None]
+        model = self.package.analytic_model
         if self.analytic == "exact":
-            return evaluate_maps(inputs, _unit(view_dir), _unit(light_dir), self.package.analytic_model)
+            return evaluate_maps(inputs, _unit(view_dir)[:, None], _unit(light_dir)[:, None], model)
         m = self.manifest
         n_l = len(m.lights)
         view_at, light_at = m.views.vectors[ang_idx // n_l], m.lights.vectors[ang_idx % n_l]  # (n, 9, 3)
-        return np.einsum("nt,ntc->nc", ang_w, evaluate_maps(inputs[:, None], view_at, light_at,
-                                                            self.package.analytic_model))
+        return np.einsum("nj,ntjc->ntc", ang_w, evaluate_maps(inputs[:, :, None], view_at[:, None],
+                                                               light_at[:, None], model))
 
     def _warped(self, i0, i1, t, sp_idx, sp_w) -> np.ndarray:
         """Per-query weight of step i1 under the time warp of interval i0 (bilinear maps)."""
@@ -159,10 +198,10 @@ class Decoder:
                 image[:, :, ch] += weight * (mean + f.spatial.astype(np.float64) @ coeff)
             if self.package.has_analytic:
                 texels = m.height * m.width
-                layer = self._layer(step, np.arange(texels)[:, None], np.ones((texels, 1)),
-                                    np.broadcast_to(np.reshape(view_dir, (1, 3)), (texels, 3)),
-                                    np.broadcast_to(np.reshape(light_dir, (1, 3)), (texels, 3)),
-                                    np.broadcast_to(ang_idx, (texels, 9)), np.broadcast_to(ang_w, (texels, 9)))
+                layer = self._layer_taps(step, np.arange(texels)[:, None], np.ones((texels, 1)),
+                                         np.broadcast_to(np.reshape(view_dir, (1, 3)), (texels, 3)),
+                                         np.broadcast_to(np.reshape(light_dir, (1, 3)), (texels, 3)),
+                                         np.broadcast_to(ang_idx, (texels, 9)), np.broadcast_to(ang_w, (texels, 9)))[:, 0]
                 image += np.asarray(weight)[..., None] * layer.reshape(m.height, m.width, 3)
         return image.astype(np.float32)
 

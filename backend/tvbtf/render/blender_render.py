@@ -568,16 +568,18 @@ def decoder_check(workdir: Path, engine: str, resolution: int = 96, components: 
     return {"decoder_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
 
 
-ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail: measured ages and between
+ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail, Dither: measured ages and between
     # not straight down: there the pixel centres on the plane's diagonal sit exactly on the edge
     # of its two triangles, and their shadow rays hit the other one (those pixels lost the sun)
-    ((1.0, 0.0), (30.0, 0.0), 0.0, None),
-    ((37.5, 30.0), (52.5, -120.0), 10.0, None),
-    ((20.0, 71.0), (41.0, 200.0), 4.0, None),
-    ((55.0, 160.0), (33.0, 12.0), 7.5, None),
-    ((35.0, 40.0), (35.0, 220.0), 5.0, None),  # near the mirror direction: the lobes' peaks
-    ((35.0, 40.0), (35.0, 220.0), 5.0, 0.0),  # Detail 0: the layer alone
+    ((1.0, 0.0), (30.0, 0.0), 0.0, None, 1.0),
+    ((37.5, 30.0), (52.5, -120.0), 10.0, None, 1.0),
+    ((20.0, 71.0), (41.0, 200.0), 4.0, None, 1.0),
+    ((55.0, 160.0), (33.0, 12.0), 7.5, None, 1.0),
+    ((35.0, 40.0), (35.0, 220.0), 5.0, None, 1.0),  # near the mirror direction: the lobes' peaks
+    ((35.0, 40.0), (35.0, 220.0), 5.0, 0.0, 1.0),  # Detail 0: the layer alone
+    ((37.5, 30.0), (52.5, -120.0), 5.0, None, 0.0),  # Dither 0: the texels' inputs blended
 )
+DITHER_BINS = 4  # bins of a pixel's bilinear fraction in which its picked texels are counted
 
 
 def layered_package(path: Path, anisotropic: bool = True, model: str | None = None) -> Path:
@@ -636,25 +638,65 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
     package = open_package(pkg_path)
-    dec = Decoder(package, components)
-    layer_only = Decoder(package, components, residual=False)
     group = mat.node_tree.nodes["TV-BTF"]
     cases = []
-    for k, (view, light, age, detail) in enumerate(ANALYTIC_CASES):
+    for k, (view, light, age, detail, dither) in enumerate(ANALYTIC_CASES):
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
+        group.inputs["Dither"].default_value = dither
         got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
                                          workdir / f"analytic_{tag}{engine}_case{k}.exr", resolution)
         inside = _sample_mask(uv)
+        scale = sun.data.energy / np.pi
+        # Detail 0: the layer alone; Dither 0: the BSDF of the texels' blended inputs
+        dec = Decoder(package, components, residual=detail is None, layer_blend="bsdfs" if dither else "inputs")
+        case = {"model": model, "view": view, "light": light, "age": age, "detail": detail, "dither": dither,
+                "pixels": int(inside.sum())}
         want = np.zeros_like(got)
-        chosen = dec if detail is None else layer_only  # Detail 0: the layer alone
-        want[inside] = chosen.decode(uv[inside], v, l_dir, age) * sun.data.energy / np.pi
+        if dither and samples == 1:  # one pick per pixel (several average the picks: the blend)
+            taps, weights = dec.decode_taps(uv[inside], v, l_dir, age)
+            case.update(_dither_statistics(got[inside], taps * scale, weights))
+            want[inside] = case.pop("shown")
+        else:
+            want[inside] = dec.decode(uv[inside], v, l_dir, age) * scale
         exposure = _png(workdir / f"analytic_{tag}{engine}_case{k}_decoder.png", want)
         _png(workdir / f"analytic_{tag}{engine}_case{k}_render.png", got, exposure)
-        rel = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
-        cases.append({"model": model, "view": view, "light": light, "age": age, "detail": detail, "rel_rmse": rel,
-                      "pixels": int(inside.sum())})
+        case["rel_rmse"] = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
+        cases.append(case)
     group.inputs["Detail"].default_value = float(components)
+    group.inputs["Dither"].default_value = 1.0
     return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
+
+
+def _dither_statistics(got: np.ndarray, taps: np.ndarray, weights: np.ndarray) -> dict:
+    """One sample per pixel with Dither 1 shows the appearance with one of its four bilinear
+    texels' layers (taps (n, 4, 3), weights (n, 4) as Decoder.decode_taps): each pixel is
+    compared with the tap it matches best (`shown`, whose relative RMSE the caller reports), and
+    the picks are held to the weights. Per axis, in DITHER_BINS bins of the pixels' fraction
+    towards the further texel, the share that picked it against the mean fraction, as z-scores
+    (binomial spread; a nearest-texel pick scores tens); dither_mean_z: the pixels' mean against
+    the weights' blend, over the picks' spread. Only pixels whose best tap is unambiguous (the
+    second best at least 10 x further and 1 % of the value off) are counted."""
+    err = np.abs(got[:, None, :] - taps).sum(-1)  # (n, 4)
+    best = err.argmin(1)
+    shown = taps[np.arange(len(got)), best]
+    ordered = np.sort(err, 1)
+    clear = ordered[:, 1] > np.maximum(10 * ordered[:, 0], 0.01 * np.abs(shown).sum(-1))
+    # taps are (y0, x0), (y0, x1), (y1, x0), (y1, x1) (format.interp.bilinear_taps)
+    z = []
+    for picked_far, fraction in ((np.isin(best, (1, 3)), weights[:, 1] + weights[:, 3]),
+                                 (np.isin(best, (2, 3)), weights[:, 2] + weights[:, 3])):
+        bins = np.minimum((fraction * DITHER_BINS).astype(int), DITHER_BINS - 1)
+        for b in range(DITHER_BINS):
+            sel = clear & (bins == b)
+            if sel.sum() < 20:
+                continue
+            spread = np.sqrt(np.sum(fraction[sel] * (1 - fraction[sel]))) / sel.sum()
+            z.append(float((picked_far[sel].mean() - fraction[sel].mean()) / max(spread, 1e-12)))
+    blend = np.einsum("nt,ntc->nc", weights, taps)
+    variance = np.einsum("nt,ntc->nc", weights, (taps - blend[:, None]) ** 2)
+    mean_z = (got.mean(0) - blend.mean(0)) / np.maximum(np.sqrt(variance.sum(0)) / len(got), 1e-20)
+    return {"shown": shown, "dither_pick_z": z, "dither_mean_z": mean_z.tolist(),
+            "dither_clear_pixels": int(clear.sum())}
 
 
 ENV_VIEW = (30.0, 20.0)  # the camera's (theta, phi) in degrees
@@ -680,6 +722,7 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
     from ..common.directions import dome_subset, spherical_to_vectors
     from ..package.io import write_package
     from ..quality.environment import ENV_SEED, model_radiance, read_environment, sample_environment
+    from ..quality.evaluate import texel_area_average
     from ..simulation.materials import make_material
     from ..simulation.synth import synth_content
 
@@ -709,6 +752,9 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
         else:
             scene.eevee.taa_render_samples = samples
         _aim(cam, view, 5.0)
+        # (tag, map filter, Dither): as built; the texels' inputs blended; each pixel its texel's
+        modes = ((("", "Linear", 1.0), ("_inputs", "Linear", 0.0), ("_closest", "Closest", 0.0)) if kind == "layered"
+                 else (("", "Linear", None), ("_closest", "Closest", None)))
         _, hit = _pixel_rays(cam, view, resolution)
         uv = (hit[..., :2] + 1.0) / 2.0
         inside = _sample_mask(uv)
@@ -725,8 +771,10 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
                     "reference_standard_error": float(np.sqrt(np.mean((np.sqrt((spread ** 2).mean((0, 1)) / (h * w))
                                                                        / want_texels.mean((0, 1))) ** 2)))}
             exposure = _png(workdir / f"env_{kind}_{engine}_{age:g}_reference.png", np.where(inside[..., None], want, 0))
-            for tag, interpolation in (("", "Linear"), ("_closest", "Closest")):
+            for tag, interpolation, dither in modes:
                 _set_map_filter(mat, interpolation)
+                if dither is not None:
+                    mat.node_tree.nodes["TV-BTF"].inputs["Dither"].default_value = dither
                 got, _ = _render(scene, str(workdir / f"env_{kind}_{engine}_{age:g}{tag}.exr"))
                 mean_got = got[inside].mean(0)
                 far = float(np.sqrt(np.mean(((mean_got - mean_want) / mean_want) ** 2)))
@@ -736,11 +784,16 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
                     if sel.any():
                         texel_got[r, c] = got[sel].mean(0)
                 ok = np.isfinite(texel_got).all(-1)
-                texel = float(np.linalg.norm(texel_got[ok] - want_texels[ok]) / np.linalg.norm(want_texels[ok]))
+                # the model is bilinear between its texel centres: a texel's pixels show its area
+                # average, except with each pixel given its own texel's maps
+                want_t = want_texels if tag == "_closest" else texel_area_average(want_texels)
+                texel = float(np.linalg.norm(texel_got[ok] - want_t[ok]) / np.linalg.norm(want_t[ok]))
                 _png(workdir / f"env_{kind}_{engine}_{age:g}{tag}_render.png", got, exposure)
                 case.update({f"env{tag}_rel_err": far, f"env{tag}_texel_rel_err": texel, f"render{tag}_mean": mean_got.tolist()})
             report["cases"].append(case)
         _set_map_filter(mat, "Linear")
+        if kind == "layered":
+            mat.node_tree.nodes["TV-BTF"].inputs["Dither"].default_value = 1.0
     # the scene's own check: a white Diffuse BSDF on the same pixels has the map's irradiance / pi
     # (a stale camera pose put 4 % of the pixels off the sample until stop 37)
     dirs, radiance, pdf = sample_environment(env, ENV_DRAWS, ENV_SEED)
@@ -750,8 +803,7 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
     report["white_diffuse_rel_err"] = float(np.sqrt(np.mean(((got[inside].mean(0) - want) / want) ** 2)))
     for kind in packages:
         rows = [c for c in report["cases"] if c["package"] == kind]
-        report[kind] = {key: max(c[key] for c in rows) for key in
-                        ("env_rel_err", "env_texel_rel_err", "env_closest_rel_err", "env_closest_texel_rel_err")}
+        report[kind] = {key: max(c[key] for c in rows) for key in rows[0] if key.startswith("env_")}
     report["env_rel_err"] = report["layered"]["env_rel_err"]
     return report
 
