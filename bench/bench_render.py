@@ -14,7 +14,7 @@ measured age. EEVEE: first and second render and the per-sample cost vs componen
 process, ratios against the baseline run here.
 
 --layer times the analytic layer alone (Detail 0), each coat, between two steps and at a
-measured age, against a Principled BSDF (default inputs, and every lobe on), and nothing else: the least of three renders at each
+measured age, and between two steps with Dither off (both steps' BSDFs), against a Principled BSDF (default inputs, and every lobe on), and nothing else: the least of three renders at each
 sample count, 160 x 160, the baseline timed again before each repeat. The full run's short
 renders put its per-sample layer figures within about 0.5 of each other from run to run; this
 mode's repeats agree to about 0.15.
@@ -228,7 +228,8 @@ def sphere_scene(engine: str, samples: int, size, lights: int):
 
 def layer_cost(args) -> None:
     """--layer: per-sample cost of the analytic layer alone (Detail 0) of each analytic model,
-    between two steps (both steps' BSDFs evaluated) and at a measured age, / a Principled BSDF
+    between two steps and at a measured age (Dither on: one step's BSDFs per sample), and
+    between two steps with Dither off (both steps' BSDFs evaluated), / a Principled BSDF
     of default inputs (a diffuse and a dielectric lobe) and / one with Metallic, Anisotropic and
     Coat Weight 0.5 (every lobe a layer's texel has), on the same sphere and lights (Cycles,
     node path)."""
@@ -286,8 +287,12 @@ def layer_cost(args) -> None:
                 _assign(sphere, every_lobe)
                 base_every = per_sample(scene)
                 for model, mat in materials.items():
-                    for where, age in (("between_steps", 5.0), ("measured_age", 10.0)):
+                    # Dither off between steps: the two steps' BSDFs both evaluated (Mix Shader by
+                    # the later one's weight), as before stop 38
+                    for where, age, dither in (("between_steps", 5.0, 1.0), ("measured_age", 10.0, 1.0),
+                                               ("between_steps_dither_off", 5.0, 0.0)):
                         mat["tvbtf_age"] = age
+                        mat.node_tree.nodes["TV-BTF"].inputs["Dither"].default_value = dither
                         _assign(sphere, mat)
                         cost = per_sample(scene)
                         rows.append({"model": model, "lights": lights, "repeat": repeat, "where": where,

@@ -298,27 +298,40 @@ def _scaled(g: Graph, shader, scale):
     return mix.outputs[0]
 
 
-def _dithered_texel(g: Graph, p, r, dither):
-    """Texel coordinate p (texel k spans [k, k + 1)) moved, at Dither 1, to the centre of one of
-    the two texels around it, the further one with its bilinear weight (the random r in [0, 1)
-    below it); a Linear lookup there reads that texel's value alone."""
+def _either(g: Graph, on, a, b):
+    """a where on is 0, b where it is 1, exactly (on is 0 or 1)."""
+    return g.math("ADD", g.math("MULTIPLY", a, g.math("SUBTRACT", 1.0, on)), g.math("MULTIPLY", b, on))
+
+
+def _dithered_texel(g: Graph, p, r, on):
+    """Texel coordinate p (texel k spans [k, k + 1)) moved, where on is 1, to the centre of one
+    of the two texels around it, the further one with its bilinear weight (the random r in
+    [0, 1) below it); a Linear lookup there reads that texel's value alone."""
     q = g.math("SUBTRACT", p, 0.5)
     below = g.math("FLOOR", q)
     pick = g.math("ADD", below, g.math("LESS_THAN", r, g.math("SUBTRACT", q, below)))
-    return g.math("MULTIPLY_ADD", dither, g.math("SUBTRACT", g.math("ADD", pick, 0.5), p), p)
+    return _either(g, on, p, g.math("ADD", pick, 0.5))
 
 
-def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, cos_view, dither, position):
+def _step_pick(g: Graph, later, r, t_linear):
+    """1 with probability `later` (the later step's weight), else 0, from the random r in [0, 1):
+    a sample's choice of step. Written so that at a measured age with Age a constant (t_linear 0
+    or 1, and `later` with it) Cycles folds it to that constant, as it folds the weight itself."""
+    pick = g.math("MULTIPLY", g.math("LESS_THAN", r, later), g.math("GREATER_THAN", t_linear, 0.0))
+    return g.math("SUBTRACT", 1.0, g.math("MULTIPLY", g.math("SUBTRACT", 1.0, pick), g.math("LESS_THAN", t_linear, 1.0)))
+
+
+def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, T, N, cos_view, r_u, r_v, on):
     """The analytic layer (format version 4): per step a Principled BSDF (GGX, reflection only,
-    docs/principled.md) of the inputs read from the step's analytic blocks, the two steps mixed
-    by the later one's weight; the decoder's tvbtf.shading.layer.
+    docs/principled.md) of the inputs read from the step's analytic blocks; the two steps'
+    shaders (the caller mixes them by the later one's weight); the decoder's tvbtf.shading.layer.
 
-    Between texel centres, Dither 1 (the default) has each sample read one of the four texels
-    around uv, picked at random with its bilinear weight by a White Noise of the shading
-    position (every sample of a pixel meets the surface at another point), so the samples
-    average the texels' BSDFs: the decoder's layer_blend "bsdfs", which is what the simulator's
-    material is between its texel centres. Dither 0 reads the inputs bilinearly, blended:
-    smooth at one sample, but half-way between bare steel and rust Metallic 0.5 and the
+    Between texel centres, Dither on (the default; `on` 1) has each sample read one of the four
+    texels around uv, picked at random with its bilinear weight (r_u, r_v: a White Noise of the
+    shading position, and every sample of a pixel meets the surface at another point), so the
+    samples average the texels' BSDFs: the decoder's layer_blend "bsdfs", which is what the
+    simulator's material is between its texel centres. Dither off reads the inputs bilinearly,
+    blended: smooth at one sample, but half-way between bare steel and rust Metallic 0.5 and the
     average colour are a lighter BSDF than either (decoder layer_blend "inputs").
 
     The Schlick-coat model (SCHLICK_COAT_MODEL) has the BSDF's coat off, dims it by
@@ -329,11 +342,8 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, 
     if schlick:  # F(cos view) = 0.04 + 0.96 (1 - cos)^5
         fresnel = g.math("MULTIPLY_ADD", g.math("POWER", g.math("SUBTRACT", 1.0, cos_view, clamp=True), 5.0),
                          1.0 - SCHLICK_COAT_F0, SCHLICK_COAT_F0)
-    noise = g.node("ShaderNodeTexWhiteNoise", noise_dimensions="3D")
-    g.link(position, noise.inputs["Vector"])
-    r_u, r_v, _ = g.separate(noise.outputs["Color"])
-    tu = _dithered_texel(g, g.math("MULTIPLY", u, float(W)), r_u, dither)
-    tv = _dithered_texel(g, g.math("MULTIPLY", v, float(H)), r_v, dither)
+    tu = _dithered_texel(g, g.math("MULTIPLY", u, float(W)), r_u, on)
+    tv = _dithered_texel(g, g.math("MULTIPLY", v, float(H)), r_v, on)
     bsdfs = []
     for k_step in range(2):
         texels = []
@@ -352,10 +362,14 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, later, T, N, 
             continue
         below = _scaled(g, _principled(g, T, N, inputs), g.math("SUBTRACT", 1.0, g.math("MULTIPLY", coat_weight, fresnel)))
         bsdfs.append(_add_shader(g, below, _scaled(g, _schlick_lobe(g, T, N, coat_roughness), coat_weight)))
+    return bsdfs
+
+
+def _mix(g: Graph, fac, a, b):
     mix = g.node("ShaderNodeMixShader")
-    g.link(later, mix.inputs[0])
-    g.link(bsdfs[0], mix.inputs[1])
-    g.link(bsdfs[1], mix.inputs[2])
+    g.link(fac, mix.inputs[0])
+    g.link(a, mix.inputs[1])
+    g.link(b, mix.inputs[2])
     return mix.outputs[0]
 
 
@@ -425,10 +439,10 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         s_dither = iface.new_socket("Dither", in_out="INPUT", socket_type="NodeSocketFloat")
         s_dither.default_value = 1.0
         s_dither.min_value, s_dither.max_value = 0.0, 1.0
-        s_dither.description = ("Between texel centres: 1 each sample shades one of the four texels around it, "
-                                "picked by its bilinear weight, so the texels' BSDFs blend (converges with "
-                                "samples); 0 their inputs blend (smooth at one sample, but e.g. half-way "
-                                "between steel and rust a lighter BSDF than either)")
+        s_dither.description = ("On (above 0.5): each sample shades one of the four texels around it and one of "
+                                "the two aging steps, picked by their weights, so their BSDFs blend (the noise "
+                                "goes with samples). Off: the texels' inputs blend (smooth at one sample, but "
+                                "e.g. half-way between steel and rust a lighter BSDF than either)")
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
@@ -459,6 +473,7 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         t = g.math("DIVIDE", g.math("SUBTRACT", a, a0), g.math("MAXIMUM", g.math("SUBTRACT", a1, a0), 1e-12), clamp=True)
     else:
         t = g.value(0.0)
+    t_linear = t
     band = float(layout["band_height"])
     band_y = (g.math("MULTIPLY", i0, band), g.math("MULTIPLY", g.math("MINIMUM", g.math("ADD", i0, 1.0), steps - 1), band))
     if steps > 1:
@@ -490,9 +505,20 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         g.link(step_weight[k_step], scaled.node.inputs["Scale"])
         albedo = scaled if albedo is None else g.vmath("ADD", albedo, scaled)
     if layered:
-        total = _principled_layer(g, image, layout, u, v, band_y, step_weight[1], T, N, cos_view,
-                                  gin.outputs["Dither"], geo.outputs["Position"])
-        g.link(total, gout.inputs["Layer"])
+        # Dither on: a sample picks one step with its weight (and one texel, _principled_layer),
+        # so the steps' Mix Shader factor is 0 or 1 and Cycles runs one step's lookups, BSDFs
+        # and residual (its SVM jumps over a mix branch of weight 0); the mean is the mix
+        noise = g.node("ShaderNodeTexWhiteNoise", noise_dimensions="3D")
+        g.link(geo.outputs["Position"], noise.inputs["Vector"])
+        r_u, r_v, r_t = g.separate(noise.outputs["Color"])
+        on = g.math("GREATER_THAN", gin.outputs["Dither"], 0.5)
+        step_fac = _either(g, on, t, _step_pick(g, t, r_t, t_linear))
+        step_shaders = _principled_layer(g, image, layout, u, v, band_y, T, N, cos_view, r_u, r_v, on)
+        total = _mix(g, step_fac, *step_shaders)
+        # the Layer output (the OSL path's) mixes the steps by their weight: OSL evaluates both
+        # branches of a mix anyway, and with the step picked there one render in two had a
+        # block of pixels 1e3-1e4 x too bright (the OSL band of docs/blender.md; not with this)
+        g.link(_mix(g, t, *step_shaders), gout.inputs["Layer"])
         residual_on = g.math("MINIMUM", g.math("MAXIMUM", detail, 0.0), 1.0)
     else:
         diffuse_scale = g.vmath("SCALE", albedo, None)
@@ -522,6 +548,11 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         e_rgb = g.separate(scaled)
         debug.setdefault("irradiance", irradiance)
         for ch in range(3):
+            # layered: each step's emissions of this light and channel summed, the two sums mixed
+            # by the steps' factor; a mix per light and channel, because the nodes both of its
+            # branches use stay on the SVM stack through both (a mix of two sums over every
+            # light held them all at once and overflowed it at 8 components and 4 lights: black)
+            step_sums = [None, None]
             for k_step, part in ((k, p) for k in range(2) for p in parts[ch]):
                 node = g.node("ShaderNodeGroup", node_tree=part)
                 for sock, src in (("View Cells", view_cells), ("View Weights", view_weights),
@@ -530,13 +561,20 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
                     g.link(src, node.inputs[sock])
                 value = node.outputs["Value"]
                 debug.setdefault(f"value{ch}{k_step}", g.combine(value, value, value))
-                radiance = g.math("MULTIPLY", g.math("MULTIPLY", value, step_weight[k_step]), e_rgb[ch])
+                # layered: the step's own sum, weighted by the steps' mix
+                weighted = value if layered else g.math("MULTIPLY", value, step_weight[k_step])
                 rgb = [0.0, 0.0, 0.0]
-                rgb[ch] = radiance
+                rgb[ch] = g.math("MULTIPLY", weighted, e_rgb[ch])
                 emission = g.node("ShaderNodeEmission")
                 g.link(g.combine(*rgb), emission.inputs["Color"])
                 g.link(strength, emission.inputs["Strength"])
-                total = emission.outputs[0] if total is None else _add_shader(g, total, emission.outputs[0])
+                if layered:
+                    step_sums[k_step] = (emission.outputs[0] if step_sums[k_step] is None
+                                         else _add_shader(g, step_sums[k_step], emission.outputs[0]))
+                else:
+                    total = _add_shader(g, total, emission.outputs[0])
+            if layered:
+                total = _add_shader(g, total, _mix(g, step_fac, *step_sums))
     probe = os.environ.get("TVBTF_NODE_PROBE")  # development aid: show an intermediate value
     if probe in debug:
         emission = g.node("ShaderNodeEmission")

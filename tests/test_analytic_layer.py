@@ -221,7 +221,8 @@ def test_between_texel_centres_the_layer_blends_the_texels_bsdfs(tmp_path):
     """The decoder's layer between texel centres: the bilinear blend of the four texels' BSDFs
     (what the simulator's material is, and what the node group's Dither 1 renders on average),
     or with layer_blend="inputs" the BSDF of their blended inputs (Dither 0); decode_taps gives
-    the four texels' own values, which decode blends by the bilinear weights."""
+    what one dithered sample shows, one step's layer of one texel, which decode blends by the
+    steps' and the bilinear weights."""
     from tvbtf.format.interp import bilinear_taps, texel_centres_uv
     from tvbtf.render.blender_render import layered_package
     from tvbtf.shading.layer import evaluate_maps
@@ -235,7 +236,6 @@ def test_between_texel_centres_the_layer_blends_the_texels_bsdfs(tmp_path):
     age = 0.0  # a measured age: the first step's layer alone, plus its residual
     maps = pkg.analytic(0).reshape(-1, len(MAP_CHANNELS))
     idx, w = bilinear_taps(uv, m.width, m.height)
-    residual = Decoder(pkg).decode(uv, view, light, age) - Decoder(pkg, residual=False).decode(uv, view, light, age)
     by_texel = evaluate_maps(maps, view, light, pkg.analytic_model)  # (texels, 3)
     bsdfs = np.einsum("nt,ntc->nc", w, by_texel[idx])
     inputs = evaluate_maps(np.einsum("nt,ntk->nk", w, maps[idx]), view, light, pkg.analytic_model)
@@ -245,12 +245,29 @@ def test_between_texel_centres_the_layer_blends_the_texels_bsdfs(tmp_path):
     assert np.abs(bsdfs - inputs).max() > 0.05 * np.abs(bsdfs).max()  # random maps: the two differ
     for analytic in ("exact", "tabulated"):
         dec = Decoder(pkg, analytic=analytic)
-        taps, weights = dec.decode_taps(uv, view, light, 5.0)  # between the steps
-        np.testing.assert_allclose(np.einsum("nt,ntc->nc", weights, taps), dec.decode(uv, view, light, 5.0),
+        taps, weights = dec.decode_taps(uv, view, light, 5.0)  # half-way between the steps (0, 10)
+        np.testing.assert_allclose(np.einsum("nst,nstc->nc", weights, taps), dec.decode(uv, view, light, 5.0),
                                    rtol=1e-5, atol=1e-6)
-        assert np.array_equal(weights, w)
-    taps, _ = Decoder(pkg).decode_taps(uv, view, light, age)
-    np.testing.assert_allclose(taps, residual[:, None] + by_texel[idx], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(weights, 0.5 * w[:, None, :].repeat(2, 1))
+    # each candidate: one step's layer of one texel, plus that step's residual (the node path)
+    # or the residual blended between the steps (step_residual=False: the OSL path)
+    def residual_at(at):
+        return Decoder(pkg).decode(uv, view, light, at) - Decoder(pkg, residual=False).decode(uv, view, light, at)
+
+    steps = [s.age for s in m.steps]
+    own = [evaluate_maps(pkg.analytic(k).reshape(-1, len(MAP_CHANNELS)), view, light, pkg.analytic_model)
+           for k in range(2)]
+    for at, share in ((0.0, 0.0), (5.0, 0.5)):
+        taps, weights = Decoder(pkg).decode_taps(uv, view, light, at)
+        np.testing.assert_allclose(weights[:, 1].sum(-1), share)
+        for slot in range(2):
+            if weights[:, slot].sum() > 0:  # picked at all
+                np.testing.assert_allclose(taps[:, slot], residual_at(steps[slot])[:, None] + own[slot][idx],
+                                           rtol=1e-5, atol=1e-5)
+        blended, weights = Decoder(pkg).decode_taps(uv, view, light, at, steps="blended")
+        assert blended.shape == (len(uv), 1, 4, 3) and np.array_equal(weights[:, 0], w)
+        layer = (1 - share) * own[0][idx] + share * own[1][idx]
+        np.testing.assert_allclose(blended[:, 0], residual_at(at)[:, None] + layer, rtol=1e-5, atol=1e-5)
     # at texel centres the blends agree and are decode_image
     centres = texel_centres_uv(m.width, m.height).reshape(-1, 2)
     image = Decoder(pkg).decode_image(view, light, 5.0).reshape(-1, 3)

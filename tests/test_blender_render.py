@@ -82,12 +82,14 @@ def test_fidelity_lambert_and_decoder(engine):
         assert len(analytic["cases"]) == 14 and all(c["pixels"] > 3000 for c in analytic["cases"])
         assert {c["model"] for c in analytic["cases"]} == set(ANALYTIC_MODELS)
         assert report["analytic_rel_rmse"] < 1e-3, analytic
-        # Dither 1: each pixel (one sample) matches one of its four texels' layers, picked with
-        # the bilinear weights: the picks' z-scores measured within 1.9 (mean 2.5), a
-        # nearest-texel pick scores 12-31 on the pick test
+        # Dither on: each pixel (one sample) matches the layer of one of its four texels (on the
+        # node path of one of the two steps around its age too), picked with their weights: the
+        # picks' z-scores measured within 1.9 (the mean's 2.5), a nearest-texel pick scores 12-31
         dithered = [c for c in analytic["cases"] if c["dither"]]
+        axes = 2 if engine == "osl" else 3
         assert len(dithered) == 12 and all(c["dither_clear_pixels"] > 0.9 * c["pixels"] for c in dithered), dithered
-        assert all(len(c["dither_pick_z"]) == 8 and max(map(abs, c["dither_pick_z"])) < 5 for c in dithered), dithered
+        assert all(len(c["dither_pick_z"]) >= 3 * axes and max(map(abs, c["dither_pick_z"])) < 5
+                   for c in dithered), dithered
         assert all(max(map(abs, c["dither_mean_z"])) < 5 for c in dithered), dithered
     else:
         assert "analytic" not in report
@@ -165,8 +167,9 @@ def test_render_layered_package_on_the_osl_path(tmp_path):
     layered = layered_package(tmp_path / "layered.tvbtf")
     out = OUTPUT / "render_layered_osl"
     proc = tvbtf("render", layered, out, "--engine", "osl", "--samples", "1", "--resolution", "32x32",
-                 "--ages", "5", "--json")
+                 "--ages", "5", "--dither", "0", "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout)["dither"] == 0.0
     import cv2
 
     frames = sorted(out.glob("frame_5*.png"))
@@ -199,3 +202,23 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     assert r["interpolation_after_reload"] == "WARPED"
     assert r["reload_mean"] > 0 and r["reload_max_abs_diff"] < 1e-5
     assert r["update_missing_atlas"] == ["FINISHED"] and "atlas image" in r["missing_atlas_problem"], r
+
+
+@needs_bpy
+def test_layered_package_at_8_components_and_4_lights_renders_between_steps(tmp_path):
+    """A layered package of 8 components under four lights, between two steps: not black (the
+    SVM stack: one mix of every light's residual rendered it black), and Dither on and off
+    agree on the mean (they differ in how the texels blend: 2.0 % apart whole and 3.2 % at
+    Detail 0 on these random maps; the renders are deterministic)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "layered_lights.py"),
+                           str(OUTPUT / "layered_lights")], capture_output=True, text=True, timeout=900, env=env)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
+    r = json.loads(lines[-1][7:])
+    assert r["lights"] == 4, r
+    for dither in ("1", "0"):
+        whole, layer = r[f"dither{dither}_detail8"], r[f"dither{dither}_detail0"]
+        assert whole > 1.05 * layer > 0, r  # the residual's emissions are there
+    for detail in ("8", "0"):
+        assert abs(r[f"dither1_detail{detail}"] / r[f"dither0_detail{detail}"] - 1) < 0.08, r

@@ -814,6 +814,9 @@ def render(
     interpolation: str = typer.Option("linear", help="Between measured ages: linear, warped (the package's "
                                                      "time-warp maps) or both (a contact-sheet row each)."),
     sharpness: float = typer.Option(1.0, help="Warped interpolation: how abruptly changing texels change."),
+    dither: float = typer.Option(1.0, min=0.0, max=1.0,
+                                 help="A package with an analytic layer, between texel centres: 1 each sample "
+                                      "shades one of the four texels (their BSDFs blend), 0 their inputs blend."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ):
     """Render a package headless (bpy module, the extension's own code) at several ages."""
@@ -848,7 +851,7 @@ def render(
         report = render_package(package, outdir, scene, age_list, engine, samples, size,
                                 _theta_phi(camera_dir, "--camera-dir"), _theta_phi(light_dir, "--light-dir"),
                                 components, world=world, interpolations=modes[interpolation], sharpness=sharpness,
-                                hdri=hdri)
+                                hdri=hdri, dither=dither)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

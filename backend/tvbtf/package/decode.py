@@ -94,22 +94,31 @@ class Decoder:
             out[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e])
         return out
 
-    def decode_taps(self, uv, view_dir, light_dir, age) -> tuple[np.ndarray, np.ndarray]:
-        """What one sample of the node group with Dither 1 can show: per query, the appearance
-        with the analytic layer of each of the four bilinear texels alone (the residual, steps
-        and directions as decode's), (N, 4, channels) float32, and the bilinear weights (N, 4)
-        by which a sample picks each; decode (layer_blend "bsdfs") is their weighted sum."""
+    def decode_taps(self, uv, view_dir, light_dir, age, steps: str = "picked") -> tuple[np.ndarray, np.ndarray]:
+        """What one sample of the node group with Dither on can show: per query, the appearance
+        with the analytic layer of one of the four bilinear texels alone, and the weights by
+        which a sample picks each candidate; decode (layer_blend "bsdfs") is their weighted sum.
+        steps "picked" (the node path): a sample also picks one of the two steps around the
+        age, layer and residual, so (N, 2, 4, channels) float32 [earlier / later step, texel]
+        and weights (N, 2, 4) (the step's times the texel's). "blended" (the OSL path, whose
+        Layer output mixes the steps and whose Script node blends the residual): the steps
+        blended as decode's, (N, 1, 4, channels) and (N, 1, 4)."""
         from ..format.errors import TvbtfError
 
         if not self.package.has_analytic:
             raise TvbtfError(self.package.path, "has no analytic layer: every texel tap gives the same value")
+        if steps not in ("picked", "blended"):
+            raise TvbtfError("steps", f"{steps!r} is not picked or blended")
         uv, view_dir, light_dir, age = self._queries(uv, view_dir, light_dir, age)
         m = self.manifest
-        out = np.empty((len(uv), 4, len(m.channels)), dtype=np.float32)
+        slots = 2 if steps == "picked" else 1
+        out = np.empty((len(uv), slots, 4, len(m.channels)), dtype=np.float32)
+        weights = np.empty((len(uv), slots, 4))
         for s in range(0, len(uv), _CHUNK):
             e = min(len(uv), s + _CHUNK)
-            out[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e], per_tap=True)
-        return out, bilinear_taps(uv, m.width, m.height)[1]
+            out[s:e], weights[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e],
+                                                        per_tap=steps)
+        return out, weights
 
     def _queries(self, uv, view_dir, light_dir, age):
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
@@ -119,31 +128,46 @@ class Decoder:
         age = np.broadcast_to(np.asarray(age, dtype=np.float64).reshape(-1), (n,))
         return uv, view_dir, light_dir, age
 
-    def _decode_chunk(self, uv, view_dir, light_dir, age, per_tap: bool = False) -> np.ndarray:
-        """(n, channels), or with per_tap (n, 4, channels): each bilinear texel's layer alone."""
+    def _decode_chunk(self, uv, view_dir, light_dir, age, per_tap: str | None = None):
+        """(n, channels), or with per_tap ("picked" or "blended" steps) decode_taps' values and
+        weights."""
         m = self.manifest
         sp_idx, sp_w = bilinear_taps(uv, m.width, m.height)
         ang_idx, ang_w = self.angular_taps(view_dir, light_dir)
         i0, i1, t = temporal_weights(m.ages, age)
         if self.mode == "warped":
             t = self._warped(i0, i1, t, sp_idx, sp_w)
-        out = np.zeros((len(uv), 4, len(m.channels)) if per_tap else (len(uv), len(m.channels)), dtype=np.float64)
+        picked = per_tap == "picked"
+        shape = (len(uv), len(m.channels)) if per_tap is None else (len(uv), 2 if picked else 1, 4, len(m.channels))
+        out = np.zeros(shape, dtype=np.float64)
         for step in np.union1d(i0[t < 1], i1[t > 0]):
             weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
             rows = np.flatnonzero(weight > 0)
+            # the slots whose step this is: a sample that picks it shows its layer and residual alone
+            slots = [(slot, ends[rows] == step) for slot, ends in enumerate((i0, i1))] if picked else []
             for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(int(step), ch)
                 value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
-                out[rows, ..., ch] += (weight[rows] * value)[:, None] if per_tap else weight[rows] * value
+                if per_tap is None:
+                    out[rows, ch] += weight[rows] * value
+                elif not picked:
+                    out[rows, 0, :, ch] += (weight[rows] * value)[:, None]
+                for slot, mine in slots:
+                    out[rows[mine], slot, :, ch] += value[mine, None]
             if self.package.has_analytic:
                 taps = self._layer_taps(int(step), sp_idx[rows], sp_w[rows], view_dir[rows], light_dir[rows],
                                         ang_idx[rows], ang_w[rows])
-                if per_tap:
-                    out[rows] += weight[rows, None, None] * taps
-                else:
+                if per_tap is None:
                     layer = taps[:, 0] if self.layer_blend == "inputs" else np.einsum("nt,ntc->nc", sp_w[rows], taps)
                     out[rows] += weight[rows, None] * layer
-        return out.astype(np.float32)
+                elif not picked:
+                    out[rows, 0] += weight[rows, None, None] * taps
+                for slot, mine in slots:
+                    out[rows[mine], slot] += taps[mine]
+        if per_tap is None:
+            return out.astype(np.float32)
+        step_w = np.stack([1.0 - t, t], 1) if picked else np.ones((len(uv), 1))
+        return out.astype(np.float32), step_w[:, :, None] * sp_w[:, None, :]
 
     def _layer_taps(self, step, sp_idx, sp_w, view_dir, light_dir, ang_idx, ang_w) -> np.ndarray:
         """The analytic layer of `step`, its BSDF at the query's directions (exact) or at the

@@ -281,9 +281,10 @@ def _png(path: Path, image: np.ndarray, exposure: float | None = None) -> float:
 def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages=None, engine: str = "cycles",
                    samples: int = 16, resolution=(256, 256), camera_dir=(75.0, -90.0), light_dir=(45.0, -40.0),
                    components: int = 8, lights: int = 4, label: str | None = None, world: float = 0.0,
-                   interpolations=("linear",), sharpness: float = 1.0, hdri: str | None = None) -> dict:
+                   interpolations=("linear",), sharpness: float = 1.0, hdri: str | None = None,
+                   dither: float = 1.0) -> dict:
     """Render `package` at each age, with each interpolation between measured ages ("linear",
-    "warped"); writes frame EXRs and PNGs (one exposure for all), contact_sheet.png (a row per
+    "warped"), a layered package with the node group's Dither (1: the texels' BSDFs blend); writes frame EXRs and PNGs (one exposure for all), contact_sheet.png (a row per
     interpolation) and render.json into outdir. Returns the report."""
     from ..package.io import open_package
 
@@ -306,6 +307,9 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     import_s = time.perf_counter() - t0
     for obj in objects:
         _assign(obj, mat)
+    group = mat.node_tree.nodes["TV-BTF"]
+    if "Dither" in group.inputs:  # an analytic layer
+        group.inputs["Dither"].default_value = float(dither)
     from bl_ext.tvbtf_local.tvbtf.material import set_interpolation
 
     def name(age, mode):
@@ -344,6 +348,7 @@ def render_package(package: Path, outdir: Path, scene_kind: str = "sphere", ages
     report = {"package": str(package), "engine": engine, "scene": scene_kind, "ages": ages, "measured_ages": measured,
               "unit": unit, "samples": samples, "resolution": list(resolution), "components": components,
               "interpolations": list(interpolations), "sharpness": sharpness,
+              "dither": float(dither) if "Dither" in group.inputs else None,
               "import_s": import_s, "render_s": times, "exposure": exposure, "world": world, "hdri": hdri,
               "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
     (outdir / "render.json").write_text(json.dumps(report, indent=1))
@@ -653,7 +658,8 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
                 "pixels": int(inside.sum())}
         want = np.zeros_like(got)
         if dither and samples == 1:  # one pick per pixel (several average the picks: the blend)
-            taps, weights = dec.decode_taps(uv[inside], v, l_dir, age)
+            # the node path picks a step (its layer and residual); OSL's Layer output and Script node blend them
+            taps, weights = dec.decode_taps(uv[inside], v, l_dir, age, steps="blended" if engine == "osl" else "picked")
             case.update(_dither_statistics(got[inside], taps * scale, weights))
             want[inside] = case.pop("shown")
         else:
@@ -668,23 +674,31 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
 
 
 def _dither_statistics(got: np.ndarray, taps: np.ndarray, weights: np.ndarray) -> dict:
-    """One sample per pixel with Dither 1 shows the appearance with one of its four bilinear
-    texels' layers (taps (n, 4, 3), weights (n, 4) as Decoder.decode_taps): each pixel is
-    compared with the tap it matches best (`shown`, whose relative RMSE the caller reports), and
-    the picks are held to the weights. Per axis, in DITHER_BINS bins of the pixels' fraction
-    towards the further texel, the share that picked it against the mean fraction, as z-scores
-    (binomial spread; a nearest-texel pick scores tens); dither_mean_z: the pixels' mean against
-    the weights' blend, over the picks' spread. Only pixels whose best tap is unambiguous (the
-    second best at least 10 x further and 1 % of the value off) are counted."""
-    err = np.abs(got[:, None, :] - taps).sum(-1)  # (n, 4)
+    """One sample per pixel with Dither on shows the appearance with the layer of one of its
+    four bilinear texels, on the node path of one of the two steps around its age too (taps
+    (n, steps, 4, 3), weights (n, steps, 4) as Decoder.decode_taps): each pixel is compared with the candidate of non-zero
+    weight it matches best (`shown`, whose relative RMSE the caller reports), and the picks are
+    held to the weights. Per axis (u, v, later step), in DITHER_BINS bins of the pixels'
+    fraction towards the further texel (the later step), the share that picked it against the
+    mean fraction, as z-scores (binomial spread; a nearest-texel pick scores tens);
+    dither_mean_z: the pixels' mean against the weights' blend, over the picks' spread. Only
+    pixels whose best candidate is unambiguous (the second best at least 10 x further and 1 %
+    of the value off) are counted."""
+    n, slots = len(got), taps.shape[1]
+    taps, flat_w = taps.reshape(n, 4 * slots, -1), weights.reshape(n, 4 * slots)
+    err = np.where(flat_w > 0, np.abs(got[:, None, :] - taps).sum(-1), np.inf)  # (n, 8) or (n, 4)
     best = err.argmin(1)
-    shown = taps[np.arange(len(got)), best]
+    shown = taps[np.arange(n), best]
     ordered = np.sort(err, 1)
-    clear = ordered[:, 1] > np.maximum(10 * ordered[:, 0], 0.01 * np.abs(shown).sum(-1))
+    clear = ~(ordered[:, 1] <= np.maximum(10 * ordered[:, 0], 0.01 * np.abs(shown).sum(-1)))  # inf: one candidate
+    texel, later = best % 4, best // 4
+    texel_w = weights.sum(1)
     # taps are (y0, x0), (y0, x1), (y1, x0), (y1, x1) (format.interp.bilinear_taps)
     z = []
-    for picked_far, fraction in ((np.isin(best, (1, 3)), weights[:, 1] + weights[:, 3]),
-                                 (np.isin(best, (2, 3)), weights[:, 2] + weights[:, 3])):
+    axes = [(np.isin(texel, (1, 3)), texel_w[:, 1] + texel_w[:, 3]), (np.isin(texel, (2, 3)), texel_w[:, 2] + texel_w[:, 3])]
+    if slots == 2:  # the steps picked too
+        axes.append((later == 1, weights[:, 1].sum(-1)))
+    for picked_far, fraction in axes:
         bins = np.minimum((fraction * DITHER_BINS).astype(int), DITHER_BINS - 1)
         for b in range(DITHER_BINS):
             sel = clear & (bins == b)
@@ -692,9 +706,9 @@ def _dither_statistics(got: np.ndarray, taps: np.ndarray, weights: np.ndarray) -
                 continue
             spread = np.sqrt(np.sum(fraction[sel] * (1 - fraction[sel]))) / sel.sum()
             z.append(float((picked_far[sel].mean() - fraction[sel].mean()) / max(spread, 1e-12)))
-    blend = np.einsum("nt,ntc->nc", weights, taps)
-    variance = np.einsum("nt,ntc->nc", weights, (taps - blend[:, None]) ** 2)
-    mean_z = (got.mean(0) - blend.mean(0)) / np.maximum(np.sqrt(variance.sum(0)) / len(got), 1e-20)
+    blend = np.einsum("nt,ntc->nc", flat_w, taps)
+    variance = np.einsum("nt,ntc->nc", flat_w, (taps - blend[:, None]) ** 2)
+    mean_z = (got.mean(0) - blend.mean(0)) / np.maximum(np.sqrt(variance.sum(0)) / n, 1e-20)
     return {"shown": shown, "dither_pick_z": z, "dither_mean_z": mean_z.tolist(),
             "dither_clear_pixels": int(clear.sum())}
 
