@@ -10,7 +10,8 @@ OSL path not with --quick; with each coat, the Schlick one on the node path only
 residual under an analytic layer of random inputs (render
 cost does not depend on the values; tvbtf.shading.layer.random_maps, roughness 0.2-0.8), once
 whole and at Detail 0 (the layer alone, issue 19's "analytic only"), between two steps and at a
-measured age. EEVEE: first and second render and the per-sample cost vs components. All in one
+measured age (the BTF-only material at a measured age too). A black frame of the node path stops
+the run (Cycles' SVM stack overflowed). EEVEE: first and second render and the per-sample cost vs components. All in one
 process, ratios against the baseline run here.
 
 --layer times the analytic layer alone (Detail 0), each coat, between two steps and at a
@@ -128,18 +129,15 @@ def main() -> None:
                 mat["tvbtf_age"] = 5.0  # between two measured steps: both are evaluated (the costly case)
                 _assign(sphere, mat)
                 btf, btf_per = timed(scene)
-                if engine == "cycles":  # a black frame would mean the SVM stack overflowed
-                    import numpy as np
-                    img = bpy.data.images.load(scene.render.filepath, check_existing=False)
-                    buf = np.empty(len(img.pixels), np.float32)
-                    img.pixels.foreach_get(buf)
-                    bpy.data.images.remove(img)
-                    if not buf.reshape(-1, 4)[:, :3].max() > 0:
-                        raise SystemExit(f"bench_render: c={comps} lights={lights} rendered black")
+                if engine == "cycles":
+                    refuse_black(scene, f"c={comps} lights={lights}")
+                mat["tvbtf_age"] = 10.0  # a measured age: Cycles folds the other step away
+                _, btf_measured_per = timed(scene)
                 row = {
                     "path": engine, "components": comps, "lights": lights, "import_s": import_s,
                     "principled_s": base, "btf_s": btf, "ratio_first": btf[0] / base[0], "ratio_second": btf[1] / base[1],
                     "principled_per_sample_s": base_per, "btf_per_sample_s": btf_per, "ratio_per_sample": btf_per / base_per,
+                    "btf_measured_age_ratio_per_sample": btf_measured_per / base_per,
                     "lookups_per_point": int(mat["tvbtf_group"]["tvbtf_lookups"])}
                 # --quick: the node path's layer only (< 1 min); the Schlick coat (a Metallic BSDF
                 # beside the Principled one per step) on the node path only
@@ -151,13 +149,18 @@ def main() -> None:
                     _assign(sphere, layered)
                     group = layered.node_tree.nodes["TV-BTF"]
                     whole, whole_per = timed(scene)
+                    if engine == "cycles":
+                        refuse_black(scene, f"{prefix}layered c={comps} lights={lights}")
                     group.inputs["Detail"].default_value = 0.0
                     alone, alone_per = timed(scene)
                     layered["tvbtf_age"] = 10.0  # a measured age: Cycles folds the other step away
                     _, measured_per = timed(scene)
+                    group.inputs["Detail"].default_value = float(comps)
+                    _, whole_measured_per = timed(scene)
                     row.update({f"{prefix}layered_s": whole, f"{prefix}layered_ratio_second": whole[1] / base[1],
                                 f"{prefix}analytic_only_s": alone, f"{prefix}analytic_only_ratio_second": alone[1] / base[1],
                                 f"{prefix}layered_ratio_per_sample": whole_per / base_per,
+                                f"{prefix}layered_measured_age_ratio_per_sample": whole_measured_per / base_per,
                                 f"{prefix}analytic_only_ratio_per_sample": alone_per / base_per,
                                 f"{prefix}analytic_only_measured_age_ratio_per_sample": measured_per / base_per})
                 results["cycles"].append(row)
@@ -184,7 +187,9 @@ def main() -> None:
             print(f"cycles {r['path']:5s} c={r['components']:2d} lights={r['lights']}: BTF / Principled = "
                   f"{r['ratio_per_sample']:.2f} per sample, {r['ratio_first']:.2f} first render, "
                   f"{r['ratio_second']:.2f} second; {r['lookups_per_point']} lookups per point, import {r['import_s']:.1f} s"
-                  + (f"; per sample: layered / Principled = {r['layered_ratio_per_sample']:.2f}, analytic only (Detail 0) "
+                  + (f" ({r['btf_measured_age_ratio_per_sample']:.2f} at a measured age)"
+                     f"; per sample: layered / Principled = {r['layered_ratio_per_sample']:.2f} "
+                     f"({r['layered_measured_age_ratio_per_sample']:.2f} at a measured age), analytic only (Detail 0) "
                      f"{r['analytic_only_ratio_per_sample']:.2f} between steps, "
                      f"{r['analytic_only_measured_age_ratio_per_sample']:.2f} at a measured age" if "layered_s" in r else "")
                   + (f"; Schlick coat: layered {r['schlick_layered_ratio_per_sample']:.2f}, analytic only "
@@ -195,6 +200,19 @@ def main() -> None:
             print(f"eevee c={r['components']:2d}: first render {r['first_s']:.1f} s, second {r['second_s']:.2f} s "
                   f"(Principled {r['principled_s'][1]:.2f} s); per sample {1e3 * r['per_sample_s']:.1f} ms "
                   f"(Principled {1e3 * r['principled_per_sample_s']:.1f} ms)")
+
+
+def refuse_black(scene, what: str) -> None:
+    """Stop on a black frame (the last render's file): Cycles' SVM stack overflowed."""
+    import bpy
+    import numpy as np
+
+    img = bpy.data.images.load(scene.render.filepath, check_existing=False)
+    buf = np.empty(len(img.pixels), np.float32)
+    img.pixels.foreach_get(buf)
+    bpy.data.images.remove(img)
+    if not buf.reshape(-1, 4)[:, :3].max() > 0:
+        raise SystemExit(f"bench_render: {what} rendered black")
 
 
 def render_seconds(scene, n_samples: int, path: Path) -> float:

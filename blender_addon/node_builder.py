@@ -115,11 +115,12 @@ def _new_tree(name: str):
 
 
 def parts_of(group) -> list | None:
-    """The per-channel part trees a group instances ([channel][chunk]), from its pointers."""
+    """The per-channel part trees a group instances ([channel][chunk], then on a layered
+    package the picked parts of the three channels: channel_group), from its pointers."""
     parts = group.get("tvbtf_parts")
     if parts is None:
         return None
-    out = [[] for _ in range(3)]
+    out = [[] for _ in range(1 + max(int(k.split(":")[0]) for k in parts.keys()))] if len(parts) else [[], [], []]
     for key in sorted(parts.keys(), key=lambda k: (int(k.split(":")[0]), int(k.split(":")[1]))):
         ch, _ = map(int, key.split(":"))
         tree = parts[key]
@@ -142,10 +143,12 @@ def remove_group(group, keep=None):
 BLOCKS_PER_CLOSURE = 2  # 8 terms per closure: what Cycles' SVM stack holds with room to spare
 
 
-def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
+def channel_group(name: str, image, layout: dict, ch: int, blocks: range, picked: bool = False):
     """Node group: channel `ch`'s sum over the terms of `blocks` (four terms each) of spatial
     x angular, for one aging step (its band's y offset) and one (view, light) pair given as
-    cells and weights."""
+    cells and weights. picked: the angular factors at the first view cell and the first light
+    cell alone (weights ignored), one lookup per block where the interpolation takes nine: the
+    caller puts there the vertex each sample picks with its barycentric weight (Dither)."""
     tree = _new_tree(name)
     iface = tree.interface
     for sock in ("View Cells", "View Weights", "Light Cells", "Light Weights"):
@@ -161,12 +164,12 @@ def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
     u, v, band_y, detail = (gin.outputs[k] for k in ("U", "V", "Band Y", "Detail"))
     atlas = layout["size"]
     W, H = layout["resolution"]
-    wij = [[g.math("MULTIPLY", vw[i], lw[j]) for j in range(3)] for i in range(3)]
+    wij = [] if picked else [[g.math("MULTIPLY", vw[i], lw[j]) for j in range(3)] for i in range(3)]
     # The angular rows depend on the view and step only, so Cycles would merge them across
     # lights (identical nodes) and keep them alive on its SVM stack from the first light's
     # closures to the last light's. A term of 1e-20 x the light's cell, which changes no
     # float32 value, keeps them per light.
-    rows = [g.math("ADD", g.math("MULTIPLY_ADD", li[0], 1e-20, vi[i]), band_y) for i in range(3)]
+    rows = [g.math("ADD", g.math("MULTIPLY_ADD", li[0], 1e-20, vi[i]), band_y) for i in range(1 if picked else 3)]
     # the same for the spatial lookups, which depend on uv and the step alone: merged across
     # lights, their terms (3 channels x 2 steps x 4 per block) filled the stack at 4 lights x 16 components
     per_light_band_y = g.math("MULTIPLY_ADD", li[0], 1e-20, band_y)
@@ -174,7 +177,9 @@ def channel_group(name: str, image, layout: dict, ch: int, blocks: range):
     for b in blocks:
         ax, ay = layout["angular"][ch][b]
         acc_c = acc_a = None
-        for i in range(3):
+        if picked:
+            acc_c, acc_a = g.lookup(image, g.math("ADD", li[0], ax + 0.5), g.math("ADD", rows[0], ay + 0.5), atlas)
+        for i in range(0 if picked else 3):
             y = g.math("ADD", rows[i], ay + 0.5)
             for j in range(3):
                 col, alpha = g.lookup(image, g.math("ADD", li[j], ax + 0.5), y, atlas)
@@ -313,6 +318,16 @@ def _dithered_texel(g: Graph, p, r, on):
     return _either(g, on, p, g.math("ADD", pick, 0.5))
 
 
+def _vertex_pick(g: Graph, cells, weights, r):
+    """The cell of one of three interpolation vertices, vertex k with its weight (the random
+    r in [0, 1)), as a vector of that cell thrice (what a picked channel_group reads)."""
+    past_first = g.math("GREATER_THAN", r, weights[0])
+    past_second = g.math("GREATER_THAN", r, g.math("ADD", weights[0], weights[1]))
+    cell = g.math("MULTIPLY_ADD", past_first, g.math("SUBTRACT", cells[1], cells[0]), cells[0])
+    cell = g.math("MULTIPLY_ADD", past_second, g.math("SUBTRACT", cells[2], cells[1]), cell)
+    return g.combine(cell, cell, cell)
+
+
 def _step_pick(g: Graph, later, r, t_linear):
     """1 with probability `later` (the later step's weight), else 0, from the random r in [0, 1):
     a sample's choice of step. Written so that at a measured age with Age a constant (t_linear 0
@@ -387,12 +402,16 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     light_slots: light_rig.LightSlot objects (a position and an intensity Empty per light)."""
     n_blocks = layout["blocks"]
     chunks = [range(b, min(b + BLOCKS_PER_CLOSURE, n_blocks)) for b in range(0, n_blocks, BLOCKS_PER_CLOSURE)]
+    layered = bool(layout.get("analytic"))
     if parts is None:
         parts = [[channel_group(f"{name} {'RGB'[ch]}{k + 1}", image, layout, ch, chunk)
                   for k, chunk in enumerate(chunks)] for ch in range(3)]
+    if layered and len(parts) < 6:  # the picked parts (a group built before they existed has none)
+        parts = parts[:3] + [[channel_group(f"{name} {'RGB'[ch]}{k + 1} picked", image, layout, ch, chunk, picked=True)
+                              for k, chunk in enumerate(chunks)] for ch in range(3)]
     tree = _new_tree(name)
     tree["tvbtf_atlas"] = image
-    tree["tvbtf_parts"] = {f"{ch}:{k}": part for ch in range(3) for k, part in enumerate(parts[ch])}
+    tree["tvbtf_parts"] = {f"{ch}:{k}": part for ch in range(len(parts)) for k, part in enumerate(parts[ch])}
     iface = tree.interface
     s_vec = iface.new_socket("Vector", in_out="INPUT", socket_type="NodeSocketVector")
     s_vec.hide_value = True
@@ -431,7 +450,6 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
     s_sharp.min_value, s_sharp.max_value = 0.05, 20.0
     s_sharp.description = "Warped interpolation: how abruptly changing texels change (1: as measured)"
     iface.new_socket("Emission", in_out="OUTPUT", socket_type="NodeSocketShader")
-    layered = bool(layout.get("analytic"))
     if layered:
         # the Principled layer alone, for the OSL path, whose Script node renders the residual
         s_layer = iface.new_socket("Layer", in_out="OUTPUT", socket_type="NodeSocketShader")
@@ -439,10 +457,12 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         s_dither = iface.new_socket("Dither", in_out="INPUT", socket_type="NodeSocketFloat")
         s_dither.default_value = 1.0
         s_dither.min_value, s_dither.max_value = 0.0, 1.0
-        s_dither.description = ("On (above 0.5): each sample shades one of the four texels around it and one of "
-                                "the two aging steps, picked by their weights, so their BSDFs blend (the noise "
-                                "goes with samples). Off: the texels' inputs blend (smooth at one sample, but "
-                                "e.g. half-way between steel and rust a lighter BSDF than either)")
+        s_dither.description = ("On (above 0.5): each sample shades one of the four texels around it, one of "
+                                "the two aging steps and one of the residual's measured directions around the "
+                                "view and each light, picked by their weights, so their BSDFs blend (the noise "
+                                "goes with samples) at a fraction of the cost. Off: all of them blended, and "
+                                "the texels' inputs (smooth at one sample, but e.g. half-way between steel and "
+                                "rust a lighter BSDF than either)")
     g = Graph(tree)
     gin = g.node("NodeGroupInput")
     gout = g.node("NodeGroupOutput")
@@ -512,6 +532,13 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         g.link(geo.outputs["Position"], noise.inputs["Vector"])
         r_u, r_v, r_t = g.separate(noise.outputs["Color"])
         on = g.math("GREATER_THAN", gin.outputs["Dither"], 0.5)
+        # and one view and one light direction of the residual's 3 x 3 interpolation, with their
+        # barycentric weights (another hash of the position: independent of the picks above)
+        noise_ang = g.node("ShaderNodeTexWhiteNoise", noise_dimensions="4D")
+        g.link(geo.outputs["Position"], noise_ang.inputs["Vector"])
+        noise_ang.inputs["W"].default_value = 1.0
+        r_view, r_light, _ = g.separate(noise_ang.outputs["Color"])
+        view_pick = _vertex_pick(g, vi, vw, r_view)
         step_fac = _either(g, on, t, _step_pick(g, t, r_t, t_linear))
         step_shaders = _principled_layer(g, image, layout, u, v, band_y, T, N, cos_view, r_u, r_v, on)
         total = _mix(g, step_fac, *step_shaders)
@@ -539,6 +566,8 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         lit = g.math("GREATER_THAN", g.dot(to_light, N), 0.0)  # no light from below the surface
         li, lw = _cell_weights(g, image, layout, "lights", light)
         light_cells, light_weights = g.combine(*li), g.combine(*lw)
+        if layered:
+            light_pick = _vertex_pick(g, li, lw, r_light)
         debug.setdefault("light", light)
         debug.setdefault("light_weights", light_weights)
         # radiance = value * E / pi with E = I / d^2 per colour channel, zero from below
@@ -553,13 +582,20 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
             # branches use stay on the SVM stack through both (a mix of two sums over every
             # light held them all at once and overflowed it at 8 components and 4 lights: black)
             step_sums = [None, None]
-            for k_step, part in ((k, p) for k in range(2) for p in parts[ch]):
-                node = g.node("ShaderNodeGroup", node_tree=part)
-                for sock, src in (("View Cells", view_cells), ("View Weights", view_weights),
-                                  ("Light Cells", light_cells), ("Light Weights", light_weights),
-                                  ("U", u), ("V", v), ("Band Y", band_y[k_step]), ("Detail", detail)):
-                    g.link(src, node.inputs[sock])
-                value = node.outputs["Value"]
+            for k_step, k_part in ((k, p) for k in range(2) for p in range(len(parts[ch]))):
+                values = []
+                # layered: with Dither on each sample reads the residual at its picked view and
+                # light vertices (one lookup per block for nine; the same mean); with Dither a
+                # constant Cycles folds the choice and drops the other part's lookups
+                for part, cells in ((parts[ch][k_part], (view_cells, light_cells)),
+                                    *(((parts[3 + ch][k_part], (view_pick, light_pick)),) if layered else ())):
+                    node = g.node("ShaderNodeGroup", node_tree=part)
+                    for sock, src in (("View Cells", cells[0]), ("View Weights", view_weights),
+                                      ("Light Cells", cells[1]), ("Light Weights", light_weights),
+                                      ("U", u), ("V", v), ("Band Y", band_y[k_step]), ("Detail", detail)):
+                        g.link(src, node.inputs[sock])
+                    values.append(node.outputs["Value"])
+                value = _either(g, on, *values) if layered else values[0]
                 debug.setdefault(f"value{ch}{k_step}", g.combine(value, value, value))
                 # layered: the step's own sum, weighted by the steps' mix
                 weighted = value if layered else g.math("MULTIPLY", value, step_weight[k_step])
@@ -581,8 +617,9 @@ def build_group(name: str, image, layout: dict, light_slots: list, parts: list |
         g.link(debug[probe], emission.inputs["Color"])
         total = emission.outputs[0]
     g.link(total, gout.inputs["Emission"])
-    # texture lookups per shading point: this tree's own (the view's and each light's cell
-    # weights among them) plus the channel parts instanced per light and step
+    # texture lookups the graph holds per shading point: this tree's own (the view's and each
+    # light's cell weights among them) plus the channel parts instanced per light and step (on a
+    # layered package a sample with Dither on runs far fewer: one step, and the picked parts)
     per_light = 2 * sum(p["tvbtf_lookups"] for ps in parts for p in ps)
     tree["tvbtf_lookups"] = g.lookups + per_light * len(light_slots)
     tree["tvbtf_lights"] = len(light_slots)

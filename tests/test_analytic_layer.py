@@ -246,28 +246,40 @@ def test_between_texel_centres_the_layer_blends_the_texels_bsdfs(tmp_path):
     for analytic in ("exact", "tabulated"):
         dec = Decoder(pkg, analytic=analytic)
         taps, weights = dec.decode_taps(uv, view, light, 5.0)  # half-way between the steps (0, 10)
-        np.testing.assert_allclose(np.einsum("nst,nstc->nc", weights, taps), dec.decode(uv, view, light, 5.0),
+        np.testing.assert_allclose(np.einsum("nsta,nstac->nc", weights, taps), dec.decode(uv, view, light, 5.0),
                                    rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(weights, 0.5 * w[:, None, :].repeat(2, 1))
-    # each candidate: one step's layer of one texel, plus that step's residual (the node path)
-    # or the residual blended between the steps (step_residual=False: the OSL path)
-    def residual_at(at):
-        return Decoder(pkg).decode(uv, view, light, at) - Decoder(pkg, residual=False).decode(uv, view, light, at)
+        np.testing.assert_allclose(weights.sum(-1), 0.5 * w[:, None, :].repeat(2, 1))
+    # each candidate: one step's layer of one texel, plus that step's residual at one of the 3 x 3
+    # (view, light) vertices of its interpolation (the node path), or the residual interpolated
+    # and blended between the steps (the OSL path)
+    def residual_at(at, v=view, lt=light):
+        return Decoder(pkg).decode(uv, v, lt, at) - Decoder(pkg, residual=False).decode(uv, v, lt, at)
+
+    ang_idx, ang_w = Decoder(pkg).angular_taps(np.tile(view, (len(uv), 1)), np.tile(light, (len(uv), 1)))
+    n_l = len(m.lights)
+    taps, weights = Decoder(pkg).decode_taps(uv, view, light, 0.0)
+    np.testing.assert_allclose(weights[:, 0], w[:, :, None] * ang_w[:, None, :])
+    own0 = evaluate_maps(pkg.analytic(0).reshape(-1, len(MAP_CHANNELS)), view, light, pkg.analytic_model)
+    for a in range(9):  # at a dome direction the interpolation is that vertex's value alone
+        v_at, l_at = m.views.vectors[ang_idx[0, a] // n_l], m.lights.vectors[ang_idx[0, a] % n_l]
+        np.testing.assert_allclose(taps[:, 0, :, a], residual_at(0.0, v_at, l_at)[:, None] + own0[idx],
+                                   rtol=1e-5, atol=1e-5)
 
     steps = [s.age for s in m.steps]
     own = [evaluate_maps(pkg.analytic(k).reshape(-1, len(MAP_CHANNELS)), view, light, pkg.analytic_model)
            for k in range(2)]
     for at, share in ((0.0, 0.0), (5.0, 0.5)):
         taps, weights = Decoder(pkg).decode_taps(uv, view, light, at)
-        np.testing.assert_allclose(weights[:, 1].sum(-1), share)
+        np.testing.assert_allclose(weights[:, 1].sum((-1, -2)), share)
         for slot in range(2):
             if weights[:, slot].sum() > 0:  # picked at all
-                np.testing.assert_allclose(taps[:, slot], residual_at(steps[slot])[:, None] + own[slot][idx],
+                interpolated = np.einsum("na,ntac->ntc", ang_w, taps[:, slot])
+                np.testing.assert_allclose(interpolated, residual_at(steps[slot])[:, None] + own[slot][idx],
                                            rtol=1e-5, atol=1e-5)
         blended, weights = Decoder(pkg).decode_taps(uv, view, light, at, steps="blended")
-        assert blended.shape == (len(uv), 1, 4, 3) and np.array_equal(weights[:, 0], w)
+        assert blended.shape == (len(uv), 1, 4, 1, 3) and np.array_equal(weights[:, 0, :, 0], w)
         layer = (1 - share) * own[0][idx] + share * own[1][idx]
-        np.testing.assert_allclose(blended[:, 0], residual_at(at)[:, None] + layer, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(blended[:, 0, :, 0], residual_at(at)[:, None] + layer, rtol=1e-5, atol=1e-5)
     # at texel centres the blends agree and are decode_image
     centres = texel_centres_uv(m.width, m.height).reshape(-1, 2)
     image = Decoder(pkg).decode_image(view, light, 5.0).reshape(-1, 3)

@@ -83,11 +83,14 @@ def test_fidelity_lambert_and_decoder(engine):
         assert {c["model"] for c in analytic["cases"]} == set(ANALYTIC_MODELS)
         assert report["analytic_rel_rmse"] < 1e-3, analytic
         # Dither on: each pixel (one sample) matches the layer of one of its four texels (on the
-        # node path of one of the two steps around its age too), picked with their weights: the
-        # picks' z-scores measured within 1.9 (the mean's 2.5), a nearest-texel pick scores 12-31
+        # node path of one of the two steps around its age too, and the residual at one of the
+        # 3 x 3 vertices of its angular interpolation), picked with their weights: the picks'
+        # z-scores measured within 2.9 (the mean's 2.5), a nearest-texel pick scores 12-31; one
+        # candidate matches 48-100 % of the pixels (the near-mirror case the fewest: there the
+        # residual's vertices differ by less than 0.3 % of the highlight)
         dithered = [c for c in analytic["cases"] if c["dither"]]
         axes = 2 if engine == "osl" else 3
-        assert len(dithered) == 12 and all(c["dither_clear_pixels"] > 0.9 * c["pixels"] for c in dithered), dithered
+        assert len(dithered) == 12 and all(c["dither_clear_pixels"] > 0.3 * c["pixels"] for c in dithered), dithered
         assert all(len(c["dither_pick_z"]) >= 3 * axes and max(map(abs, c["dither_pick_z"])) < 5
                    for c in dithered), dithered
         assert all(max(map(abs, c["dither_mean_z"])) < 5 for c in dithered), dithered
@@ -208,7 +211,7 @@ def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
 def test_layered_package_at_8_components_and_4_lights_renders_between_steps(tmp_path):
     """A layered package of 8 components under four lights, between two steps: not black (the
     SVM stack: one mix of every light's residual rendered it black), and Dither on and off
-    agree on the mean (they differ in how the texels blend: 2.0 % apart whole and 3.2 % at
+    agree on the mean (they differ in how the texels blend: 1.8 % apart whole and 3.2 % at
     Detail 0 on these random maps; the renders are deterministic)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
     proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "layered_lights.py"),

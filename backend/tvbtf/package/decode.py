@@ -99,10 +99,12 @@ class Decoder:
         with the analytic layer of one of the four bilinear texels alone, and the weights by
         which a sample picks each candidate; decode (layer_blend "bsdfs") is their weighted sum.
         steps "picked" (the node path): a sample also picks one of the two steps around the
-        age, layer and residual, so (N, 2, 4, channels) float32 [earlier / later step, texel]
-        and weights (N, 2, 4) (the step's times the texel's). "blended" (the OSL path, whose
-        Layer output mixes the steps and whose Script node blends the residual): the steps
-        blended as decode's, (N, 1, 4, channels) and (N, 1, 4)."""
+        age, layer and residual, and the residual at one of the 3 x 3 (view, light) vertices
+        of its angular interpolation (as angular_taps), so (N, 2, 4, 9, channels) float32
+        [earlier / later step, texel, vertex pair] and weights (N, 2, 4, 9) (the step's times
+        the texel's times the vertices'). "blended" (the OSL path, whose Layer output mixes the
+        steps and whose Script node interpolates the residual): the steps blended as decode's,
+        the residual interpolated, (N, 1, 4, 1, channels) and (N, 1, 4, 1)."""
         from ..format.errors import TvbtfError
 
         if not self.package.has_analytic:
@@ -111,9 +113,9 @@ class Decoder:
             raise TvbtfError("steps", f"{steps!r} is not picked or blended")
         uv, view_dir, light_dir, age = self._queries(uv, view_dir, light_dir, age)
         m = self.manifest
-        slots = 2 if steps == "picked" else 1
-        out = np.empty((len(uv), slots, 4, len(m.channels)), dtype=np.float32)
-        weights = np.empty((len(uv), slots, 4))
+        slots, pairs = (2, 9) if steps == "picked" else (1, 1)
+        out = np.empty((len(uv), slots, 4, pairs, len(m.channels)), dtype=np.float32)
+        weights = np.empty((len(uv), slots, 4, pairs))
         for s in range(0, len(uv), _CHUNK):
             e = min(len(uv), s + _CHUNK)
             out[s:e], weights[s:e] = self._decode_chunk(uv[s:e], view_dir[s:e], light_dir[s:e], age[s:e],
@@ -138,7 +140,8 @@ class Decoder:
         if self.mode == "warped":
             t = self._warped(i0, i1, t, sp_idx, sp_w)
         picked = per_tap == "picked"
-        shape = (len(uv), len(m.channels)) if per_tap is None else (len(uv), 2 if picked else 1, 4, len(m.channels))
+        shape = ((len(uv), len(m.channels)) if per_tap is None
+                 else (len(uv), 2, 4, 9, len(m.channels)) if picked else (len(uv), 1, 4, 1, len(m.channels)))
         out = np.zeros(shape, dtype=np.float64)
         for step in np.union1d(i0[t < 1], i1[t > 0]):
             weight = np.where(i0 == step, 1.0 - t, 0.0) + np.where(i1 == step, t, 0.0)
@@ -147,13 +150,17 @@ class Decoder:
             slots = [(slot, ends[rows] == step) for slot, ends in enumerate((i0, i1))] if picked else []
             for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(int(step), ch)
-                value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
+                if picked:  # the value at each of the 9 vertex pairs alone: (rows, 9)
+                    value = np.stack([_evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], np.eye(9)[a][None])
+                                      for a in range(9)], 1)
+                else:
+                    value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
                 if per_tap is None:
                     out[rows, ch] += weight[rows] * value
                 elif not picked:
-                    out[rows, 0, :, ch] += (weight[rows] * value)[:, None]
+                    out[rows, 0, :, 0, ch] += (weight[rows] * value)[:, None]
                 for slot, mine in slots:
-                    out[rows[mine], slot, :, ch] += value[mine, None]
+                    out[rows[mine], slot, :, :, ch] += value[mine, None, :]
             if self.package.has_analytic:
                 taps = self._layer_taps(int(step), sp_idx[rows], sp_w[rows], view_dir[rows], light_dir[rows],
                                         ang_idx[rows], ang_w[rows])
@@ -161,13 +168,14 @@ class Decoder:
                     layer = taps[:, 0] if self.layer_blend == "inputs" else np.einsum("nt,ntc->nc", sp_w[rows], taps)
                     out[rows] += weight[rows, None] * layer
                 elif not picked:
-                    out[rows, 0] += weight[rows, None, None] * taps
+                    out[rows, 0, :, 0] += weight[rows, None, None] * taps
                 for slot, mine in slots:
-                    out[rows[mine], slot] += taps[mine]
+                    out[rows[mine], slot] += taps[mine][:, :, None]
         if per_tap is None:
             return out.astype(np.float32)
         step_w = np.stack([1.0 - t, t], 1) if picked else np.ones((len(uv), 1))
-        return out.astype(np.float32), step_w[:, :, None] * sp_w[:, None, :]
+        pair_w = ang_w if picked else np.ones((len(uv), 1))
+        return out.astype(np.float32), step_w[:, :, None, None] * sp_w[:, None, :, None] * pair_w[:, None, None, :]
 
     def _layer_taps(self, step, sp_idx, sp_w, view_dir, light_dir, ang_idx, ang_w) -> np.ndarray:
         """The analytic layer of `step`, its BSDF at the query's directions (exact) or at the

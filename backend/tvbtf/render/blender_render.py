@@ -585,6 +585,7 @@ ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail, Dither
     ((37.5, 30.0), (52.5, -120.0), 5.0, None, 0.0),  # Dither 0: the texels' inputs blended
 )
 DITHER_BINS = 4  # bins of a pixel's bilinear fraction in which its picked texels are counted
+DITHER_CLEAR = 0.003  # a pixel matches each candidate within this share of its value (10 x the best distance at least)
 
 
 def layered_package(path: Path, anisotropic: bool = True, model: str | None = None) -> Path:
@@ -675,37 +676,50 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
 
 def _dither_statistics(got: np.ndarray, taps: np.ndarray, weights: np.ndarray) -> dict:
     """One sample per pixel with Dither on shows the appearance with the layer of one of its
-    four bilinear texels, on the node path of one of the two steps around its age too (taps
-    (n, steps, 4, 3), weights (n, steps, 4) as Decoder.decode_taps): each pixel is compared with the candidate of non-zero
-    weight it matches best (`shown`, whose relative RMSE the caller reports), and the picks are
-    held to the weights. Per axis (u, v, later step), in DITHER_BINS bins of the pixels'
-    fraction towards the further texel (the later step), the share that picked it against the
-    mean fraction, as z-scores (binomial spread; a nearest-texel pick scores tens);
-    dither_mean_z: the pixels' mean against the weights' blend, over the picks' spread. Only
-    pixels whose best candidate is unambiguous (the second best at least 10 x further and 1 %
-    of the value off) are counted."""
-    n, slots = len(got), taps.shape[1]
-    taps, flat_w = taps.reshape(n, 4 * slots, -1), weights.reshape(n, 4 * slots)
-    err = np.where(flat_w > 0, np.abs(got[:, None, :] - taps).sum(-1), np.inf)  # (n, 8) or (n, 4)
+    four bilinear texels, and on the node path also one of the two steps around its age and the
+    residual at one of the 3 x 3 (view, light) vertices of its angular interpolation (taps
+    (n, steps, 4, pairs, 3), weights (n, steps, 4, pairs) as Decoder.decode_taps): each pixel is
+    compared with the candidate of non-zero weight it matches best (`shown`, whose relative
+    RMSE the caller reports), and the picks are held to the weights. Per axis (texel u and v,
+    later step, view vertex 0 and 1, light vertex 0 and 1), in DITHER_BINS bins of the pixels'
+    weight of that choice, the share that made it against the mean weight, as z-scores
+    (binomial spread; a nearest-texel pick scores tens). A pixel whose value several candidates
+    match (the next within 10 x the best's distance or DITHER_CLEAR of the value) counts the
+    weighted share of them that made the choice: over the picks its mean is the weight, where
+    counting only the unambiguous pixels would not be (which pixels are ambiguous depends on
+    what they picked). dither_clear_pixels: those with one match. dither_mean_z: the pixels'
+    mean against the weights' blend, over the picks' spread."""
+    n, slots, _, pairs = weights.shape
+    taps, flat_w = taps.reshape(n, slots * 4 * pairs, -1), weights.reshape(n, slots * 4 * pairs)
+    err = np.where(flat_w > 0, np.abs(got[:, None, :] - taps).sum(-1), np.inf)
     best = err.argmin(1)
     shown = taps[np.arange(n), best]
-    ordered = np.sort(err, 1)
-    clear = ~(ordered[:, 1] <= np.maximum(10 * ordered[:, 0], 0.01 * np.abs(shown).sum(-1)))  # inf: one candidate
-    texel, later = best % 4, best // 4
-    texel_w = weights.sum(1)
+    matches = err <= np.maximum(10 * err[np.arange(n), best], DITHER_CLEAR * np.abs(shown).sum(-1))[:, None]
+    # one match, or several of the same value (Detail 0: the vertices' residual is off)
+    clear = np.where(matches, err - err[np.arange(n), best][:, None], 0.0).max(1) <= 1e-6 * np.abs(shown).sum(-1)
+    share = np.where(matches, flat_w, 0.0)
+    share = (share / share.sum(1, keepdims=True)).reshape(n, slots, 4, pairs)  # each match's part of the pixel
+    w_texel, s_texel = weights.sum((1, 3)), share.sum((1, 3))
     # taps are (y0, x0), (y0, x1), (y1, x0), (y1, x1) (format.interp.bilinear_taps)
-    z = []
-    axes = [(np.isin(texel, (1, 3)), texel_w[:, 1] + texel_w[:, 3]), (np.isin(texel, (2, 3)), texel_w[:, 2] + texel_w[:, 3])]
+    axes = [(s_texel[:, 1] + s_texel[:, 3], w_texel[:, 1] + w_texel[:, 3]),
+            (s_texel[:, 2] + s_texel[:, 3], w_texel[:, 2] + w_texel[:, 3])]
     if slots == 2:  # the steps picked too
-        axes.append((later == 1, weights[:, 1].sum(-1)))
-    for picked_far, fraction in axes:
+        axes.append((share[:, 1].sum((-1, -2)), weights[:, 1].sum((-1, -2))))
+    if pairs == 9:  # and the residual's vertices: pair 3 i + j is view vertex i, light vertex j
+        w_pair, s_pair = weights.sum((1, 2)).reshape(n, 3, 3), share.sum((1, 2)).reshape(n, 3, 3)
+        for k in range(2):
+            axes.append((s_pair[:, k].sum(-1), w_pair[:, k].sum(-1)))
+            axes.append((s_pair[:, :, k].sum(-1), w_pair[:, :, k].sum(-1)))
+    z = []
+    for picked, fraction in axes:
+        fraction = np.clip(fraction, 0.0, 1.0)  # float32 weights may sum a little past 1
         bins = np.minimum((fraction * DITHER_BINS).astype(int), DITHER_BINS - 1)
         for b in range(DITHER_BINS):
-            sel = clear & (bins == b)
-            if sel.sum() < 20:
-                continue
+            sel = bins == b
+            if sel.sum() < 20 or fraction[sel].max() < 1e-6 or fraction[sel].min() > 1 - 1e-6:
+                continue  # too few pixels, or a choice no pixel can make (or all must)
             spread = np.sqrt(np.sum(fraction[sel] * (1 - fraction[sel]))) / sel.sum()
-            z.append(float((picked_far[sel].mean() - fraction[sel].mean()) / max(spread, 1e-12)))
+            z.append(float((picked[sel].mean() - fraction[sel].mean()) / max(spread, 1e-12)))
     blend = np.einsum("nt,ntc->nc", flat_w, taps)
     variance = np.einsum("nt,ntc->nc", flat_w, (taps - blend[:, None]) ** 2)
     mean_z = (got.mean(0) - blend.mean(0)) / np.maximum(np.sqrt(variance.sum(0)) / n, 1e-20)
