@@ -225,3 +225,19 @@ def test_layered_package_at_8_components_and_4_lights_renders_between_steps(tmp_
         assert whole > 1.05 * layer > 0, r  # the residual's emissions are there
     for detail in ("8", "0"):
         assert abs(r[f"dither1_detail{detail}"] / r[f"dither0_detail{detail}"] - 1) < 0.08, r
+
+
+@needs_bpy
+def test_a_layered_group_saved_before_the_picked_parts_gains_them_on_a_rebuild(tmp_path):
+    """A file saved before stop 39 holds layered groups without the residual's picked parts;
+    a rebuild (Update Lights after the rig changed) keeps the old channel parts, adds the
+    picked ones, and renders exactly as a rebuild of a current group (Cycles, same seed)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "old_layered_group.py"),
+                           str(OUTPUT / "old_layered_group")], capture_output=True, text=True, timeout=900, env=env)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
+    r = json.loads(lines[-1][7:])
+    assert r["old_part_lists"] == 3 and r["rebuilt_part_lists"] == 6, r
+    assert r["interpolating_parts_reused"] and r["picked_parts_new"] and r["old_group_removed"], r
+    assert r["mean_from_old"] > 0 and abs(r["mean_from_old"] / r["mean_from_current"] - 1) < 1e-6, r
