@@ -94,6 +94,10 @@ def test_fidelity_lambert_and_decoder(engine):
         assert all(len(c["dither_pick_z"]) >= 3 * axes and max(map(abs, c["dither_pick_z"])) < 5
                    for c in dithered), dithered
         assert all(max(map(abs, c["dither_mean_z"])) < 5 for c in dithered), dithered
+        if engine == "osl":
+            # the OSL band (docs/blender.md, Known limits), rendered on one thread: 0 of 14 runs
+            # had a pixel over 20 x the decoder (2 of 8 at two threads, half the image each)
+            assert all(c["osl_band_share"] == 0 for c in analytic["cases"]), analytic["cases"]
     else:
         assert "analytic" not in report
     if engine == "cycles":

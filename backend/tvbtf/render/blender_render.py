@@ -584,6 +584,18 @@ ANALYTIC_CASES = (  # (view theta, phi), (light theta, phi), age, Detail, Dither
     ((35.0, 40.0), (35.0, 220.0), 5.0, 0.0, 1.0),  # Detail 0: the layer alone
     ((37.5, 30.0), (52.5, -120.0), 5.0, None, 0.0),  # Dither 0: the texels' inputs blended
 )
+# The OSL band (docs/blender.md, Known limits): now and then one render thread's pixels of the
+# OSL path's residual come out 1e2-1e4 x too bright for several renders in a row (half the
+# image at 2 threads), so analytic_model_check renders OSL on one thread and reports each case's
+# share of such pixels
+
+
+def _osl_band_share(got: np.ndarray, decoded: np.ndarray) -> float:
+    """Share of pixels (n, 3) over 20 x the decoder's value: the OSL band's signature (a
+    wrong pick, one of a pixel's candidates, is within a few x of the blend)."""
+    return float(np.mean(got.sum(-1) > 20 * np.abs(decoded).sum(-1) + 1e-6))
+
+
 DITHER_BINS = 4  # bins of a pixel's bilinear fraction in which its picked texels are counted
 DITHER_CLEAR = 0.003  # a pixel matches each candidate within this share of its value (10 x the best distance at least)
 
@@ -643,20 +655,25 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
+    if engine == "osl":  # one render thread: with two the OSL band hit 2 of 8 runs, with one 0 of 14
+        scene.render.threads_mode = "FIXED"
+        scene.render.threads = 1
     package = open_package(pkg_path)
     group = mat.node_tree.nodes["TV-BTF"]
     cases = []
     for k, (view, light, age, detail, dither) in enumerate(ANALYTIC_CASES):
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
         group.inputs["Dither"].default_value = dither
-        got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
-                                         workdir / f"analytic_{tag}{engine}_case{k}.exr", resolution)
-        inside = _sample_mask(uv)
         scale = sun.data.energy / np.pi
         # Detail 0: the layer alone; Dither 0: the BSDF of the texels' blended inputs
         dec = Decoder(package, components, residual=detail is None, layer_blend="bsdfs" if dither else "inputs")
+        got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
+                                         workdir / f"analytic_{tag}{engine}_case{k}.exr", resolution)
+        inside = _sample_mask(uv)
         case = {"model": model, "view": view, "light": light, "age": age, "detail": detail, "dither": dither,
                 "pixels": int(inside.sum())}
+        if engine == "osl":  # docs/blender.md, Known limits
+            case["osl_band_share"] = _osl_band_share(got[inside], dec.decode(uv[inside], v, l_dir, age) * scale)
         want = np.zeros_like(got)
         if dither and samples == 1:  # one pick per pixel (several average the picks: the blend)
             # the node path picks a step (its layer and residual); OSL's Layer output and Script node blend them
@@ -671,6 +688,7 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
         cases.append(case)
     group.inputs["Detail"].default_value = float(components)
     group.inputs["Dither"].default_value = 1.0
+    scene.render.threads_mode = "AUTO"
     return {"analytic_rel_rmse": max(c["rel_rmse"] for c in cases), "cases": cases}
 
 
