@@ -120,7 +120,8 @@ def parts_of(group) -> list | None:
     parts = group.get("tvbtf_parts")
     if parts is None:
         return None
-    out = [[] for _ in range(1 + max(int(k.split(":")[0]) for k in parts.keys()))] if len(parts) else [[], [], []]
+    channels = [int(k.split(":")[0]) for k in parts.keys()]
+    out = [[] for _ in range(max(channels, default=2) + 1)]
     for key in sorted(parts.keys(), key=lambda k: (int(k.split(":")[0]), int(k.split(":")[1]))):
         ch, _ = map(int, key.split(":"))
         tree = parts[key]

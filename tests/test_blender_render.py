@@ -27,6 +27,16 @@ def tvbtf(*args, timeout=900):
                           timeout=timeout, env=env)
 
 
+def blender_script(name: str, *args) -> dict:
+    """Run tests/blender/NAME with the bpy module and the backend on the path; its RESULT line."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / name), *map(str, args)],
+                          capture_output=True, text=True, timeout=900, env=env)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
+    return json.loads(lines[-1][7:])
+
+
 @needs_bpy
 @pytest.mark.parametrize("engine", ["cycles", "osl", "eevee"])
 def test_fidelity_lambert_and_decoder(engine):
@@ -188,12 +198,7 @@ def test_render_layered_package_on_the_osl_path(tmp_path):
 def test_addon_import_age_keyframes_lights_and_reload(tmp_path, random_zip):
     bad = tmp_path / "broken.tvbtf"
     bad.write_bytes(random_zip.read_bytes()[:2000])
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "addon_behaviour.py"), str(random_zip),
-                           str(bad), str(tmp_path)], capture_output=True, text=True, timeout=900, env=env)
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
-    r = json.loads(lines[-1][7:])
+    r = blender_script("addon_behaviour.py", random_zip, bad, tmp_path)
     # the refusal is reported (an ERROR report raises in background mode) and names the file
     assert r["bad"] == ["CANCELLED"] and "broken.tvbtf" in r["bad_message"], r
     assert r["untouched"], r
@@ -217,12 +222,7 @@ def test_layered_package_at_8_components_and_4_lights_renders_between_steps(tmp_
     SVM stack: one mix of every light's residual rendered it black), and Dither on and off
     agree on the mean (they differ in how the texels blend: 1.8 % apart whole and 3.2 % at
     Detail 0 on these random maps; the renders are deterministic)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "layered_lights.py"),
-                           str(OUTPUT / "layered_lights")], capture_output=True, text=True, timeout=900, env=env)
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
-    r = json.loads(lines[-1][7:])
+    r = blender_script("layered_lights.py", OUTPUT / "layered_lights")
     assert r["lights"] == 4, r
     for dither in ("1", "0"):
         whole, layer = r[f"dither{dither}_detail8"], r[f"dither{dither}_detail0"]
@@ -236,12 +236,7 @@ def test_a_layered_group_saved_before_the_picked_parts_gains_them_on_a_rebuild(t
     """A file saved before stop 39 holds layered groups without the residual's picked parts;
     a rebuild (Update Lights after the rig changed) keeps the old channel parts, adds the
     picked ones, and renders exactly as a rebuild of a current group (Cycles, same seed)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "backend")}
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender" / "old_layered_group.py"),
-                           str(OUTPUT / "old_layered_group")], capture_output=True, text=True, timeout=900, env=env)
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-    assert lines, proc.stdout[-2000:] + proc.stderr[-3000:]
-    r = json.loads(lines[-1][7:])
+    r = blender_script("old_layered_group.py", OUTPUT / "old_layered_group")
     assert r["old_part_lists"] == 3 and r["rebuilt_part_lists"] == 6, r
     assert r["interpolating_parts_reused"] and r["picked_parts_new"] and r["old_group_removed"], r
     assert r["mean_from_old"] > 0 and abs(r["mean_from_old"] / r["mean_from_current"] - 1) < 1e-6, r

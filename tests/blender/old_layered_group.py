@@ -10,31 +10,14 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from tvbtf.common.directions import dome_subset
-from tvbtf.package.io import write_package
-from tvbtf.render.blender_render import (_assign, _bpy, _render, blender_output_to_stderr, build_scene,
-                                         import_package, reset_blender)
-from tvbtf.shading.layer import random_maps
-from tvbtf.simulation.materials import make_material
-from tvbtf.simulation.synth import synth_content
+from layered_scene import layered_sphere
+from tvbtf.render.blender_render import _render, blender_output_to_stderr
 
 work = Path(sys.argv[-1])
 work.mkdir(parents=True, exist_ok=True)
 out = {}
 with blender_output_to_stderr():
-    d = dome_subset("small")
-    content = synth_content(make_material("rust", 16, seed=1, ages=(0.0, 10.0)), (0.0, 10.0), d, d, 8)
-    content.analytic = [random_maps(16, 16, np.random.default_rng(6)) for _ in content.steps]
-    pkg = write_package(work / "layered.tvbtf", content, overwrite=True)
-    bpy = _bpy()
-    scene = reset_blender("cycles", 4, (48, 48))
-    objects = build_scene("sphere", fill=True)
-    mat = import_package(pkg, 8, 2, "cycles")
-    for obj in objects:
-        _assign(obj, mat)
-    mat["tvbtf_age"] = 5.0
+    bpy, scene, objects, mat = layered_sphere(work, "layered.tvbtf", 2)
     # the extension's modules, as import_package loaded them
     package = next(m for m in sys.modules if m.endswith(".node_builder")).rsplit(".", 1)[0]
     node_builder, material, light_rig = (sys.modules[f"{package}.{m}"] for m in ("node_builder", "material", "light_rig"))

@@ -151,8 +151,7 @@ class Decoder:
             for ch in range(len(m.channels) if self.residual else 0):
                 f = self._factors(int(step), ch)
                 if picked:  # the value at each of the 9 vertex pairs alone: (rows, 9)
-                    value = np.stack([_evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], np.eye(9)[a][None])
-                                      for a in range(9)], 1)
+                    value = _vertex_values(f, sp_idx[rows], sp_w[rows], ang_idx[rows])
                 else:
                     value = _evaluate(f, sp_idx[rows], sp_w[rows], ang_idx[rows], ang_w[rows])
                 if per_tap is None:
@@ -249,13 +248,19 @@ def _angular_interp(f: ChannelFactors, idx: np.ndarray, w: np.ndarray):
     return (mean * w).sum(axis=-1), np.einsum("...t,...tc->...c", w, angular)
 
 
-def _evaluate(f: ChannelFactors, sp_idx, sp_w, ang_idx, ang_w) -> np.ndarray:
-    # value is bilinear in (spatial, angular) factors, so interpolating each factor and
-    # then multiplying equals the weighted sum of the 4 x 9 reconstructed samples.
+def _vertex_values(f: ChannelFactors, sp_idx, sp_w, ang_idx) -> np.ndarray:
+    """(n, 9): the value at each angular tap alone, the spatial factors bilinear at uv."""
     spatial = f.spatial.reshape(-1, f.components).astype(np.float64)[sp_idx]  # (n, 4, c)
-    spatial = np.einsum("nt,ntc->nc", sp_w, spatial)
-    mean, angular = _angular_interp(f, ang_idx, ang_w)
-    return mean + np.einsum("nc,nc->n", spatial * f.singular_values, angular)
+    spatial = np.einsum("nt,ntc->nc", sp_w, spatial) * f.singular_values
+    mean = f.mean.reshape(-1).astype(np.float64)[ang_idx]
+    angular = f.angular.reshape(-1, f.components).astype(np.float64)[ang_idx]  # (n, 9, c)
+    return mean + np.einsum("nc,nac->na", spatial, angular)
+
+
+def _evaluate(f: ChannelFactors, sp_idx, sp_w, ang_idx, ang_w) -> np.ndarray:
+    # value is bilinear in (spatial, angular) factors, so it is the taps' values weighted: the
+    # weighted sum of the 4 x 9 reconstructed samples
+    return np.einsum("na,na->n", ang_w, _vertex_values(f, sp_idx, sp_w, ang_idx))
 
 
 def decode(package: Package, uv, view_dir, light_dir, age, components: int | None = None, mode: str = "linear",

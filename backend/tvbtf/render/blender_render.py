@@ -660,11 +660,11 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
         scene.render.threads = 1
     package = open_package(pkg_path)
     group = mat.node_tree.nodes["TV-BTF"]
+    scale = sun.data.energy / np.pi
     cases = []
     for k, (view, light, age, detail, dither) in enumerate(ANALYTIC_CASES):
         group.inputs["Detail"].default_value = float(components if detail is None else detail)
         group.inputs["Dither"].default_value = dither
-        scale = sun.data.energy / np.pi
         # Detail 0: the layer alone; Dither 0: the BSDF of the texels' blended inputs
         dec = Decoder(package, components, residual=detail is None, layer_blend="bsdfs" if dither else "inputs")
         got, _, _, uv, v, l_dir = _shoot(scene, cam, sun, mat, view, light, age,
@@ -672,16 +672,18 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
         inside = _sample_mask(uv)
         case = {"model": model, "view": view, "light": light, "age": age, "detail": detail, "dither": dither,
                 "pixels": int(inside.sum())}
+        picks = dither and samples == 1  # one pick per pixel (several average the picks: the blend)
+        decoded = dec.decode(uv[inside], v, l_dir, age) * scale if engine == "osl" or not picks else None
         if engine == "osl":  # docs/blender.md, Known limits
-            case["osl_band_share"] = _osl_band_share(got[inside], dec.decode(uv[inside], v, l_dir, age) * scale)
+            case["osl_band_share"] = _osl_band_share(got[inside], decoded)
         want = np.zeros_like(got)
-        if dither and samples == 1:  # one pick per pixel (several average the picks: the blend)
+        if picks:
             # the node path picks a step (its layer and residual); OSL's Layer output and Script node blend them
             taps, weights = dec.decode_taps(uv[inside], v, l_dir, age, steps="blended" if engine == "osl" else "picked")
             case.update(_dither_statistics(got[inside], taps * scale, weights))
             want[inside] = case.pop("shown")
         else:
-            want[inside] = dec.decode(uv[inside], v, l_dir, age) * scale
+            want[inside] = decoded
         exposure = _png(workdir / f"analytic_{tag}{engine}_case{k}_decoder.png", want)
         _png(workdir / f"analytic_{tag}{engine}_case{k}_render.png", got, exposure)
         case["rel_rmse"] = float(np.linalg.norm(got[inside] - want[inside]) / max(np.linalg.norm(want[inside]), 1e-20))
