@@ -135,24 +135,113 @@ START_COLUMNS = 200  # about as many columns (every k-th of the sorted ones) tel
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
 
 
-def _jacobian(raw, log_data, weight, eps, views, lights, analytic_model):
-    """Residuals (B, C, 3) and their Jacobian (B, C, 3, 10) by one-sided finite differences:
-    texels are independent, so one extra evaluation per parameter, that parameter moved in
-    every texel at once, gives a column of every texel's Jacobian (torch's forward-mode AD did
-    the same 7 x slower here). A colour channel of the model depends on its own base colour
-    alone (the diffuse term and the metal's F82 Fresnel are per channel), so the three base
-    colours move together in one evaluation."""
-    r = _residuals(raw, log_data, weight, eps, views, lights, analytic_model)
-    jac = torch.zeros(*r.shape, raw.shape[1], dtype=r.dtype, device=r.device)
-    moved = raw.clone()
-    moved[:, 0:3] += FD_STEP
-    diff = (_residuals(moved, log_data, weight, eps, views, lights, analytic_model) - r) / FD_STEP
-    for k in range(3):
-        jac[..., k, k] = diff[..., k]
-    for k in range(3, raw.shape[1]):
+class _Model:
+    """One analytic model's values in parts, so that a Jacobian column re-evaluates only the
+    parts its parameter moves: here the whole model is one part, moved by every parameter."""
+
+    def __init__(self, analytic_model, views, lights):
+        self.analytic_model, self.views, self.lights = analytic_model, views, lights
+
+    def parts(self, raw):
+        return (model(raw, self.views, self.lights, self.analytic_model),)
+
+    def values(self, raw, parts):
+        return parts[0]
+
+    def columns(self, raw, parts, step):
+        """[(parameters, values)]: the model's values with each group of parameters moved by
+        step (a group's parameters move together when each moves a channel of its own), or
+        (parameters, None) where a column is given exactly by `derivative`."""
+        out = []
+        for group in ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1])):
+            moved = raw.clone()
+            moved[:, list(group)] += step
+            out.append((group, self.values(moved, self.parts(moved))))
+        return out
+
+
+class _SchlickModel(_Model):
+    """The Schlick-coat model as base (the BSDF with its coat off) and lobe: the coat's weight
+    mixes them linearly, so its column is exact, the coat's roughness moves the lobe alone and
+    every other parameter the base alone. A Jacobian then costs six evaluations of the base
+    and one of the lobe, against nine of the whole model."""
+
+    COAT_WEIGHT, COAT_ROUGHNESS = 8, 9
+
+    def __init__(self, analytic_model, views, lights):
+        super().__init__(analytic_model, views, lights)
+        self.fresnel = principled_torch.schlick_fresnel_of_view(views)[None]  # (1, C, 1)
+
+    def _base(self, raw):
+        p = _inputs(raw)
+        colour = lambda x: x[:, None, :]  # noqa: E731
+        scalar = lambda x: x[:, None]  # noqa: E731
+        return math.pi * principled_torch.evaluate(
+            self.views[None], self.lights[None], base_color=colour(p["base_color"]), metallic=scalar(p["metallic"]),
+            roughness=scalar(p["roughness"]), specular_ior_level=scalar(p["specular_ior_level"]),
+            anisotropic=scalar(p["anisotropic"]), anisotropic_rotation=scalar(p["anisotropic_rotation"]),
+            coat_weight=0.0)
+
+    def _lobe(self, raw):
+        rough = ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(raw[:, self.COAT_ROUGHNESS])
+        return math.pi * principled_torch.schlick_coat_lobe(self.views[None], self.lights[None], rough[:, None])
+
+    def parts(self, raw):
+        return self._base(raw), self._lobe(raw)
+
+    def values(self, raw, parts):
+        base, lobe = parts
+        w = torch.sigmoid(raw[:, self.COAT_WEIGHT])[:, None, None]
+        return base * (1.0 - w * self.fresnel) + w * lobe
+
+    def columns(self, raw, parts, step):
+        base, lobe = parts
+        out = []
+        for group in ((0, 1, 2), (3,), (4,), (5,), (6,), (7,)):
+            moved = raw.clone()
+            moved[:, list(group)] += step
+            out.append((group, self.values(raw, (self._base(moved), lobe))))
         moved = raw.clone()
-        moved[:, k] += FD_STEP
-        jac[..., k] = (_residuals(moved, log_data, weight, eps, views, lights, analytic_model) - r) / FD_STEP
+        moved[:, self.COAT_ROUGHNESS] += step
+        out.append(((self.COAT_ROUGHNESS,), self.values(raw, (base, self._lobe(moved)))))
+        out.append(((self.COAT_WEIGHT,), None))
+        return out
+
+    def derivative(self, raw, parts, k):
+        """d values / d raw[k] where `columns` gives None: the coat weight's, exact."""
+        base, lobe = parts
+        w = torch.sigmoid(raw[:, self.COAT_WEIGHT])[:, None, None]
+        return (lobe - base * self.fresnel) * w * (1.0 - w)
+
+
+def _model_of(analytic_model, views, lights) -> _Model:
+    from ..format.schema import SCHLICK_COAT_MODEL
+
+    return (_SchlickModel if analytic_model == SCHLICK_COAT_MODEL else _Model)(analytic_model, views, lights)
+
+
+def _jacobian(m: _Model, raw, parts, log_data, weight, eps):
+    """Residuals (B, C, 3) of raw with its model parts and their Jacobian (B, C, 3, 10):
+    texels are independent, so moving one parameter in every texel at once gives a column of
+    every texel's Jacobian, by one-sided finite differences (torch's forward-mode AD did the
+    same 7 x slower here) or exactly where the model is linear in it. A colour channel of the
+    model depends on its own base colour alone (the diffuse term and the metal's F82 Fresnel
+    are per channel), so the three base colours move together in one evaluation."""
+    sw = weight.sqrt()
+    values = m.values(raw, parts)
+    log_model = torch.log(values + eps)
+    r = sw * (log_model - log_data)
+    jac = torch.zeros(*r.shape, raw.shape[1], dtype=r.dtype, device=r.device)
+    for group, moved in m.columns(raw, parts, FD_STEP):
+        if moved is None:
+            jac[..., group[0]] = sw * m.derivative(raw, parts, group[0]) / (values + eps)
+            continue
+        diff = sw * (torch.log(moved + eps) - log_model) / FD_STEP
+        if len(group) == 3:
+            for k in range(3):
+                jac[..., k, group[k]] = diff[..., k]
+        else:
+            jac[..., group[0]] = diff
     return r, jac
 
 
@@ -160,15 +249,21 @@ CONVERGED = 1e-7  # relative decrease of a texel's error below which its fit is 
 DAMPING_MAX = 1e7
 
 
+def _subset(parts, index):
+    return tuple(p[index] for p in parts)
+
+
 def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, analytic_model):
     """Per-texel damped Gauss-Newton on the log residuals: each texel keeps its own damping,
     takes a step only where it lowers that texel's error, and leaves the batch once a step
     gains less than CONVERGED of its error or its damping saturates (the rest iterate on:
-    evaluations are of the active texels alone, the Jacobian of the texels that moved)."""
+    evaluations are of the active texels alone, the Jacobian of the texels that moved, from
+    the parts their accepted trial already evaluated)."""
+    m = _model_of(analytic_model, views, lights)
     count = weight.flatten(1).sum(1).clamp_min(1.0)
     n, k = raw.shape
     damping = torch.full((n,), 1e-2, dtype=raw.dtype, device=raw.device)
-    r, jac = _jacobian(raw, log_data, weight, eps, views, lights, analytic_model)
+    r, jac = _jacobian(m, raw, m.parts(raw), log_data, weight, eps)
     r, jac = r.flatten(1), jac.flatten(1, 2)
     cost = (r * r).sum(1)
     eye = torch.eye(k, dtype=raw.dtype, device=raw.device)
@@ -182,9 +277,20 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, 
         jtr = (j.transpose(1, 2) @ res[..., None])[..., 0]
         diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp_min(1e-9)
         a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
-        trial = raw[active] + torch.linalg.solve(a, -jtr[..., None])[..., 0]
-        sub = (log_data[active], weight[active], eps[active])
-        cost_new = _cost(trial, *sub, views, lights, analytic_model)
+        step = torch.linalg.solve(a, -jtr[..., None])[..., 0]
+        # what the step gains on the residuals' linear model: where it is under CONVERGED of the
+        # error, no step from here gains more, and a texel at its minimum stops here instead of
+        # raising its damping (DAMPING_MAX) through a dozen rejected trials
+        predicted = -(2.0 * (step * jtr).sum(1) + (step[:, None, :] @ jtj @ step[..., None])[:, 0, 0])
+        flat = predicted < CONVERGED * cost[active]
+        if flat.any():
+            active, step, jtj, jtr = active[~flat], step[~flat], jtj[~flat], jtr[~flat]
+            if len(active) == 0:
+                break
+        trial = raw[active] + step
+        trial_parts = m.parts(trial)
+        r_trial = weight[active].sqrt() * (torch.log(m.values(trial, trial_parts) + eps[active]) - log_data[active])
+        cost_new = r_trial.pow(2).flatten(1).sum(1)
         better = torch.isfinite(cost_new) & (cost_new < cost[active])
         gain = torch.where(better, (cost[active] - cost_new) / cost[active].clamp_min(1e-300), torch.zeros_like(cost_new))
         damping[active] = torch.where(better, damping[active] / 3.0, damping[active] * 4.0).clamp(1e-7, DAMPING_MAX)
@@ -192,8 +298,8 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, 
         if len(moved):
             raw[moved] = trial[better]
             cost[moved] = cost_new[better]
-            r_m, j_m = _jacobian(raw[moved], log_data[moved], weight[moved], eps[moved], views, lights,
-                                 analytic_model)
+            r_m, j_m = _jacobian(m, raw[moved], _subset(trial_parts, better), log_data[moved], weight[moved],
+                                 eps[moved])
             r[moved], jac[moved] = r_m.flatten(1), j_m.flatten(1, 2)
         done = (better & (gain < CONVERGED)) | (damping[active] >= DAMPING_MAX)
         active = active[~done]

@@ -7,6 +7,7 @@ axis of 3); directions (..., 3) in the shading frame. Returns f * cos(theta_ligh
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -27,25 +28,43 @@ def tables(device, dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 def lookup(table: torch.Tensor, *coords: torch.Tensor) -> torch.Tensor:
     """Node-centred multilinear interpolation (Cycles' lookup_table_read), coords outermost
-    first, each in [0, 1] and broadcast to one shape; differentiable in the coords."""
-    coords = torch.broadcast_tensors(*coords)
-    base, frac = [], []
-    for axis, c in enumerate(coords):
-        n = table.shape[axis]
+    first, each in [0, 1] and broadcasting to one shape; differentiable in the coords.
+
+    Multilinear interpolation is separable, so the table is interpolated one axis at a time,
+    the axes of the fewest coordinates first: a per-texel coordinate (roughness, IOR) then
+    reduces the table per texel before the per-column one (the view's cosine) is read, instead
+    of reading 2^axes corners at every (texel, column). The order read is the one of least work."""
+    coords = [torch.as_tensor(c, dtype=table.dtype, device=table.device) for c in coords]
+    nd = max(c.ndim for c in coords)
+    coords = [c.reshape((1,) * (nd - c.ndim) + tuple(c.shape)) for c in coords]
+    order = min(itertools.permutations(range(len(coords))), key=lambda o: _lookup_work(table.shape, coords, o))
+    t = table.permute(order).reshape((1,) * nd + tuple(table.shape[a] for a in order))
+    lead = (1,) * nd
+    for axis in order:
+        c, n = coords[axis], table.shape[axis]
+        lead = torch.broadcast_shapes(lead, c.shape)
+        rest = tuple(t.shape[nd + 1:])
         u = c.clamp(0.0, 1.0) * (n - 1)
         i = torch.clamp(u.detach().floor().long(), 0, n - 1)
-        base.append(i)
-        frac.append(u - i.to(u.dtype))
-    out = torch.zeros_like(coords[0])
-    for corner in range(1 << len(coords)):
-        w = torch.ones_like(coords[0])
-        index = []
-        for axis in range(len(coords)):
-            up = (corner >> axis) & 1
-            index.append(torch.clamp(base[axis] + up, max=table.shape[axis] - 1))
-            w = w * (frac[axis] if up else 1.0 - frac[axis])
-        out = out + w * table[tuple(index)]
-    return out
+        frac = (u - i.to(u.dtype)).expand(lead).reshape(lead + (1,) * len(rest))
+        source = t.expand(lead + tuple(t.shape[nd:]))
+
+        def read(index):
+            index = index.expand(lead).reshape(lead + (1,) * (len(rest) + 1)).expand(lead + (1,) + rest)
+            return torch.gather(source, nd, index)[(slice(None),) * nd + (0,)]
+
+        # lead + rest: the next axis is the first after the lead
+        t = torch.lerp(read(i), read(torch.clamp(i + 1, max=n - 1)), frac)
+    return t
+
+
+def _lookup_work(shape, coords, order) -> int:
+    """Values `lookup` reads interpolating the table's axes in that order."""
+    lead, work = (1,) * coords[0].ndim, 0
+    for k, axis in enumerate(order):
+        lead = torch.broadcast_shapes(lead, coords[axis].shape)
+        work += math.prod(lead) * math.prod(shape[a] for a in order[k + 1:])
+    return work
 
 
 def f0_from_ior(ior):
@@ -73,22 +92,36 @@ def fresnel_f82_tint(cos_i, f0, f82):
     return (f0 + (1.0 - f0) * s ** 5 - b * cos_i * s ** 6).clamp(0.0, 1.0)
 
 
-def _lambda(v, ax, ay):
-    z2 = (v[..., 2:3] ** 2).clamp_min(1e-30)
-    t2 = (ax * ax * v[..., 0:1] ** 2 + ay * ay * v[..., 1:2] ** 2) / z2
+def _lambda(x, y, z, ax, ay):
+    """Smith's Lambda of GGX for a direction of components x, y, z (..., 1) in the lobe's frame."""
+    t2 = (ax * ax * x * x + ay * ay * y * y) / (z * z).clamp_min(1e-30)
     return 0.5 * (torch.sqrt(1.0 + t2) - 1.0)
 
 
-def ggx_reflection(view, light, ax, ay, fresnel):
+def ggx_terms(view, light, ax, ay, rotation=None):
+    """(h.v, D G / (4 cos_v)) of a GGX reflection lobe, (..., 1) each, the second 0 where the
+    lobe is not defined (below the horizon, or too sharp); rotation (cos, sin) of the angle the
+    lobe's x axis turns from the frame's. One lobe's terms serve every Fresnel it is seen with."""
     h = view + light
     h = h / torch.linalg.vector_norm(h, dim=-1, keepdim=True).clamp_min(1e-30)
     cos_v, cos_l = view[..., 2:3], light[..., 2:3]
-    hs2 = (h[..., 0:1] / ax) ** 2 + (h[..., 1:2] / ay) ** 2 + h[..., 2:3] ** 2
+    hx, hy, vx, vy, lx, ly = h[..., 0:1], h[..., 1:2], view[..., 0:1], view[..., 1:2], light[..., 0:1], light[..., 1:2]
+    if rotation is not None:
+        c, s = rotation
+        hx, hy = c * hx + s * hy, c * hy - s * hx
+        vx, vy = c * vx + s * vy, c * vy - s * vx
+        lx, ly = c * lx + s * ly, c * ly - s * lx
+    hs2 = (hx / ax) ** 2 + (hy / ay) ** 2 + h[..., 2:3] ** 2
     d = 1.0 / (math.pi * ax * ay * hs2 ** 2)
-    g2 = 1.0 / (1.0 + _lambda(view, ax, ay) + _lambda(light, ax, ay))
-    value = fresnel((h * view).sum(-1, keepdim=True)) * d * g2 / (4.0 * cos_v.clamp_min(1e-30))
+    g2 = 1.0 / (1.0 + _lambda(vx, vy, cos_v, ax, ay) + _lambda(lx, ly, cos_l, ax, ay))
+    dg = d * g2 / (4.0 * cos_v.clamp_min(1e-30))
     ok = (cos_v > 0.0) & (cos_l >= 0.0) & (ax * ay > ref.ROUGHNESS_SQ_THRESHOLD)
-    return torch.where(ok, value, torch.zeros_like(value))
+    return (h * view).sum(-1, keepdim=True), torch.where(ok, dg, torch.zeros_like(dg))
+
+
+def ggx_reflection(view, light, ax, ay, fresnel):
+    cos_hv, dg = ggx_terms(view, light, ax, ay)
+    return fresnel(cos_hv) * dg
 
 
 def _layering(albedo, weight):
@@ -105,15 +138,31 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
              specular_ior_level=0.5, specular_tint=1.0, anisotropic=0.0, anisotropic_rotation=0.0,
              coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5, coat_tint=1.0) -> torch.Tensor:
     """f * cos(theta_light), (..., 3); scalar inputs (...,) or floats, colours (..., 3) or
-    floats. Lobes are always evaluated (no weight cutoff): a zero weight gives zero."""
+    floats. Lobes are always evaluated (no weight cutoff): a zero weight gives zero. A coat_weight
+    of the number 0 (not a tensor) skips the coat, which then adds nothing and dims nothing: the
+    Schlick-coat model's base, evaluated at every step of a fit."""
     t = lambda x: _as(x, view)  # noqa: E731
     scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
     e_table, eavg_table, s_table = tables(view.device, view.dtype)
     mu = view[..., 2:3].clamp(0.0, 1.0)
     base = t(base_color).clamp_min(0.0)
-    weight = torch.ones(torch.broadcast_shapes(view.shape, light.shape), dtype=view.dtype, device=view.device)
-    total = torch.zeros_like(weight)
+    # the layers' weight and the sum start as scalars and take the shapes of what scales them:
+    # a per-texel weight stays per texel instead of being carried at every (texel, column, channel)
+    weight = torch.ones((), dtype=view.dtype, device=view.device)
+    total = torch.zeros((), dtype=view.dtype, device=view.device)
 
+    if not (isinstance(coat_weight, (int, float)) and coat_weight == 0):
+        total, weight = _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness, coat_ior,
+                                         coat_tint, e_table, eavg_table, s_table)
+    return _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior, specular_ior_level,
+                        specular_tint, anisotropic, anisotropic_rotation, s_table)
+
+
+def _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness, coat_ior, coat_tint,
+                     e_table, eavg_table, s_table):
+    """The Principled BSDF's own coat: its lobe added to total, the weight left for the layers under it."""
+    t = lambda x: _as(x, view)  # noqa: E731
+    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
     coat_w = scalar(coat_weight).clamp_min(0.0)
     coat_ior = scalar(coat_ior).clamp_min(1.0)
     coat_rough = scalar(coat_roughness).clamp(0.0, 1.0)
@@ -133,25 +182,26 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
     tint = t(coat_tint).clamp_min(0.0)
     cos_t = torch.sqrt((1.0 - (1.0 - mu * mu) / (coat_ior * coat_ior)).clamp_min(1e-30))
     weight = weight * (1.0 + (tint ** (1.0 / cos_t) - 1.0) * coat_w)
+    return total, weight
 
+
+def _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior, specular_ior_level, specular_tint,
+                 anisotropic, anisotropic_rotation, s_table):
+    """Metal, dielectric specular and diffuse under the coat's weight, added to total."""
+    t = lambda x: _as(x, view)  # noqa: E731
+    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
     alpha = scalar(roughness).clamp(0.0, 1.0) ** 2
     aniso = scalar(anisotropic).clamp(0.0, 1.0)
     aspect = torch.sqrt(1.0 - 0.9 * aniso)
     ax, ay = (alpha / aspect).clamp(0.0, 1.0), (alpha * aspect).clamp(0.0, 1.0)
     angle = scalar(anisotropic_rotation) * 2.0 * math.pi
-    c, s_ = torch.cos(angle), torch.sin(angle)
-
-    def turn(v):
-        x, y = c * v[..., 0:1] + s_ * v[..., 1:2], -s_ * v[..., 0:1] + c * v[..., 1:2]
-        return torch.cat(torch.broadcast_tensors(x, y, v[..., 2:3]), -1)
-
-    lobe_view, lobe_light = turn(view), turn(light)
+    # the metal and the dielectric specular are one lobe seen through two Fresnels
+    cos_hv, dg = ggx_terms(view, light, ax, ay, (torch.cos(angle), torch.sin(angle)))
 
     metallic = scalar(metallic).clamp(0.0, 1.0)
     f0m = base.clamp(max=1.0)
     f82 = t(specular_tint).clamp(0.0, 1.0)
-    total = total + metallic * weight * ggx_reflection(lobe_view, lobe_light, ax, ay,
-                                                       lambda cos: fresnel_f82_tint(cos, f0m, f82))
+    total = total + metallic * weight * (fresnel_f82_tint(cos_hv, f0m, f82) * dg)
     weight = weight * (1.0 - metallic)
 
     ior = scalar(ior).clamp_min(1e-5)
@@ -167,28 +217,46 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
         return tinted + (1.0 - tinted) * s
 
     has_spec = eta != 1.0
-    spec = ggx_reflection(lobe_view, lobe_light, ax, ay, blend_fresnel)
+    spec = blend_fresnel(cos_hv) * dg
     total = total + torch.where(has_spec, weight * spec, torch.zeros_like(spec))
     z = torch.sqrt(((eta - 1.0) / (eta + 1.0)).abs())
     s = lookup(s_table, z, mu, torch.sqrt(torch.sqrt(ax * ay)))
     weight = torch.where(has_spec, _layering(weight * (tinted + (1.0 - tinted) * s), weight), weight)
 
-    return total + base * weight * light[..., 2:3].clamp_min(0.0) / math.pi
+    out = total + base * weight * light[..., 2:3].clamp_min(0.0) / math.pi
+    shape = torch.broadcast_shapes(view.shape, light.shape, out.shape)
+    return out if out.shape == shape else out.expand(shape).clone()
+
+
+def schlick_fresnel_of_view(view: torch.Tensor) -> torch.Tensor:
+    """(..., 1) Schlick's Fresnel of the coat at the view's cosine (F0 SCHLICK_COAT_F0)."""
+    return ref.SCHLICK_COAT_F0 + (1.0 - ref.SCHLICK_COAT_F0) * (1.0 - view[..., 2:3].abs()).clamp(0.0, 1.0) ** 5
+
+
+def schlick_coat_lobe(view: torch.Tensor, light: torch.Tensor, coat_roughness) -> torch.Tensor:
+    """(..., 3) the Schlick coat's GGX lobe (f cos) at full weight."""
+    t = lambda x: _as(x, view)  # noqa: E731
+    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
+    a = scalar(coat_roughness).clamp(0.0, 1.0) ** 2
+    f0, white = t([ref.SCHLICK_COAT_F0] * 3), t([1.0] * 3)
+    return ggx_reflection(view, light, a, a, lambda c: fresnel_f82_tint(c, f0, white))
+
+
+def schlick_coat_mix(base: torch.Tensor, lobe: torch.Tensor, fresnel: torch.Tensor, coat_weight) -> torch.Tensor:
+    """The Schlick-coat model of its parts: base (the BSDF with its own coat off) dimmed by
+    1 - w F(view), plus w times the lobe."""
+    w = _as(coat_weight, base)
+    w = (w[..., None] if w.ndim else w).clamp(0.0, 1.0)
+    return base * (1.0 - w * fresnel) + w * lobe
 
 
 def evaluate_schlick_coat(view: torch.Tensor, light: torch.Tensor, base_color, coat_weight=0.0, coat_roughness=0.03,
                           **inputs) -> torch.Tensor:
     """The Schlick-coat model (tvbtf.shading.principled.evaluate_schlick_coat): `evaluate` with
     its coat off, dimmed by 1 - w F(view), plus w times a GGX lobe of Schlick's Fresnel."""
-    t = lambda x: _as(x, view)  # noqa: E731
-    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
-    w = scalar(coat_weight).clamp(0.0, 1.0)
-    a = scalar(coat_roughness).clamp(0.0, 1.0) ** 2
-    f0, white = t([ref.SCHLICK_COAT_F0] * 3), t([1.0] * 3)
-    lobe = ggx_reflection(view, light, a, a, lambda c: fresnel_f82_tint(c, f0, white))
     base = evaluate(view, light, base_color, coat_weight=0.0, **inputs)
-    fresnel = ref.SCHLICK_COAT_F0 + (1.0 - ref.SCHLICK_COAT_F0) * (1.0 - view[..., 2:3].abs()).clamp(0.0, 1.0) ** 5
-    return base * (1.0 - w * fresnel) + w * lobe
+    return schlick_coat_mix(base, schlick_coat_lobe(view, light, coat_roughness), schlick_fresnel_of_view(view),
+                            coat_weight)
 
 
 MODELS = {ref.ANALYTIC_MODEL: evaluate, ref.SCHLICK_COAT_MODEL: evaluate_schlick_coat}
