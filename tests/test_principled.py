@@ -108,6 +108,41 @@ def test_the_torch_version_computes_the_same(model):
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("model", list(MODELS))
+def test_the_fits_texels_by_columns_evaluation_and_jacobian_are_the_models(model):
+    """What the fit evaluates: texels' inputs (B, 1) against columns' directions (1, C), where
+    table lookups interpolate the per-texel axes first and the layers' weight stays per texel.
+    The values equal the numpy model's at every (texel, column), and the Jacobian the fit takes
+    from the model's parts (the Schlick coat's: base and lobe, the coat weight's column exact)
+    equals finite differences of the whole model."""
+    import torch
+
+    from tvbtf.shading import fit
+
+    rng = np.random.default_rng(8)
+    texels, columns = 12, 150
+    views = spherical_to_vectors(rng.uniform(0, 80, columns), rng.uniform(0, 360, columns))
+    lights = spherical_to_vectors(rng.uniform(0, 80, columns), rng.uniform(0, 360, columns))
+    raw = torch.from_numpy(rng.normal(0.0, 1.5, (texels, 10)))
+    v_t, l_t = torch.from_numpy(views), torch.from_numpy(lights)
+    got = fit.model(raw, v_t, l_t, model).numpy()
+    p = {k: x.numpy() for k, x in fit._inputs(raw).items()}
+    inputs = Principled(base_color=p["base_color"][:, None], **{k: x[:, None] for k, x in p.items() if k != "base_color"})
+    np.testing.assert_allclose(got, np.pi * MODELS[model](inputs, views[None], lights[None]), rtol=1e-9, atol=1e-12)
+
+    parts = fit._model_of(model, v_t, l_t)
+    whole = fit._Model(model, v_t, l_t)
+    data = torch.from_numpy(got * rng.uniform(0.5, 2.0, got.shape))
+    eps = torch.full((texels, 1, 1), 1e-3, dtype=torch.float64)
+    args = (fit._log_data(data, eps), torch.ones_like(data), eps)
+    r, jac = fit._jacobian(parts, raw, parts.parts(raw), *args)
+    r_whole, jac_whole = fit._jacobian(whole, raw, whole.parts(raw), *args)
+    np.testing.assert_allclose(r.numpy(), r_whole.numpy(), rtol=0, atol=1e-12)
+    # finite differences of step 1e-6 against them or an exact column: agree to about 1e-6 of the column's scale
+    scale = jac_whole.abs().amax(dim=(0, 1, 2), keepdim=True).clamp_min(1e-12)
+    assert ((jac - jac_whole).abs() / scale).max().item() < 1e-5
+
+
 def test_the_schlick_coat_is_the_base_dimmed_by_the_view_plus_a_schlick_lobe():
     """evaluate_schlick_coat against its definition: Schlick's Fresnel written out here (the
     model's lobe takes it from the F82-tint Fresnel with a white tint), the dimming by the
