@@ -6,8 +6,8 @@ the same so the ratio compares work, not cores). Two PCAs:
 - `pca_dense`: tvbtf.compression.compress.factorize_dense of the three channels, what
   `tvbtf synth` runs;
 - `pca_stage`: tvbtf.compression.pca.run_pca of each channel's centred matrix by row blocks,
-  with the method `tvbtf compress` picks for that shape (subspace iteration on the full dome,
-  the Gram matrix on a small one).
+  with the method `tvbtf compress` picks for that shape (tvbtf.compression.pca.choose_method:
+  subspace iteration for every case here, the tiny dome's 625 columns included).
 
 Cases: a material model's BTF at one aged step on the full 151-direction dome (the fit sees its
 2,000 columns, the PCAs all 22,801) and on the 25-camera tiny dome (the demo's: all 625 columns

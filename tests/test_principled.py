@@ -215,3 +215,34 @@ def test_the_fit_ignores_unmeasured_columns():
     assert fit.rel_rmse.max() < 1e-3, fit.rel_rmse  # over the measured columns
     refit = Principled(**{k: (x[:, None] if x.ndim == 1 else x[:, None, :]) for k, x in fit.params.items()})
     np.testing.assert_allclose(np.pi * evaluate(refit, v[None], l[None]), values, rtol=0.02, atol=1e-4)
+
+
+def test_the_schlick_coat_fit_recovers_texels_of_its_own_model():
+    """The Schlick-coat model's fit (its Jacobian from the base and the lobe, the coat
+    weight's column exact) finds texels made by that model: coated dielectrics of different
+    coat weights and roughnesses, and a bare one, from 300 tiny-dome pairs."""
+    import torch
+
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.format.schema import SCHLICK_COAT_MODEL
+    from tvbtf.shading import principled_torch
+    from tvbtf.shading.fit import fit_principled
+
+    d = dome_subset("tiny")
+    rng = np.random.default_rng(12)
+    cols = rng.choice(len(d) ** 2, 300, replace=False)
+    v, l = d.vectors[cols // len(d)], d.vectors[cols % len(d)]
+    coat_weight, coat_roughness = np.array([0.9, 0.5, 0.0]), np.array([0.25, 0.45, 0.3])
+    truth = dict(base_color=np.array([[0.5, 0.2, 0.1], [0.1, 0.3, 0.5], [0.4, 0.4, 0.3]])[:, None, :],
+                 roughness=np.array([0.5, 0.7, 0.35])[:, None], coat_weight=coat_weight[:, None],
+                 coat_roughness=coat_roughness[:, None])
+    values = np.pi * principled_torch.evaluate_schlick_coat(
+        torch.from_numpy(v)[None], torch.from_numpy(l)[None],
+        **{k: torch.from_numpy(x) for k, x in truth.items()}).numpy()
+    fit = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL)
+    # measured 3e-10 to 5e-9 relative RMSE and every input to 1e-4 (the model is the data's);
+    # a texel in another basin is percents off
+    assert fit.rel_rmse.max() < 1e-6, fit.rel_rmse
+    np.testing.assert_allclose(fit.params["coat_weight"], coat_weight, atol=1e-3)
+    np.testing.assert_allclose(fit.params["coat_roughness"][:2], coat_roughness[:2], atol=1e-3)
+    np.testing.assert_allclose(fit.params["roughness"], truth["roughness"][:, 0], atol=1e-3)

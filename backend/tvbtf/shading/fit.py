@@ -148,6 +148,10 @@ class _Model:
     def values(self, raw, parts):
         return parts[0]
 
+    def derivative(self, raw, parts, k):
+        """d values / d raw[k], for a column `columns` gives as None (none here)."""
+        raise NotImplementedError(f"no exact column {k} in {type(self).__name__}")
+
     def columns(self, raw, parts, step):
         """[(parameters, values)]: the model's values with each group of parameters moved by
         step (a group's parameters move together when each moves a channel of its own), or
@@ -278,15 +282,6 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, 
         diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp_min(1e-9)
         a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
         step = torch.linalg.solve(a, -jtr[..., None])[..., 0]
-        # what the step gains on the residuals' linear model: where it is under CONVERGED of the
-        # error, no step from here gains more, and a texel at its minimum stops here instead of
-        # raising its damping (DAMPING_MAX) through a dozen rejected trials
-        predicted = -(2.0 * (step * jtr).sum(1) + (step[:, None, :] @ jtj @ step[..., None])[:, 0, 0])
-        flat = predicted < CONVERGED * cost[active]
-        if flat.any():
-            active, step, jtj, jtr = active[~flat], step[~flat], jtj[~flat], jtr[~flat]
-            if len(active) == 0:
-                break
         trial = raw[active] + step
         trial_parts = m.parts(trial)
         r_trial = weight[active].sqrt() * (torch.log(m.values(trial, trial_parts) + eps[active]) - log_data[active])

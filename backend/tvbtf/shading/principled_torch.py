@@ -140,9 +140,9 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
     """f * cos(theta_light), (..., 3); scalar inputs (...,) or floats, colours (..., 3) or
     floats. Lobes are always evaluated (no weight cutoff): a zero weight gives zero. A coat_weight
     of the number 0 (not a tensor) skips the coat, which then adds nothing and dims nothing: the
-    Schlick-coat model's base, evaluated at every step of a fit."""
+    Schlick-coat model's base, evaluated at every step of a fit. The result then does not
+    depend on the coat's other inputs (torch.autograd.grad of them needs allow_unused=True)."""
     t = lambda x: _as(x, view)  # noqa: E731
-    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
     e_table, eavg_table, s_table = tables(view.device, view.dtype)
     mu = view[..., 2:3].clamp(0.0, 1.0)
     base = t(base_color).clamp_min(0.0)
