@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_limits
 
-from ..format.schema import ANALYTIC_MODEL
+from ..format.schema import ANALYTIC_MODEL, SCHLICK_COAT_MODEL
 from . import principled_torch
 
 FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotropic", "anisotropic_rotation",
@@ -80,19 +80,17 @@ def _inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
             "coat_roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 9])}
 
 
+def _texel_inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
+    """_inputs of raw (B, 10) shaped to broadcast against columns' directions (1, C, 3): colours
+    (B, 1, 3), the others (B, 1)."""
+    return {k: x[:, None, :] if k == "base_color" else x[:, None] for k, x in _inputs(raw).items()}
+
+
 def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor,
           analytic_model: str = ANALYTIC_MODEL) -> torch.Tensor:
     """Reflectance factors (B, C, 3) of raw parameters (B, 10) at the columns' views and
     lights (C, 3), of one of schema.ANALYTIC_MODELS."""
-    p = _inputs(raw)
-    colour = lambda x: x[:, None, :]  # noqa: E731
-    scalar = lambda x: x[:, None]  # noqa: E731
-    return math.pi * principled_torch.MODELS[analytic_model](
-        views[None], lights[None], base_color=colour(p["base_color"]),
-        metallic=scalar(p["metallic"]), roughness=scalar(p["roughness"]),
-        specular_ior_level=scalar(p["specular_ior_level"]), anisotropic=scalar(p["anisotropic"]),
-        anisotropic_rotation=scalar(p["anisotropic_rotation"]), coat_weight=scalar(p["coat_weight"]),
-        coat_roughness=scalar(p["coat_roughness"]))
+    return math.pi * principled_torch.MODELS[analytic_model](views[None], lights[None], **_texel_inputs(raw))
 
 
 def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
@@ -118,10 +116,15 @@ def _log_data(data, eps):
     return torch.log(data.clamp_min(0.0) + eps)
 
 
+def _log_errors(values, log_data, weight, eps):
+    """(B, C, 3): the weighted log errors of model values, whose squares' mean is the loss;
+    log_data is _log_data(data, eps), 0-weighted where not measured."""
+    return weight.sqrt() * (torch.log(values + eps) - log_data)
+
+
 def _residuals(raw, log_data, weight, eps, views, lights, analytic_model):
-    """(B, C, 3): the weighted log errors, whose squares' mean is the loss; log_data is
-    _log_data(data, eps), 0-weighted where not measured."""
-    return weight.sqrt() * (torch.log(model(raw, views, lights, analytic_model) + eps) - log_data)
+    """_log_errors of raw parameters' model values."""
+    return _log_errors(model(raw, views, lights, analytic_model), log_data, weight, eps)
 
 
 def _cost(raw, log_data, weight, eps, views, lights, analytic_model):
@@ -133,6 +136,13 @@ PRUNE_AFTER = 10  # iterations from every start before each texel keeps its best
 START_COLUMNS = 200  # about as many columns (every k-th of the sorted ones) tell the starts apart (rust and car paint
 # seed 5, processed rust seed 0 and the simulator's GGX: 100 chose a worse basin on the GGX, 400 cost 2-3x)
 FD_STEP = 1e-6  # of the unconstrained parameters (float64): derivative error ~1e-6 relative
+
+
+def _moved(raw, group, step):
+    """A copy of raw with the parameters of group moved by step in every texel."""
+    moved = raw.clone()
+    moved[:, list(group)] += step
+    return moved
 
 
 class _Model:
@@ -156,12 +166,8 @@ class _Model:
         """[(parameters, values)]: the model's values with each group of parameters moved by
         step (a group's parameters move together when each moves a channel of its own), or
         (parameters, None) where a column is given exactly by `derivative`."""
-        out = []
-        for group in ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1])):
-            moved = raw.clone()
-            moved[:, list(group)] += step
-            out.append((group, self.values(moved, self.parts(moved))))
-        return out
+        groups = ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1]))
+        return [(g, self.values(moved, self.parts(moved))) for g in groups for moved in [_moved(raw, g, step)]]
 
 
 class _SchlickModel(_Model):
@@ -177,50 +183,38 @@ class _SchlickModel(_Model):
         self.fresnel = principled_torch.schlick_fresnel_of_view(views)[None]  # (1, C, 1)
 
     def _base(self, raw):
-        p = _inputs(raw)
-        colour = lambda x: x[:, None, :]  # noqa: E731
-        scalar = lambda x: x[:, None]  # noqa: E731
-        return math.pi * principled_torch.evaluate(
-            self.views[None], self.lights[None], base_color=colour(p["base_color"]), metallic=scalar(p["metallic"]),
-            roughness=scalar(p["roughness"]), specular_ior_level=scalar(p["specular_ior_level"]),
-            anisotropic=scalar(p["anisotropic"]), anisotropic_rotation=scalar(p["anisotropic_rotation"]),
-            coat_weight=0.0)
+        p = _texel_inputs(raw)
+        del p["coat_roughness"]
+        p["coat_weight"] = 0.0  # the number: evaluate skips its own coat
+        return math.pi * principled_torch.evaluate(self.views[None], self.lights[None], **p)
 
     def _lobe(self, raw):
-        rough = ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(raw[:, self.COAT_ROUGHNESS])
-        return math.pi * principled_torch.schlick_coat_lobe(self.views[None], self.lights[None], rough[:, None])
+        rough = _texel_inputs(raw)["coat_roughness"]
+        return math.pi * principled_torch.schlick_coat_lobe(self.views[None], self.lights[None], rough)
 
     def parts(self, raw):
         return self._base(raw), self._lobe(raw)
 
     def values(self, raw, parts):
-        base, lobe = parts
-        w = torch.sigmoid(raw[:, self.COAT_WEIGHT])[:, None, None]
-        return base * (1.0 - w * self.fresnel) + w * lobe
+        return principled_torch.schlick_coat_mix(*parts, self.fresnel, _texel_inputs(raw)["coat_weight"])
 
     def columns(self, raw, parts, step):
         base, lobe = parts
-        out = []
-        for group in ((0, 1, 2), (3,), (4,), (5,), (6,), (7,)):
-            moved = raw.clone()
-            moved[:, list(group)] += step
-            out.append((group, self.values(raw, (self._base(moved), lobe))))
-        moved = raw.clone()
-        moved[:, self.COAT_ROUGHNESS] += step
-        out.append(((self.COAT_ROUGHNESS,), self.values(raw, (base, self._lobe(moved)))))
+        out = [(g, self.values(raw, (self._base(_moved(raw, g, step)), lobe)))
+               for g in ((0, 1, 2), (3,), (4,), (5,), (6,), (7,))]
+        rough = (self.COAT_ROUGHNESS,)
+        out.append((rough, self.values(raw, (base, self._lobe(_moved(raw, rough, step))))))
         out.append(((self.COAT_WEIGHT,), None))
         return out
 
     def derivative(self, raw, parts, k):
         """d values / d raw[k] where `columns` gives None: the coat weight's, exact."""
         base, lobe = parts
-        w = torch.sigmoid(raw[:, self.COAT_WEIGHT])[:, None, None]
+        w = _texel_inputs(raw)["coat_weight"][..., None]  # sigmoid of raw: its derivative w (1 - w)
         return (lobe - base * self.fresnel) * w * (1.0 - w)
 
 
 def _model_of(analytic_model, views, lights) -> _Model:
-    from ..format.schema import SCHLICK_COAT_MODEL
-
     return (_SchlickModel if analytic_model == SCHLICK_COAT_MODEL else _Model)(analytic_model, views, lights)
 
 
@@ -234,7 +228,7 @@ def _jacobian(m: _Model, raw, parts, log_data, weight, eps):
     sw = weight.sqrt()
     values = m.values(raw, parts)
     log_model = torch.log(values + eps)
-    r = sw * (log_model - log_data)
+    r = sw * (log_model - log_data)  # _log_errors, its log kept for the differences
     jac = torch.zeros(*r.shape, raw.shape[1], dtype=r.dtype, device=r.device)
     for group, moved in m.columns(raw, parts, FD_STEP):
         if moved is None:
@@ -281,11 +275,10 @@ def _levenberg_marquardt(raw, log_data, weight, eps, views, lights, iterations, 
         jtr = (j.transpose(1, 2) @ res[..., None])[..., 0]
         diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp_min(1e-9)
         a = jtj + damping[active, None, None] * (diag[:, :, None] * eye + 1e-6 * eye)
-        step = torch.linalg.solve(a, -jtr[..., None])[..., 0]
-        trial = raw[active] + step
+        trial = raw[active] + torch.linalg.solve(a, -jtr[..., None])[..., 0]
         trial_parts = m.parts(trial)
-        r_trial = weight[active].sqrt() * (torch.log(m.values(trial, trial_parts) + eps[active]) - log_data[active])
-        cost_new = r_trial.pow(2).flatten(1).sum(1)
+        cost_new = _log_errors(m.values(trial, trial_parts), log_data[active], weight[active],
+                               eps[active]).pow(2).flatten(1).sum(1)
         better = torch.isfinite(cost_new) & (cost_new < cost[active])
         gain = torch.where(better, (cost[active] - cost_new) / cost[active].clamp_min(1e-300), torch.zeros_like(cost_new))
         damping[active] = torch.where(better, damping[active] / 3.0, damping[active] * 4.0).clamp(1e-7, DAMPING_MAX)

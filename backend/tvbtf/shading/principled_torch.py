@@ -30,10 +30,10 @@ def lookup(table: torch.Tensor, *coords: torch.Tensor) -> torch.Tensor:
     """Node-centred multilinear interpolation (Cycles' lookup_table_read), coords outermost
     first, each in [0, 1] and broadcasting to one shape; differentiable in the coords.
 
-    Multilinear interpolation is separable, so the table is interpolated one axis at a time,
-    the axes of the fewest coordinates first: a per-texel coordinate (roughness, IOR) then
-    reduces the table per texel before the per-column one (the view's cosine) is read, instead
-    of reading 2^axes corners at every (texel, column). The order read is the one of least work."""
+    Multilinear interpolation is separable, so the table is interpolated one axis at a time, in
+    the order that reads the fewest values (_lookup_work): per-texel coordinates (roughness,
+    IOR) then reduce the table per texel before the per-column one (the view's cosine) is read,
+    instead of reading 2^axes corners at every (texel, column)."""
     coords = [torch.as_tensor(c, dtype=table.dtype, device=table.device) for c in coords]
     nd = max(c.ndim for c in coords)
     coords = [c.reshape((1,) * (nd - c.ndim) + tuple(c.shape)) for c in coords]
@@ -134,6 +134,12 @@ def _as(x, like):
     return torch.as_tensor(x, dtype=like.dtype, device=like.device)
 
 
+def _scalar(x, like):
+    """A scalar input as a tensor like `like`, given a last axis of 1 against the colours'."""
+    x = _as(x, like)
+    return x[..., None] if x.ndim else x
+
+
 def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, roughness=0.5, ior=1.5,
              specular_ior_level=0.5, specular_tint=1.0, anisotropic=0.0, anisotropic_rotation=0.0,
              coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5, coat_tint=1.0) -> torch.Tensor:
@@ -162,7 +168,7 @@ def _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness
                      e_table, eavg_table, s_table):
     """The Principled BSDF's own coat: its lobe added to total, the weight left for the layers under it."""
     t = lambda x: _as(x, view)  # noqa: E731
-    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
+    scalar = lambda x: _scalar(x, view)  # noqa: E731
     coat_w = scalar(coat_weight).clamp_min(0.0)
     coat_ior = scalar(coat_ior).clamp_min(1.0)
     coat_rough = scalar(coat_roughness).clamp(0.0, 1.0)
@@ -189,7 +195,7 @@ def _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior,
                  anisotropic, anisotropic_rotation, s_table):
     """Metal, dielectric specular and diffuse under the coat's weight, added to total."""
     t = lambda x: _as(x, view)  # noqa: E731
-    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
+    scalar = lambda x: _scalar(x, view)  # noqa: E731
     alpha = scalar(roughness).clamp(0.0, 1.0) ** 2
     aniso = scalar(anisotropic).clamp(0.0, 1.0)
     aspect = torch.sqrt(1.0 - 0.9 * aniso)
@@ -236,7 +242,7 @@ def schlick_fresnel_of_view(view: torch.Tensor) -> torch.Tensor:
 def schlick_coat_lobe(view: torch.Tensor, light: torch.Tensor, coat_roughness) -> torch.Tensor:
     """(..., 3) the Schlick coat's GGX lobe (f cos) at full weight."""
     t = lambda x: _as(x, view)  # noqa: E731
-    scalar = lambda x: t(x)[..., None] if t(x).ndim else t(x)  # noqa: E731
+    scalar = lambda x: _scalar(x, view)  # noqa: E731
     a = scalar(coat_roughness).clamp(0.0, 1.0) ** 2
     f0, white = t([ref.SCHLICK_COAT_F0] * 3), t([1.0] * 3)
     return ggx_reflection(view, light, a, a, lambda c: fresnel_f82_tint(c, f0, white))
