@@ -59,13 +59,21 @@ class Principled:
     coat_roughness: np.ndarray | float = 0.03
     coat_ior: np.ndarray | float = 1.5
     coat_tint: np.ndarray | float = 1.0
+    # the Normal input, (..., 3) unit vectors in the surface's frame (a normal map's normal);
+    # None: the surface's own. Coat Normal stays the surface's.
+    normal: np.ndarray | None = None
 
     COLOURS = ("base_color", "specular_tint", "coat_tint")
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every input as float64, colours (..., 3), scalars (..., 1), so all broadcast."""
+        """Every input as float64, colours and the normal (..., 3), scalars (..., 1), so all
+        broadcast; no "normal" when it is the surface's own."""
         out = {}
         for f in fields(self):
+            if f.name == "normal":
+                if self.normal is not None:
+                    out["normal"] = np.asarray(self.normal, np.float64)
+                continue
             v = np.asarray(getattr(self, f.name), np.float64)
             if f.name in self.COLOURS:
                 out[f.name] = np.broadcast_to(v[..., None], v.shape + (3,)) if v.ndim == 0 else v
@@ -278,6 +286,69 @@ def _rotate_about_normal(v, angle):
                           axis=-1)
 
 
+# ----------------------------------------------------------------------------- a normal map
+# With a Normal input N other than the surface's normal Ng (+z), Cycles (closure/bsdf_util.h,
+# closure/bsdf.h, svm/closure.h):
+# - evaluates the glossy lobes about N raised toward Ng just enough that the view's mirror
+#   direction stays min(0.9 cos view, 0.01) above the surface (ensure_valid_specular_reflection),
+#   with the tangent made orthogonal to that normal;
+# - evaluates the diffuse about N itself, times Conty Estevez et al.'s bump shadowing: GGX's
+#   Smith G1 toward the light over the surface's normal, of alpha^2 = tan^2(angle(N, Ng)) / 8;
+# - gives nothing where the light is on the other side of N than of Ng.
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+
+
+def valid_specular_normal(view: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """(..., 3) the normal Cycles' glossy lobes use for a Normal input `normal` seen from
+    `view` (unit vectors in the surface's frame, the view above it)."""
+    view, normal = np.broadcast_arrays(np.asarray(view, np.float64), np.asarray(normal, np.float64))
+    iz = view[..., 2:3]
+    mirror_z = 2.0 * np.sum(normal * view, -1, keepdims=True) * normal[..., 2:3] - iz
+    threshold = np.minimum(0.9 * iz, 0.01)
+    side = normal * np.array([1.0, 1.0, 0.0])
+    side_len = np.linalg.norm(side, axis=-1, keepdims=True)
+    x_axis = np.where(side_len > 1e-12, side / np.maximum(side_len, 1e-300), normal)
+    ix = np.sum(view * x_axis, -1, keepdims=True)
+    a = ix * ix + iz * iz
+    b = 2.0 * (a + iz * threshold)
+    c = (threshold + iz) ** 2
+    root = np.sqrt(np.maximum(b * b - 4.0 * a * c, 0.0))
+    nz2 = 0.25 * np.where(ix < 0, b + root, b - root) / np.maximum(a, 1e-300)
+    raised = np.sqrt(np.maximum(1.0 - nz2, 0.0)) * x_axis + np.sqrt(np.maximum(nz2, 0.0)) * np.array([0.0, 0.0, 1.0])
+    return np.where(mirror_z >= threshold, normal, raised)
+
+
+def bump_shadowing(normal: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """(..., 1) the diffuse's bump shadowing toward `light` for a Normal input `normal`."""
+    cos_d = np.clip(np.abs(normal[..., 2:3]), 0.0, 1.0)
+    alpha2 = np.clip(0.125 * (1.0 - cos_d * cos_d) / np.maximum(cos_d * cos_d, 1e-300), 0.0, 1.0)
+    cos_i = np.abs(light[..., 2:3])
+    tan2_i = (1.0 - cos_i * cos_i) / np.maximum(cos_i * cos_i, 1e-12)
+    g = 2.0 / (1.0 + np.sqrt(1.0 + alpha2 * tan2_i))
+    return np.where((cos_d >= 1.0) | (cos_i >= 1.0), 1.0, np.where(cos_i < 1e-6, 0.0, g))
+
+
+def in_frame(d: np.ndarray, normal: np.ndarray, tangent: np.ndarray | None = None) -> np.ndarray:
+    """Directions d (..., 3) of the surface's frame in the frame about `normal` whose x axis is
+    `tangent` (default the surface's, +x) made orthogonal to it, as Cycles makes a closure's."""
+    tangent = np.array([1.0, 0.0, 0.0]) if tangent is None else tangent
+    x_axis = _unit(tangent - normal * np.sum(normal * tangent, -1, keepdims=True))
+    y_axis = np.cross(normal, x_axis)
+    return np.stack([np.sum(d * x_axis, -1), np.sum(d * y_axis, -1), np.sum(d * normal, -1)], -1)
+
+
+def turned_tangent(normal: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """The surface's tangent (+x) turned by `angle` (..., 1) about `normal` (Rodrigues, as
+    Cycles turns the Principled BSDF's tangent about its Normal input before the lobes make it
+    orthogonal to theirs)."""
+    x = np.array([1.0, 0.0, 0.0])
+    c, s = np.cos(angle), np.sin(angle)
+    return x * c + np.cross(normal, np.broadcast_to(x, normal.shape)) * s + normal * normal[..., 0:1] * (1.0 - c)
+
+
 def evaluate(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndarray:
     """f(view, light) * cos(theta_light), (..., 3), for unit directions (..., 3) in the shading
     frame (x the tangent, z the normal)."""
@@ -286,6 +357,7 @@ def evaluate(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndar
     light = np.asarray(light, np.float64)
     shape = np.broadcast_shapes(view.shape[:-1], light.shape[:-1], *(a.shape[:-1] for a in p.values()))
     view, light = np.broadcast_to(view, shape + (3,)), np.broadcast_to(light, shape + (3,))
+    normal = p.pop("normal", None)
     mu = np.clip(view[..., 2:3], 0.0, 1.0)
     base = np.maximum(p["base_color"], 0.0)
     weight = np.ones(shape + (3,))
@@ -315,9 +387,19 @@ def evaluate(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndar
         weight = np.where((coat_w > WEIGHT_CUTOFF) & np.any(tint != 1.0, axis=-1, keepdims=True),
                           weight * absorbed, weight)
 
+    diffuse_cos = np.maximum(light[..., 2:3], 0.0)
+    if normal is not None:  # the layers below the coat about the Normal input (see above)
+        normal = np.broadcast_to(_unit(normal), shape + (3,))
+        glossy = valid_specular_normal(view, normal)
+        same_side = (light[..., 2:3] * normal[..., 2:3] * np.sum(normal * light, -1, keepdims=True)) >= 0.0
+        diffuse_cos = np.where(same_side, np.maximum(np.sum(normal * light, -1, keepdims=True), 0.0)
+                               * bump_shadowing(normal, light), 0.0)
+        tangent = turned_tangent(normal, p["anisotropic_rotation"] * 2.0 * np.pi)
+        view, light = in_frame(view, glossy, tangent), in_frame(light, glossy, tangent)  # GGX: 0 below `glossy`
+        mu = np.clip(view[..., 2:3], 0.0, 1.0)
     ax, ay = _alphas(p)
     rotation = p["anisotropic_rotation"] * 2.0 * np.pi
-    turned = np.any(p["anisotropic"] > 0.0) and np.any(rotation != 0.0)
+    turned = normal is None and np.any(p["anisotropic"] > 0.0) and np.any(rotation != 0.0)
     lobe_view = _rotate_about_normal(view, rotation) if turned else view
     lobe_light = _rotate_about_normal(light, rotation) if turned else light
 
@@ -351,7 +433,7 @@ def evaluate(params: Principled, view: np.ndarray, light: np.ndarray) -> np.ndar
         weight = np.where(has_spec, _max_channel_layering(lobe_w * (tinted_f0 + (1.0 - tinted_f0) * s), weight),
                           weight)
 
-    total += base * weight * np.maximum(light[..., 2:3], 0.0) / np.pi
+    total += base * weight * diffuse_cos / np.pi
     return total
 
 
