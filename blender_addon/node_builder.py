@@ -266,8 +266,9 @@ def _warp_weight(g: Graph, image, layout, u, v, band_y, t, warped, sharpness):
     return g.math("MULTIPLY_ADD", warped, g.math("SUBTRACT", ramp, t), t)
 
 
-def _principled(g: Graph, T, N, inputs: dict, constants=()):
-    """A Principled BSDF in the configuration the layer is fitted in (docs/principled.md)."""
+def _principled(g: Graph, T, N, inputs: dict, constants=(), coat_normal=None):
+    """A Principled BSDF in the configuration the layer is fitted in (docs/principled.md): N its
+    Normal, coat_normal its Coat Normal (default N)."""
     bsdf = g.node("ShaderNodeBsdfPrincipled", distribution="GGX")
     for socket, value in (("IOR", 1.5), ("Coat IOR", 1.5), ("Diffuse Roughness", 0.0), ("Alpha", 1.0),
                           ("Subsurface Weight", 0.0), ("Transmission Weight", 0.0), ("Sheen Weight", 0.0),
@@ -276,9 +277,22 @@ def _principled(g: Graph, T, N, inputs: dict, constants=()):
         bsdf.inputs[socket].default_value = value
     for socket in ("Specular Tint", "Coat Tint"):
         bsdf.inputs[socket].default_value = (1.0, 1.0, 1.0, 1.0)
-    for socket, src in (*inputs.items(), ("Tangent", T), ("Normal", N), ("Coat Normal", N)):
+    for socket, src in (*inputs.items(), ("Tangent", T), ("Normal", N), ("Coat Normal", N if coat_normal is None else coat_normal)):
         g.link(src, bsdf.inputs[socket])
     return bsdf.outputs[0]
+
+
+def _mapped_normal(g: Graph, T, N, normal_x, normal_y):
+    """The normal map's normal in world space: (2 x - 1) T + (2 y - 1) B + n_z N, B = N x T, n_z
+    the rest of a unit vector (schema.normal_from_channels; past the unit circle n_z is 0 and
+    the normalisation scales x and y onto it)."""
+    nx = g.math("MULTIPLY_ADD", normal_x, 2.0, -1.0)
+    ny = g.math("MULTIPLY_ADD", normal_y, 2.0, -1.0)
+    rest = g.math("SUBTRACT", 1.0, g.math("ADD", g.math("MULTIPLY", nx, nx), g.math("MULTIPLY", ny, ny)))
+    nz = g.math("SQRT", g.math("MAXIMUM", rest, 0.0))
+    B = g.vmath("CROSS_PRODUCT", N, T)
+    tilted = g.vmath("MULTIPLY_ADD", T, g.combine(nx, nx, nx), g.vmath("MULTIPLY", N, g.combine(nz, nz, nz)))
+    return g.normalize(g.vmath("MULTIPLY_ADD", B, g.combine(ny, ny, ny), tilted))
 
 
 def _schlick_lobe(g: Graph, T, N, roughness):
@@ -368,15 +382,19 @@ def _principled_layer(g: Graph, image, layout: dict, u, v, band_y, T, N, cos_vie
             x = g.math("ADD", tu, ax + 1.0)
             y = g.math("ADD", g.math("ADD", tv, ay + 1.0), band_y[k_step])
             texels.append(g.lookup(image, x, y, layout["size"], linear=True))
-        (base, metallic), (rest, rotation), (coat, _) = texels
+        (base, metallic), (rest, rotation), (coat, normal_y) = texels
         roughness, level, anisotropic = g.separate(rest)
-        coat_weight, coat_roughness, _ = g.separate(coat)
+        coat_weight, coat_roughness, normal_x = g.separate(coat)
+        # the normal map (when the package has one) tilts the layers below the coat
+        shading = _mapped_normal(g, T, N, normal_x, normal_y) if layout.get("analytic_normal_map") else N
         inputs = {"Base Color": base, "Metallic": metallic, "Roughness": roughness, "Specular IOR Level": level,
                   "Anisotropic": anisotropic, "Anisotropic Rotation": rotation}
         if not schlick:
-            bsdfs.append(_principled(g, T, N, {**inputs, "Coat Weight": coat_weight, "Coat Roughness": coat_roughness}))
+            bsdfs.append(_principled(g, T, shading, {**inputs, "Coat Weight": coat_weight,
+                                                     "Coat Roughness": coat_roughness}, coat_normal=N))
             continue
-        below = _scaled(g, _principled(g, T, N, inputs), g.math("SUBTRACT", 1.0, g.math("MULTIPLY", coat_weight, fresnel)))
+        below = _scaled(g, _principled(g, T, shading, inputs),
+                        g.math("SUBTRACT", 1.0, g.math("MULTIPLY", coat_weight, fresnel)))
         bsdfs.append(_add_shader(g, below, _scaled(g, _schlick_lobe(g, T, N, coat_roughness), coat_weight)))
     return bsdfs
 

@@ -21,7 +21,7 @@ from .tvbtf_format.errors import PackageError
 from .tvbtf_format.exr_float import read_data_window, write_rgba_float
 from .tvbtf_format.render_tables import build_atlas
 from .tvbtf_format.schema import (
-    ANALYTIC_CHANNELS, analytic_map_problem, component_stack_shape, packed_image_size, unpack_components,
+    analytic_map_problem, padded_analytic, component_stack_shape, packed_image_size, unpack_components,
     warp_map_problem,
 )
 
@@ -103,13 +103,15 @@ class LoadedPackage:
         return maps
 
     def analytic(self, step: int):
-        """(H, W, 10) Principled inputs of step `step` (format version 4, schema.ANALYTIC_CHANNELS)."""
+        """(H, W, 12) Principled inputs of step `step` (format version 4, schema.ANALYTIC_CHANNELS; a
+        package written before the normal map has the surface's normal)."""
         m = self.manifest
         ref = m.analytic[step].file
         where = f"{self.path}!{ref.path}"
+        channels = len(m.analytic_channels)
         image = _image_pixels(os.path.join(self.folder, *ref.path.split("/")), where,
-                              packed_image_size(m.height, m.width, len(ANALYTIC_CHANNELS)))
-        maps = unpack_components(image, m.height, len(ANALYTIC_CHANNELS))
+                              packed_image_size(m.height, m.width, channels))
+        maps = padded_analytic(unpack_components(image, m.height, channels))
         problem = analytic_map_problem(maps, (m.height, m.width))
         if problem:
             raise PackageError(where, problem)

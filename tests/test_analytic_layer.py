@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tvbtf.cli import main
-from tvbtf.common.directions import dome_subset
+from tvbtf.common.directions import dome_subset, spherical_to_vectors
 from tvbtf.format.errors import PackageError
 from tvbtf.format.schema import ANALYTIC_MODEL, ANALYTIC_MODELS, SCHLICK_COAT_MODEL
 from tvbtf.package.decode import Decoder
@@ -118,12 +118,12 @@ def test_the_layer_evaluated_between_measured_directions_is_the_bsdf(carpaint_la
     with open_package(path) as pkg:
         exact = Decoder(pkg).decode_image(view, light, ages[0])
         tab = Decoder(pkg, analytic="tabulated").decode_image(view, light, ages[0])
-        layer = tabulate(pkg.analytic(0).reshape(-1, 10), view[None], light[None],
+        layer = tabulate(pkg.analytic(0).reshape(-1, len(MAP_CHANNELS)), view[None], light[None],
                          pkg.analytic_model)[:, 0, 0].reshape(2, 2, 3)
         m = pkg.manifest
         dec = Decoder(pkg)
         idx, w = dec.angular_taps(view[None], light[None])
-        taps = tabulate(pkg.analytic(0).reshape(-1, 10), m.views.vectors, m.lights.vectors,
+        taps = tabulate(pkg.analytic(0).reshape(-1, len(MAP_CHANNELS)), m.views.vectors, m.lights.vectors,
                         pkg.analytic_model).reshape(4, -1, 3)
         layer_interp = np.einsum("t,ntc->nc", w[0], taps[:, idx[0]]).reshape(2, 2, 3)
     np.testing.assert_allclose(exact - tab, layer - layer_interp, atol=2e-5)
@@ -181,6 +181,33 @@ def test_export_btf_writes_the_whole_appearance(carpaint_layered, tmp_path, caps
     with open_package(back) as pkg:
         got = np.stack([pkg.factors(0, c).reconstruct() for c in range(3)])
     assert np.abs(got - btf).max() < 1e-5 * btf.max()
+
+
+def test_a_package_written_before_the_normal_map_reads_with_the_surfaces_normal(tmp_path):
+    """Format version 4 packages written before the normal map name ten channels; their maps
+    read back with the normal map's two at the surface's normal (0.5, 0.5), and the decoder
+    evaluates them as the layer without a Normal input."""
+    from tvbtf.format.schema import ANALYTIC_CHANNELS_FLAT
+
+    content = random_content(width=4, height=4, steps=(0.0, 10.0), components=2)
+    content.analytic = [_random_maps(np.random.default_rng(s), 4, 4) for s in range(2)]
+    path = write_package(tmp_path / "p", content)
+    doc = json.loads((path / "manifest.json").read_text())
+    doc["analytic"]["channels"] = list(ANALYTIC_CHANNELS_FLAT)
+    (path / "manifest.json").write_text(json.dumps(doc))
+    rng = np.random.default_rng(4)
+    uv = rng.uniform(0, 1, (50, 2))
+    view, light = spherical_to_vectors(rng.uniform(0, 70, 50), rng.uniform(0, 360, 50)), \
+        spherical_to_vectors(rng.uniform(0, 70, 50), rng.uniform(0, 360, 50))
+    with open_package(path) as pkg:
+        maps = pkg.analytic(0)
+        assert pkg.manifest.analytic_channels == ANALYTIC_CHANNELS_FLAT and maps.shape == (4, 4, 12)
+        np.testing.assert_allclose(maps[..., :10], content.analytic[0][..., :10], rtol=0, atol=0)
+        assert np.all(maps[..., 10:] == 0.5)
+        old = Decoder(pkg).decode(uv, view, light, 0.0)
+    content.analytic = [np.concatenate([m[..., :10], np.full((4, 4, 2), 0.5, np.float32)], -1) for m in content.analytic]
+    with open_package(write_package(tmp_path / "flat", content)) as pkg:
+        np.testing.assert_array_equal(Decoder(pkg).decode(uv, view, light, 0.0), old)
 
 
 @pytest.mark.parametrize("edit, words", [

@@ -75,11 +75,16 @@ def test_fidelity_lambert_and_decoder(engine):
         # issue's 1 % everywhere; cases whose sharpest lobe has alpha >= 0.04 measured at most
         # 1.0e-4 (both engines), so 1e-3 there; the coat of roughness 0.1 measured 1.6e-3, which
         # is Cycles' float32 arithmetic (a float32 GGX D alone is 1.1e-3 off the exact one)
+        # The three cases with a tilted Normal (a normal map's) are held per view: the view whose
+        # mirror direction Cycles raises is the dimmest, and dropping that correction (or the
+        # diffuse's bump shadowing) put single views 7-30 % off but the metal's whole case 0.06 %
+        # (measured 2026-12-24; with them at most 1.6e-3 per view, the coat of roughness 0.1's)
         principled = report["principled"]
-        assert len(principled["cases"]) == 8 and all(c["pixels"] > 5000 for c in principled["cases"])
+        assert len(principled["cases"]) == 11 and all(c["pixels"] > 5000 for c in principled["cases"])
         assert report["principled_rel_rmse"] < 0.01, principled
-        sharp = {"clear coat over paint"}
+        sharp = {"clear coat over paint", "coated plastic, tilted normal"}
         assert all(c["rel_rmse"] < 1e-3 for c in principled["cases"] if c["case"] not in sharp), principled
+        assert all(max(c["rel_rmse_per_view"]) < 0.01 for c in principled["cases"]), principled
     else:
         assert "principled" not in report
     if engine != "eevee":

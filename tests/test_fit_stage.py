@@ -100,7 +100,7 @@ def test_layered_package_from_matrices_is_as_right_as_the_btf_at_measured_direct
     for name, folder in (("layered", "residual"), ("btf", "matrices")):
         tvbtf_cli("compress", str(root / folder), str(tmp_path / f"{name}.tvbtf"), "--components", "8", check=True)
     with open_package(tmp_path / "layered.tvbtf") as pkg:
-        assert pkg.has_analytic and pkg.analytic(0).shape == (16, 16, 10)
+        assert pkg.has_analytic and pkg.analytic(0).shape == (16, 16, 12)
     figures = {}
     for name in ("layered", "btf"):
         out = tvbtf_cli("eval", str(tmp_path / f"{name}.tvbtf"), "--reference", str(footage), "--json", check=True)

@@ -86,8 +86,9 @@ def test_a_coat_of_index_one_is_no_coat_and_a_coat_dims_the_base():
     assert np.all(tinted[:, 2] < 0.6 * coated[:, 2])
 
 
+@pytest.mark.parametrize("normal_map", [False, True])
 @pytest.mark.parametrize("model", list(MODELS))
-def test_the_torch_version_computes_the_same(model):
+def test_the_torch_version_computes_the_same(model, normal_map):
     import torch
 
     from tvbtf.shading import principled_torch
@@ -102,14 +103,17 @@ def test_the_torch_version_computes_the_same(model):
                   anisotropic=rng.uniform(0.01, 1, n), anisotropic_rotation=rng.uniform(0, 1, n),
                   coat_weight=rng.uniform(0.01, 1, n), coat_roughness=rng.uniform(0.05, 1, n),
                   coat_ior=rng.uniform(1.1, 2.0, n), coat_tint=rng.uniform(0.5, 1, (n, 3)))
+    if normal_map:  # tilted by up to 50 degrees: the glossy lobes' raised normal and the bump shadowing happen
+        inputs["normal"] = spherical_to_vectors(rng.uniform(0, 50, n), rng.uniform(0, 360, n))
     want = MODELS[model](Principled(**inputs), v, l)
     got = principled_torch.MODELS[model](torch.from_numpy(v), torch.from_numpy(l),
                                          **{k: torch.from_numpy(x) for k, x in inputs.items()}).numpy()
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("parameters", [10, 12])  # 12: with a normal map
 @pytest.mark.parametrize("model", list(MODELS))
-def test_the_fits_texels_by_columns_evaluation_and_jacobian_are_the_models(model):
+def test_the_fits_texels_by_columns_evaluation_and_jacobian_are_the_models(model, parameters):
     """What the fit evaluates: texels' inputs (B, 1) against columns' directions (1, C), where
     table lookups interpolate the per-texel axes first and the layers' weight stays per texel.
     The values equal the numpy model's at every (texel, column), and the Jacobian the fit takes
@@ -123,11 +127,11 @@ def test_the_fits_texels_by_columns_evaluation_and_jacobian_are_the_models(model
     texels, columns = 12, 150
     views = spherical_to_vectors(rng.uniform(0, 80, columns), rng.uniform(0, 360, columns))
     lights = spherical_to_vectors(rng.uniform(0, 80, columns), rng.uniform(0, 360, columns))
-    raw = torch.from_numpy(rng.normal(0.0, 1.5, (texels, 10)))
+    raw = torch.from_numpy(rng.normal(0.0, 1.5, (texels, parameters)))
     v_t, l_t = torch.from_numpy(views), torch.from_numpy(lights)
     got = fit.model(raw, v_t, l_t, model).numpy()
     p = {k: x.numpy() for k, x in fit._inputs(raw).items()}
-    inputs = Principled(base_color=p["base_color"][:, None], **{k: x[:, None] for k, x in p.items() if k != "base_color"})
+    inputs = Principled(**{k: x[:, None] for k, x in p.items()})
     np.testing.assert_allclose(got, np.pi * MODELS[model](inputs, views[None], lights[None]), rtol=1e-9, atol=1e-12)
 
     parts = fit._model_of(model, v_t, l_t)
@@ -246,3 +250,34 @@ def test_the_schlick_coat_fit_recovers_texels_of_its_own_model():
     np.testing.assert_allclose(fit.params["coat_weight"], coat_weight, atol=1e-3)
     np.testing.assert_allclose(fit.params["coat_roughness"][:2], coat_roughness[:2], atol=1e-3)
     np.testing.assert_allclose(fit.params["roughness"], truth["roughness"][:, 0], atol=1e-3)
+
+
+def test_the_fit_recovers_a_normal_map_of_its_own_model():
+    """With a normal map the Schlick-coat fit finds texels made by that model with tilted
+    normals (a glossy metal tilted 12 degrees, a coated dielectric tilted 20, a rough
+    dielectric tilted 6) from 600 full-dome pairs, the normal to a fraction of a degree."""
+    import torch
+
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.format.schema import SCHLICK_COAT_MODEL
+    from tvbtf.shading import principled_torch
+    from tvbtf.shading.fit import fit_principled
+
+    d = dome_subset("full")
+    rng = np.random.default_rng(13)
+    cols = rng.choice(len(d) ** 2, 600, replace=False)
+    v, l = d.vectors[cols // len(d)], d.vectors[cols % len(d)]
+    normal = spherical_to_vectors(np.array([12.0, 20.0, 6.0]), np.array([40.0, 200.0, 300.0]))
+    truth = dict(base_color=np.array([[0.8, 0.6, 0.5], [0.1, 0.3, 0.5], [0.4, 0.4, 0.3]])[:, None, :],
+                 metallic=np.array([1.0, 0.0, 0.0])[:, None], roughness=np.array([0.35, 0.5, 0.7])[:, None],
+                 coat_weight=np.array([0.0, 0.8, 0.0])[:, None], coat_roughness=np.array([0.3, 0.25, 0.3])[:, None],
+                 normal=normal[:, None, :])
+    values = np.pi * principled_torch.evaluate_schlick_coat(
+        torch.from_numpy(v)[None], torch.from_numpy(l)[None],
+        **{k: torch.from_numpy(x) for k, x in truth.items()}).numpy()
+    fit = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL, normal_map=True)
+    assert fit.rel_rmse.max() < 1e-4, fit.rel_rmse
+    angle = np.degrees(np.arccos(np.clip(np.sum(fit.params["normal"] * normal, -1), -1, 1)))
+    assert angle.max() < 0.2, angle
+    flat = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL)  # without: the tilt is the fit's error
+    assert flat.rel_rmse.min() > 100 * fit.rel_rmse.max(), (flat.rel_rmse, fit.rel_rmse)

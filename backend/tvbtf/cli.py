@@ -243,6 +243,9 @@ def synth(
     coat: Optional[str] = typer.Option(None, help="With --analytic: the layer's coat, schlick (default: a lobe "
                                                   "with Schlick's Fresnel beside the Principled BSDF, car paint's "
                                                   "coat) or principled (the BSDF's own coat)."),
+    normal_map: bool = typer.Option(False, "--normal-map", help="With --analytic: fit the Principled BSDF's "
+                                                                "Normal too, a normal map per step (about 2x "
+                                                                "the fit's time; docs/principled.md)."),
     overwrite: bool = typer.Option(False, help="Replace an existing output."),
 ):
     """Build a package straight from a material model at the dome's directions (no footage).
@@ -278,7 +281,8 @@ def synth(
                                  total=len(ages))
         content = synth_content(model, ages, directions, directions, components,
                                 progress=lambda: progress.advance(task), analytic=analytic,
-                                fit_columns=fit_columns, device=device, report=fitted, coat=coat)
+                                fit_columns=fit_columns, device=device, report=fitted, coat=coat,
+                                normal_map=normal_map)
     write_package(out, content, overwrite=overwrite)
     for st in fitted:
         _console().print(f"  age {st['age']:g}: Principled fit on {st['fit_columns']} pairs, relative RMSE "
@@ -625,6 +629,8 @@ def fit(
     coat: Optional[str] = typer.Option(None, help="The layer's coat, schlick (default: a lobe "
                                                   "with Schlick's Fresnel beside the Principled BSDF, car paint's "
                                                   "coat) or principled (the BSDF's own coat)."),
+    normal_map: bool = typer.Option(False, "--normal-map", help="Fit the Principled BSDF's Normal too, a normal "
+                                                                "map per step (about 2x the fit's time)."),
 ):
     """Fit a Principled BSDF per texel and step to assembled matrices and write the residual
     as matrices; `tvbtf compress OUT PKG` then makes a layered package (docs/principled.md)."""
@@ -637,7 +643,8 @@ def fit(
     with Progress(console=_console(), transient=True) as progress:
         task = progress.add_task("Principled fit per texel block", total=None)
         doc = fit_matrices(matrices, out, columns, device, workers, scheduler,
-                           progress=lambda done, total: progress.update(task, completed=done, total=total), coat=coat)
+                           progress=lambda done, total: progress.update(task, completed=done, total=total), coat=coat,
+                           normal_map=normal_map)
     if as_json:
         print(json.dumps(doc["analytic"], indent=1))
         return
@@ -666,6 +673,9 @@ def process(
     coat: Optional[str] = typer.Option(None, help="With --analytic: the layer's coat, schlick (default: a lobe "
                                                   "with Schlick's Fresnel beside the Principled BSDF, car paint's "
                                                   "coat) or principled (the BSDF's own coat)."),
+    normal_map: bool = typer.Option(False, "--normal-map", help="With --analytic: fit the Principled BSDF's "
+                                                                "Normal too, a normal map per step (about 2x "
+                                                                "the fit's time; docs/principled.md)."),
     material: Optional[str] = typer.Option(None, help="Material name (default: the footage folder's name)."),
     scheduler: Optional[str] = typer.Option(None, help="dask.distributed scheduler address (tcp://host:8786) for "
                                                      "every stage; its workers must see the folders at the same paths."),
@@ -698,7 +708,7 @@ def process(
 
         report = run(footage, out, components, resolution, work, workers, budget, method, device, skip_bad,
                      material, overwrite, not no_register, stage_progress=update, scheduler=scheduler,
-                     budget_scope="process", analytic=analytic, coat=coat)
+                     budget_scope="process", analytic=analytic, coat=coat, normal_map=normal_map)
     if as_json:
         print(json.dumps(report, indent=1))
     else:

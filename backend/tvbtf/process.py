@@ -77,12 +77,13 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
             memory_budget: int = 2 << 30, method: str = "auto", device: str = "cpu", skip_bad: bool = False,
             material: str | None = None, overwrite: bool = False, register: bool = True, stage_progress=None,
             scheduler=None, budget_scope: str = "buffers", analytic: bool = False, fit_device: str | None = None,
-            coat: str | None = None) -> dict:
+            coat: str | None = None, normal_map: bool = False) -> dict:
     """Run every stage not yet done; returns the compression report with the stage timings.
     memory_budget bounds assemble and compress (scope: tvbtf.compression.memory; the CLI's is "process").
     analytic: fit the Principled layer per texel and step (the fit stage) and compress the
     residual, a layered package (format version 4); fit_device its torch device (default `device`),
-    coat the analytic model's coat (tvbtf.shading.layer.COATS, default DEFAULT_COAT)."""
+    coat the analytic model's coat (tvbtf.shading.layer.COATS, default DEFAULT_COAT), normal_map
+    whether the fit gives the layer a normal map."""
     import time
 
     from .compression.assemble import MATRICES_NAME, assemble
@@ -149,10 +150,11 @@ def process(footage_dir, out, components: int = 16, resolution: int = 64, work=N
         from .shading.fit_stage import check_finished_fit, fit_matrices
 
         if analytic and (residual / MATRICES_NAME).exists():
-            check_finished_fit(residual, coat)  # a finished fit of another coat is not reused silently
+            check_finished_fit(residual, coat, normal_map)  # a finished fit of other settings is not reused silently
         stage("fit", (residual / MATRICES_NAME).exists() or not analytic,
               lambda: fit_matrices(mats, residual, device=fit_device or device, workers=workers,
-                                   scheduler=scheduler, progress=progress_for("fit"), coat=coat))
+                                   scheduler=scheduler, progress=progress_for("fit"), coat=coat,
+                                   normal_map=normal_map))
         # read before the package exists: once it is written, process only returns
         # (cameras refused in calibration or rectify, their views interpolated: matrices.json;
         # samples clipped at every exposure level, rectify's A = 0: rectified.json)

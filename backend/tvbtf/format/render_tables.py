@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .interp import SphericalInterpolator, normalize, ramp_weight
+from .schema import FLAT_NORMAL_CHANNEL, padded_analytic
 
 ID_MAP_SIZE = 512
 
@@ -168,7 +169,7 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
     angular (V, L, c)) as stored in the package; `components` is how many the real-time path
     uses (at most the package's); load_warp(interval) -> (H, W, 3) onset, width, changed of the
     interval between steps `interval` and `interval + 1` (format version 2), or None for a
-    package without time-warp maps. load_analytic(step) -> (H, W, 10) Principled inputs
+    package without time-warp maps. load_analytic(step) -> (H, W, 12) Principled inputs
     (schema.ANALYTIC_CHANNELS, format version 4), or None for a package without an analytic
     layer. `width`: the atlas's width in texels, or None (the
     default) for the one that packs it in the fewest texels (choose_width). Returns (image
@@ -217,6 +218,7 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
     # diffuse albedo for the world light: the value averaged over all views and lights,
     # divided by the average cosine of the lights (a Lambertian of albedo a gives a exactly)
     mean_cos = float(np.mean(np.clip(m.lights.vectors[:, 2], 0.0, None)))
+    normal_map = False
     band_items = []  # per step: [(key, block)], key = ("spatial", ch, b) / ("angular", ch, b) / ("albedo",) / ("warp",)
     for s in range(steps):
         items = []
@@ -245,7 +247,8 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
         items.append((("warp",), np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap")))
         if load_analytic is not None:
             maps = np.zeros((H, W, 12), np.float32)
-            maps[:, :, :10] = load_analytic(s)
+            maps[...] = padded_analytic(np.asarray(load_analytic(s), np.float32))  # 12 channels
+            normal_map = normal_map or bool(np.any(maps[:, :, 10:12] != FLAT_NORMAL_CHANNEL))
             for b in range(3):
                 tex = flip_rows(maps[:, :, 4 * b:4 * b + 4])
                 items.append((("analytic", b), np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))
@@ -273,8 +276,10 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
     entries = {"spatial": [[None] * blocks for _ in range(3)], "angular": [[None] * blocks for _ in range(3)]}
     if load_analytic is not None:
         entries["analytic"] = [None] * 3
-        # which model the node group builds per step (schema.ANALYTIC_MODELS)
+        # which model the node group builds per step (schema.ANALYTIC_MODELS), and whether with
+        # a normal map (a step's normals not all the surface's)
         layout["analytic_model"] = manifest.analytic_model
+        layout["analytic_normal_map"] = normal_map
     for (key, _), pos in zip(band_items[0], band_origins):
         if len(key) == 3:
             entries[key[0]][key[1]][key[2]] = pos

@@ -144,7 +144,8 @@ ANALYTIC_MODEL = "principled-ggx-reflection-1"
 ANALYTIC_DEFINITION = (
     "Blender's Principled BSDF per texel (distribution GGX, reflection only: no transmission, subsurface, "
     "sheen, emission or thin film; Diffuse Roughness 0; IOR 1.5, Coat IOR 1.5, Specular Tint and Coat Tint "
-    "white; normal the surface's; tangent the frame's x axis, turned by Anisotropic Rotation), its inputs "
+    "white; Normal the map's normal (normal_x, normal_y), Coat Normal the surface's; tangent the frame's x "
+    "axis, turned by Anisotropic Rotation about the Normal), its inputs "
     "read bilinearly at uv from the step's map; value = pi * f * cos(theta_light) of that BSDF + the "
     "factors' value (the residual), interpolated between steps with the same weights")
 # the second model: a coat with Schlick's Fresnel beside the BSDF (car paint's coat, which
@@ -157,13 +158,37 @@ SCHLICK_COAT_DEFINITION = (
     "F(cos theta_h); F(c) = 0.04 + 0.96 (1 - c)^5 (Schlick's), w = Coat Weight")
 ANALYTIC_MODELS = {ANALYTIC_MODEL: ANALYTIC_DEFINITION, SCHLICK_COAT_MODEL: SCHLICK_COAT_DEFINITION}
 # the map's channels in order (pack_components blocks of 4: Base Color and Metallic, Roughness to
-# Anisotropic Rotation, the coat's two and two unused)
+# Anisotropic Rotation, the coat's two and the normal map's). The normal map's channels hold the
+# Normal input's x and y in the surface's frame (x the tangent) as 0.5 + 0.5 n, its z the rest
+# of a unit vector (normal_from_channels); 0.5, 0.5 is the surface's own normal.
 ANALYTIC_CHANNELS = ("base_color_r", "base_color_g", "base_color_b", "metallic", "roughness", "specular_ior_level",
-                     "anisotropic", "anisotropic_rotation", "coat_weight", "coat_roughness")
+                     "anisotropic", "anisotropic_rotation", "coat_weight", "coat_roughness", "normal_x", "normal_y")
+# what format version 4 packages wrote before the normal map (read with the surface's normal)
+ANALYTIC_CHANNELS_FLAT = ANALYTIC_CHANNELS[:10]
+FLAT_NORMAL_CHANNEL = 0.5
+
+
+def normal_from_channels(x, y) -> np.ndarray:
+    """(..., 3) unit Normal inputs of the map's normal_x, normal_y (...,): (2 x - 1, 2 y - 1, the
+    rest), scaled onto the unit circle if x and y reach past it."""
+    nx, ny = 2.0 * np.asarray(x, np.float64) - 1.0, 2.0 * np.asarray(y, np.float64) - 1.0
+    r2 = nx * nx + ny * ny
+    scale = np.where(r2 > 1.0, 1.0 / np.sqrt(np.maximum(r2, 1e-300)), 1.0)
+    nx, ny = nx * scale, ny * scale
+    return np.stack([nx, ny, np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 0.0))], -1)
+
+
+def padded_analytic(maps: np.ndarray) -> np.ndarray:
+    """An analytic map of ANALYTIC_CHANNELS_FLAT (an older package's) with the normal map's
+    channels added at the surface's normal; a map of ANALYTIC_CHANNELS as it is."""
+    if maps.shape[-1] == len(ANALYTIC_CHANNELS):
+        return maps
+    flat = np.full(maps.shape[:-1] + (len(ANALYTIC_CHANNELS) - maps.shape[-1],), FLAT_NORMAL_CHANNEL, maps.dtype)
+    return np.concatenate([maps, flat], -1)
 
 
 def analytic_map_problem(maps: np.ndarray, hw) -> str | None:
-    """What is wrong with an analytic map, if anything: (H, W, 10) of ANALYTIC_CHANNELS, finite,
+    """What is wrong with an analytic map, if anything: (H, W, 12) of ANALYTIC_CHANNELS, finite,
     every input in [0, 1] (the node's ranges) and Anisotropic Rotation in [0, 0.5] (a lobe
     turned by half a turn is itself)."""
     if maps.shape != (*hw, len(ANALYTIC_CHANNELS)):
@@ -197,6 +222,7 @@ class Manifest:
     unmeasured_columns: tuple[int, ...] = ()
     analytic: tuple[AnalyticEntry, ...] = ()  # one per step (format version 4), or none
     analytic_model: str = ANALYTIC_MODEL  # one of ANALYTIC_MODELS
+    analytic_channels: tuple[str, ...] = ANALYTIC_CHANNELS  # or ANALYTIC_CHANNELS_FLAT (written before the normal map)
     _index: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -483,15 +509,17 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
             if list(unmeasured) != sorted(set(unmeasured)):
                 f.fail("time_warp.unmeasured_columns", "must be increasing column indices, each once")
 
-    analytic, analytic_model = [], ANALYTIC_MODEL
+    analytic, analytic_model, analytic_channels = [], ANALYTIC_MODEL, ANALYTIC_CHANNELS
     if "analytic" in data:
         layer = f.obj(data["analytic"], "analytic", {"model", "definition", "channels", "steps"})
         if layer["model"] not in ANALYTIC_MODELS:
             f.fail("analytic.model", f"must be one of {', '.join(map(repr, ANALYTIC_MODELS))}, not {_show(layer['model'])}")
         analytic_model = layer["model"]
         f.text(layer["definition"], "analytic.definition")
-        if layer["channels"] != list(ANALYTIC_CHANNELS):
-            f.fail("analytic.channels", f"must be {list(ANALYTIC_CHANNELS)}")
+        if layer["channels"] not in (list(ANALYTIC_CHANNELS), list(ANALYTIC_CHANNELS_FLAT)):
+            f.fail("analytic.channels", f"must be {list(ANALYTIC_CHANNELS)} (or, before the normal map, "
+                                        f"{list(ANALYTIC_CHANNELS_FLAT)})")
+        analytic_channels = tuple(layer["channels"])
         if tuple(channels) != ("R", "G", "B"):
             f.fail("analytic", f"needs the channels R, G, B, the package has {list(channels)}")
         raw = f.array(layer["steps"], "analytic.steps", MAX_STEPS)
@@ -505,7 +533,7 @@ def parse_manifest(data: Any, source: str = MANIFEST_NAME) -> Manifest:
         views=views, lights=lights, time_unit=unit, steps=tuple(steps), channels=tuple(channels),
         factors=tuple(factors), generator=generator, format_version=version, time_warp=tuple(warps),
         unmeasured_columns=unmeasured, analytic=tuple(analytic),
-        analytic_model=analytic_model,
+        analytic_model=analytic_model, analytic_channels=analytic_channels,
     )
 
 
@@ -680,6 +708,6 @@ def manifest_to_dict(m: Manifest) -> dict:
             doc["time_warp"]["unmeasured_columns"] = [int(c) for c in m.unmeasured_columns]
     if m.analytic:
         doc["analytic"] = {"model": m.analytic_model, "definition": ANALYTIC_MODELS[m.analytic_model],
-                           "channels": list(ANALYTIC_CHANNELS),
+                           "channels": list(m.analytic_channels),
                            "steps": [{"step": a.step, "file": ref(a.file)} for a in m.analytic]}
     return doc

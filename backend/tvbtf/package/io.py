@@ -24,7 +24,7 @@ from ..format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_
 from ..format.errors import PackageError, TvbtfError
 from ..format.schema import (
     ANALYTIC_CHANNELS, ANALYTIC_MODEL, ANALYTIC_MODELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry,
-    FileRef, Manifest, TimeStep, WarpEntry, analytic_map_problem, component_stack_shape, manifest_to_dict,
+    FileRef, Manifest, TimeStep, WarpEntry, analytic_map_problem, padded_analytic, component_stack_shape, manifest_to_dict,
     pack_components, packed_image_size, parse_manifest, unpack_components, warp_map_problem,
 )
 
@@ -76,7 +76,7 @@ class PackageContent:
     time_warp: Sequence[np.ndarray] | None = None
     # flat columns clipped at every exposure for part of the sample (kept with the time warp)
     unmeasured_columns: Sequence[int] = ()
-    # per step, (H, W, 10) Principled inputs (schema.ANALYTIC_CHANNELS, tvbtf.shading.layer); the
+    # per step, (H, W, 12) Principled inputs (schema.ANALYTIC_CHANNELS, tvbtf.shading.layer); the
     # factors then hold the residual (format version 4). None: no analytic layer
     analytic: Sequence[np.ndarray] | None = None
     # which model the maps are inputs of (schema.ANALYTIC_MODELS; tvbtf.shading.principled.MODELS)
@@ -153,7 +153,7 @@ def _write_files(folder: Path, content: PackageContent, dest: Path, half: bool) 
         if content.analytic_model not in ANALYTIC_MODELS:
             raise ValueError(f"unknown analytic model {content.analytic_model!r} (one of {', '.join(ANALYTIC_MODELS)})")
         for s, maps in enumerate(content.analytic):
-            maps = np.asarray(maps, dtype=np.float32)
+            maps = padded_analytic(np.asarray(maps, dtype=np.float32))
             problem = analytic_map_problem(maps, (height, width))
             if problem:
                 raise ValueError(f"analytic map of step {s} {problem}")
@@ -270,8 +270,8 @@ class Package:
         return self.manifest.analytic_model
 
     def analytic(self, step: int) -> np.ndarray:
-        """(H, W, 10) float64 Principled inputs of step `step` (schema.ANALYTIC_CHANNELS, format
-        version 4); PackageError if the package has no analytic layer."""
+        """(H, W, 12) float64 Principled inputs of step `step` (schema.ANALYTIC_CHANNELS, format
+        version 4; a package written before the normal map has the surface's normal); PackageError if the package has no analytic layer."""
         key = (step, "analytic")
         if key not in self._cache:
             self._cache[key] = self._load_analytic(step)
@@ -282,9 +282,9 @@ class Package:
         if not m.analytic:
             raise PackageError(self.path, "has no analytic layer (format version 3 or older, or written without one)")
         ref = m.analytic[step].file
-        channels = len(ANALYTIC_CHANNELS)
+        channels = len(m.analytic_channels)
         image, where = self._checked_image(ref, packed_image_size(m.height, m.width, channels))
-        maps = unpack_components(image, m.height, channels).astype(np.float64)
+        maps = padded_analytic(unpack_components(image, m.height, channels).astype(np.float64))
         problem = analytic_map_problem(maps, (m.height, m.width))
         if problem:
             raise PackageError(where, problem)

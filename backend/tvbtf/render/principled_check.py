@@ -1,5 +1,9 @@
 """The numpy Principled BSDF (tvbtf.shading.principled) held to Blender's own render.
 
+Cases with a tilted Normal input (a normal map's) check what Cycles does with it: the glossy
+lobes about a normal raised toward the surface's where the view's mirror direction would go
+below it, and the diffuse's bump shadowing.
+
 A flat plane with a Principled BSDF (distribution GGX) under one point light (radius 0, no
 soft falloff, Cycles' point of power P gives irradiance P cos / (4 pi d^2)), seen by an
 orthographic camera: every pixel has the same view direction and its own light direction
@@ -35,6 +39,15 @@ PRINCIPLED_CASES = (
     ("tinted half coat over metal", dict(base_color=(0.7, 0.7, 0.7), metallic=1.0, roughness=0.35,
                                          coat_weight=0.6, coat_roughness=0.25, coat_ior=1.6,
                                          coat_tint=(0.9, 0.8, 0.6))),
+    # a normal map's Normal (the coat's stays the surface's): tilted 30 degrees away from the
+    # second view, whose mirror direction about it goes below the surface (Cycles raises the
+    # glossy lobes' normal), and the diffuse's bump shadowing
+    ("metal, tilted normal", dict(base_color=(0.95, 0.64, 0.54), metallic=1.0, roughness=0.3,
+                                  normal=(30.0, 200.0))),
+    ("anisotropic steel, tilted normal", dict(base_color=(0.6, 0.6, 0.62), metallic=1.0, roughness=0.45,
+                                              anisotropic=0.8, anisotropic_rotation=0.125, normal=(30.0, 200.0))),
+    ("coated plastic, tilted normal", dict(base_color=(0.8, 0.3, 0.1), roughness=0.4, coat_weight=1.0,
+                                           coat_roughness=0.1, normal=(40.0, 100.0))),
 )
 VIEWS = ((8.0, 70.0), (35.0, 20.0), (60.0, 200.0))  # theta, phi in degrees (straight down, pixel centres fall on the plane's diagonal edge)
 LIGHT_DISTANCE = 2.5
@@ -60,6 +73,11 @@ def _principled_material(inputs: dict):
     bsdf = nodes["Principled BSDF"]
     bsdf.distribution = "GGX"
     values = {f: getattr(Principled(), f) for f in _SOCKETS} | inputs
+    if "normal" in inputs:  # (theta, phi) in degrees: a world-space Normal, the plane's frame being the world's
+        normal = nodes.new("ShaderNodeCombineXYZ")
+        for k, c in enumerate(spherical_to_vectors(*inputs["normal"])[0]):
+            normal.inputs[k].default_value = float(c)
+        links.new(normal.outputs[0], bsdf.inputs["Normal"])
     for key, socket in _SOCKETS.items():
         v = values[key]
         bsdf.inputs[socket].default_value = (*v, 1.0) if isinstance(v, tuple) else (
@@ -102,7 +120,8 @@ def principled_check(workdir: Path, engine: str = "cycles", resolution: int = 64
         mat = _principled_material(inputs)
         plane.data.materials.clear()
         plane.data.materials.append(mat)
-        params = Principled(**{key: np.asarray(v, np.float64) for key, v in inputs.items()})
+        params = Principled(**{key: np.asarray(v, np.float64) for key, v in inputs.items() if key != "normal"},
+                            normal=spherical_to_vectors(*inputs["normal"])[0] if "normal" in inputs else None)
         distance = max(LIGHT_DISTANCE, HIGHLIGHT_REACH / _sharpest_alpha(params))
         lamp.data.energy = LIGHT_POWER * (distance / LIGHT_DISTANCE) ** 2
         got_all, want_all, per_view = [], [], []
@@ -110,6 +129,9 @@ def principled_check(workdir: Path, engine: str = "cycles", resolution: int = 64
             v = spherical_to_vectors(*view)[0]
             br._aim(cam, v, 5.0)
             mirror = np.array([-v[0], -v[1], v[2]])
+            if params.normal is not None:  # the highlight about the tilted normal, where it is above the plane
+                about = 2.0 * np.dot(v, params.normal) * params.normal - v
+                mirror = about if about[2] > 0.2 else mirror
             light_pos = np.asarray(LIGHT_OFFSET) + distance * mirror
             lamp.location = tuple(light_pos)
             got, _ = br._render(scene, str(workdir / f"principled_{engine}_{k}_{j}.exr"))

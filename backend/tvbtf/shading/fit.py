@@ -36,6 +36,11 @@ from . import principled_torch
 
 FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotropic", "anisotropic_rotation",
           "coat_weight", "coat_roughness")
+# with a normal map (fit_principled's normal_map) two more raw parameters, the Normal input's x
+# and y in the surface's frame, NORMAL_MAX tanh of each (raw 0: the surface's normal)
+FLAT_PARAMETERS, NORMAL_PARAMETERS = 10, 12
+NORMAL_MAX = 0.7  # per axis: a tilt of up to 44 degrees along one, 81 along both
+NORMAL_ITERATIONS = 20  # after the fit with the surface's normal, with the normal map's two
 ROUGHNESS_MIN = 0.03  # below it Cycles' float32 eval is itself noisy (docs/principled.md)
 EPS_SHARE = 0.02  # of the texel's mean reflectance: the log error's floor while starts are chosen and descended
 # The fit then goes on with the floor at the texel's mean (REFINE_EPS_SHARE) for REFINE_ITERATIONS: a floor of 2 %
@@ -70,36 +75,41 @@ def _logit(p):
 
 
 def _inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
-    """raw (..., 10) unconstrained -> the node's inputs, (...,) or (..., 3)."""
+    """raw (..., 10 or 12) unconstrained -> the node's inputs, (...,) or (..., 3); with 12 a
+    "normal" too."""
     sig = torch.sigmoid
-    return {"base_color": sig(raw[..., 0:3]), "metallic": sig(raw[..., 3]),
-            "roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 4]),
-            "specular_ior_level": sig(raw[..., 5]), "anisotropic": sig(raw[..., 6]),
-            "anisotropic_rotation": raw[..., 7] / (2 * math.pi),
-            "coat_weight": sig(raw[..., 8]),
-            "coat_roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 9])}
+    out = {"base_color": sig(raw[..., 0:3]), "metallic": sig(raw[..., 3]),
+           "roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 4]),
+           "specular_ior_level": sig(raw[..., 5]), "anisotropic": sig(raw[..., 6]),
+           "anisotropic_rotation": raw[..., 7] / (2 * math.pi),
+           "coat_weight": sig(raw[..., 8]),
+           "coat_roughness": ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * sig(raw[..., 9])}
+    if raw.shape[-1] == NORMAL_PARAMETERS:
+        xy = NORMAL_MAX * torch.tanh(raw[..., 10:12])
+        out["normal"] = torch.cat([xy, torch.sqrt((1.0 - (xy * xy).sum(-1, keepdim=True)).clamp_min(0.0))], -1)
+    return out
 
 
 def _texel_inputs(raw: torch.Tensor) -> dict[str, torch.Tensor]:
-    """_inputs of raw (B, 10) shaped to broadcast against columns' directions (1, C, 3): colours
-    (B, 1, 3), the others (B, 1)."""
-    return {k: x[:, None, :] if k == "base_color" else x[:, None] for k, x in _inputs(raw).items()}
+    """_inputs of raw (B, 10 or 12) shaped to broadcast against columns' directions (1, C, 3):
+    colours and the normal (B, 1, 3), the others (B, 1)."""
+    return {k: x[:, None, :] if k in ("base_color", "normal") else x[:, None] for k, x in _inputs(raw).items()}
 
 
 def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor,
           analytic_model: str = ANALYTIC_MODEL) -> torch.Tensor:
-    """Reflectance factors (B, C, 3) of raw parameters (B, 10) at the columns' views and
+    """Reflectance factors (B, C, 3) of raw parameters (B, 10 or 12) at the columns' views and
     lights (C, 3), of one of schema.ANALYTIC_MODELS."""
     return math.pi * principled_torch.MODELS[analytic_model](views[None], lights[None], **_texel_inputs(raw))
 
 
-def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
-    """(B, 10) raw parameters: the start's shape, the base colour from the data's diffuse level
-    (the median over columns of value / cos(light))."""
+def _start(values: torch.Tensor, lights: torch.Tensor, start, parameters: int = FLAT_PARAMETERS) -> torch.Tensor:
+    """(B, parameters) raw parameters: the start's shape, the base colour from the data's diffuse
+    level (the median over columns of value / cos(light)), the surface's normal."""
     rough, metal, coat_w, coat_r, aniso, rotation = start
     cos_l = lights[:, 2].clamp_min(0.1)
     level = torch.nanmedian(values / cos_l[None, :, None], dim=1).values  # (B, 3)
-    raw = torch.zeros(values.shape[0], 10, dtype=values.dtype, device=values.device)
+    raw = torch.zeros(values.shape[0], parameters, dtype=values.dtype, device=values.device)
     raw[:, 0:3] = torch.logit(level.clamp(0.02, 0.95))
     raw[:, 3] = _logit(metal)
     raw[:, 4] = _logit((rough - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN))
@@ -174,7 +184,7 @@ class _SchlickModel(_Model):
     """The Schlick-coat model as base (the BSDF with its coat off) and lobe: the coat's weight
     mixes them linearly, so its column is exact, the coat's roughness moves the lobe alone and
     every other parameter the base alone. A Jacobian then costs six evaluations of the base
-    and one of the lobe, against nine of the whole model."""
+    (eight with a normal map) and one of the lobe, against nine (eleven) of the whole model."""
 
     COAT_WEIGHT, COAT_ROUGHNESS = 8, 9
 
@@ -200,8 +210,8 @@ class _SchlickModel(_Model):
 
     def columns(self, raw, parts, step):
         base, lobe = parts
-        out = [(g, self.values(raw, (self._base(_moved(raw, g, step)), lobe)))
-               for g in ((0, 1, 2), (3,), (4,), (5,), (6,), (7,))]
+        base_groups = ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1]) if k not in (8, 9))
+        out = [(g, self.values(raw, (self._base(_moved(raw, g, step)), lobe))) for g in base_groups]
         rough = (self.COAT_ROUGHNESS,)
         out.append((rough, self.values(raw, (base, self._lobe(_moved(raw, rough, step))))))
         out.append(((self.COAT_WEIGHT,), None))
@@ -219,7 +229,7 @@ def _model_of(analytic_model, views, lights) -> _Model:
 
 
 def _jacobian(m: _Model, raw, parts, log_data, weight, eps):
-    """Residuals (B, C, 3) of raw with its model parts and their Jacobian (B, C, 3, 10):
+    """Residuals (B, C, 3) of raw with its model parts and their Jacobian (B, C, 3, parameters):
     texels are independent, so moving one parameter in every texel at once gives a column of
     every texel's Jacobian, by one-sided finite differences (torch's forward-mode AD did the
     same 7 x slower here) or exactly where the model is linear in it. A colour channel of the
@@ -313,24 +323,26 @@ def _one_torch_thread(device: torch.device):
 
 def fit_principled(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
                    *, iterations: int = 40, batch: int = 128, device: str = "cpu",
-                   model: str = ANALYTIC_MODEL) -> PrincipledFit:
+                   model: str = ANALYTIC_MODEL, normal_map: bool = False) -> PrincipledFit:
     """values (N, C, 3) reflectance factors at C columns, each a view and a light (C, 3), unit
     vectors in the sample frame (x the tangent the anisotropy turns from); measured (C,) or
     (N, C) bool, False where a value is not a measurement; model: one of schema.ANALYTIC_MODELS
-    (the Principled BSDF, or it with a Schlick coat). Deterministic."""
+    (the Principled BSDF, or it with a Schlick coat); normal_map: fit the Normal input too
+    (params then hold "normal", (N, 3)). Deterministic."""
     if model not in principled_torch.MODELS:
         raise ValueError(f"unknown analytic model {model!r} (one of {', '.join(principled_torch.MODELS)})")
     with _one_torch_thread(torch.device(device)):
-        return _fit(values, views, lights, measured, iterations, batch, device, model)
+        return _fit(values, views, lights, measured, iterations, batch, device, model,
+                    NORMAL_PARAMETERS if normal_map else FLAT_PARAMETERS)
 
 
-def _fit(values, views, lights, measured, iterations, batch, device, analytic_model) -> PrincipledFit:
+def _fit(values, views, lights, measured, iterations, batch, device, analytic_model, parameters) -> PrincipledFit:
     dtype = torch.float64
     dev = torch.device(device)
     v_t = torch.as_tensor(views, dtype=dtype, device=dev)
     l_t = torch.as_tensor(lights, dtype=dtype, device=dev)
     n = values.shape[0]
-    out = {k: [] for k in FITTED}
+    out = {k: [] for k in FITTED + (("normal",) if parameters == NORMAL_PARAMETERS else ())}
     losses, rel = [], []
     for b0 in range(0, n, batch):
         vals = torch.as_tensor(values[b0:b0 + batch], dtype=dtype, device=dev)
@@ -362,7 +374,7 @@ def _fit(values, views, lights, measured, iterations, batch, device, analytic_mo
             loss = _cost(raw, rep(log_data), rep(weight), rep(eps), v_t, l_t, analytic_model)
             loss = torch.where(torch.isfinite(loss), loss, torch.full_like(loss, float("inf"))).view(s, -1)
             best = loss.argsort(0)[0]  # (B,)
-            chosen = raw.view(s, -1, 10)[best, torch.arange(vals.shape[0], device=dev)]
+            chosen = raw.view(s, -1, FLAT_PARAMETERS)[best, torch.arange(vals.shape[0], device=dev)]
             chosen, _ = _levenberg_marquardt(chosen, log_data, weight, eps, v_t, l_t, iterations - early,
                                             analytic_model)
             # from that basin, the error relative to the texel's level (see REFINE_EPS_SHARE); where the
@@ -370,6 +382,14 @@ def _fit(values, views, lights, measured, iterations, batch, device, analytic_mo
             eps_level = (REFINE_EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
             chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
                                                 REFINE_ITERATIONS, analytic_model)
+            if parameters == NORMAL_PARAMETERS:
+                # the normal map from the basin the surface's normal found: with the normal free from
+                # the start, a texel could trade the coat's highlight for a tilted base lobe that
+                # matches the measured pairs and misses between them (car paint seed 6: one texel
+                # held 87 % of the error at unmeasured directions)
+                chosen = torch.cat([chosen, torch.zeros_like(chosen[:, :2])], 1)
+                chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
+                                                    NORMAL_ITERATIONS, analytic_model)
             fitted = model(chosen, v_t, l_t, analytic_model)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)

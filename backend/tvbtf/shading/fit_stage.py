@@ -29,11 +29,13 @@ import numpy as np
 from .. import __version__
 from ..common.atomic import atomic_file, write_text_atomic
 from ..format.errors import TvbtfError
+from ..format.schema import ANALYTIC_CHANNELS
 
 MATRICES_NAME = "matrices.json"
 PROGRESS_DIR = ".fit"
 FIT_TEXELS = 128  # rows per task: the fit's batch, a few seconds to a minute of work
 ANALYTIC_NAME = "analytic_S{step:02d}.npy"
+MAPS = len(ANALYTIC_CHANNELS)  # channels of a fitted map (schema.ANALYTIC_CHANNELS)
 
 
 def fitted_folder(doc: dict) -> bool:
@@ -42,12 +44,12 @@ def fitted_folder(doc: dict) -> bool:
 
 
 def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "cpu", workers: int = 0,
-                 scheduler=None, progress=None, coat: str | None = None) -> dict:
+                 scheduler=None, progress=None, coat: str | None = None, normal_map: bool = False) -> dict:
     """Fit the layer to every step of `matrices_dir` and write the residual matrices folder `out`
     (resumable); returns its matrices.json. columns: (view, light) pairs a texel's fit sees
     (tvbtf.shading.layer.fit_columns), at most the dome's. workers: local processes (0: one
     per core; one on a CUDA device, which batches the texels itself). coat: the analytic model's
-    coat (tvbtf.shading.layer.COATS; default DEFAULT_COAT)."""
+    coat (tvbtf.shading.layer.COATS; default DEFAULT_COAT). normal_map: fit the Normal input too."""
     import zarr
 
     from ..compression.assemble import load_matrices
@@ -80,7 +82,8 @@ def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "c
         if doc.get("clipped"):
             check_mask(root / doc["clipped"][s], rows, cols)
     columns = int(columns or FIT_COLUMNS)
-    settings = {"matrices": str(root), "columns": columns, "fit_texels": FIT_TEXELS, "model": model}
+    settings = {"matrices": str(root), "columns": columns, "fit_texels": FIT_TEXELS, "model": model,
+                "normal_map": bool(normal_map)}
     progress_dir = out / PROGRESS_DIR
     progress_dir.mkdir(parents=True, exist_ok=True)
     marker = progress_dir / "settings.json"
@@ -104,26 +107,26 @@ def fit_matrices(matrices_dir, out, columns: int | None = None, device: str = "c
     total = steps * len(blocks)
     if progress:
         progress(done, total)
-    init = (str(root), str(out.resolve()), doc, columns, device, model)
+    init = (str(root), str(out.resolve()), doc, columns, device, model, bool(normal_map))
     workers = 1 if device.startswith("cuda") else worker_count(workers)
     for _ in run_tasks(_fit_block, todo, workers, _fit_init, init, scheduler=scheduler):
         done += 1
         if progress:
             progress(done, total)
-    return _finish(doc, root, out, blocks, columns, model, r)
+    return _finish(doc, root, out, blocks, columns, model, r, normal_map)
 
 
 _STATE: dict = {}
 
 
-def _fit_init(root: str, out: str, doc: dict, columns: int, device: str, model: str) -> None:
+def _fit_init(root: str, out: str, doc: dict, columns: int, device: str, model: str, normal_map: bool) -> None:
     from .layer import fit_columns
 
     views, lights = np.asarray(doc["views"], np.float64), np.asarray(doc["lights"], np.float64)
     unmeasured = np.zeros(doc["columns"], bool)
     unmeasured[list(doc.get("unmeasured_columns", ()))] = True
     _STATE.update(root=Path(root), out=Path(out), doc=doc, views=views, lights=lights, unmeasured=unmeasured,
-                  fit_columns=fit_columns(views, lights, columns), device=device, model=model)
+                  fit_columns=fit_columns(views, lights, columns), device=device, model=model, normal_map=normal_map)
 
 
 def _fit_block(task: tuple) -> dict:
@@ -145,9 +148,9 @@ def _fit_block(task: tuple) -> dict:
     cols = st["fit_columns"]
     vi, li = cols // n_l, cols % n_l
     fit = fit_principled(values[:, cols], st["views"][vi], st["lights"][li], measured[:, cols], batch=r1 - r0,
-                         device=st["device"], model=st["model"])
+                         device=st["device"], model=st["model"], normal_map=st["normal_map"])
     maps = params_to_maps(fit.params, r1 - r0, 1).reshape(r1 - r0, -1)
-    texel_maps = maps[:, None, :]  # (n, 1, 10): layer_at_columns takes an image of maps
+    texel_maps = maps[:, None, :]  # (n, 1, 12): layer_at_columns takes an image of maps
     residual = np.empty_like(values)
     for c0 in range(0, values.shape[1], 4096):  # the layer a few thousand columns at a time (float64 temporaries)
         c1 = min(values.shape[1], c0 + 4096)
@@ -169,28 +172,29 @@ def _fit_block(task: tuple) -> dict:
     return {"step": s, "block": b}
 
 
-def _load_npy(path: Path, shape) -> np.ndarray:
+def _load_npy(path: Path, shape, *also) -> np.ndarray:
+    """The array in `path`, of `shape` (or one of the shapes `also`)."""
     try:
         array = np.load(path)  # numeric arrays only: numpy refuses object arrays by default
     except (OSError, ValueError) as e:
         raise TvbtfError(path, f"is not a readable .npy array ({e}); remove it and rerun `tvbtf fit`") from None
-    if array.shape != tuple(shape):
+    if array.shape not in (tuple(shape), *map(tuple, also)):
         raise TvbtfError(path, f"holds a {array.shape} array, {tuple(shape)} expected; remove it and rerun `tvbtf fit`")
     return array
 
 
-def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, r: int) -> dict:
+def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, r: int, normal_map: bool) -> dict:
     """Gather the blocks' outputs into the residual folder's maps, statistics and matrices.json."""
     progress_dir = out / PROGRESS_DIR
     steps, cols = len(doc["matrices"]), doc["columns"]
     sums, energy = np.zeros((steps, 3, cols)), np.zeros((steps, 3, cols))
     maps_names, reports = [], []
     for s in range(steps):
-        maps = np.empty((doc["rows"], 10), np.float32)
+        maps = np.empty((doc["rows"], MAPS), np.float32)
         rel, data_energy = [], 0.0
         for b, (r0, r1) in enumerate(blocks):
             stem = progress_dir / f"S{s:02d}_R{b:05d}"
-            maps[r0:r1] = _load_npy(Path(f"{stem}_maps.npy"), (r1 - r0, 10))
+            maps[r0:r1] = _load_npy(Path(f"{stem}_maps.npy"), (r1 - r0, MAPS))
             stats = _load_npy(Path(f"{stem}_stats.npy"), (2, 3, cols))
             sums[s] += stats[0]
             energy[s] += stats[1]
@@ -200,7 +204,7 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
         name = ANALYTIC_NAME.format(step=s)
         with atomic_file(out / name, overwrite=True) as tmp:
             with open(tmp, "wb") as f:
-                np.save(f, maps.reshape(r, r, 10))
+                np.save(f, maps.reshape(r, r, MAPS))
         maps_names.append(name)
         reports.append({"age": doc["time"]["steps"][s]["age"], "fit_rel_rmse_median": float(np.median(rel)),
                         "fit_rel_rmse_worst": float(np.max(rel)),
@@ -216,7 +220,7 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
         "generator": f"tvbtf {__version__} fit", "chunk_rows": FIT_TEXELS,
         "column_sums": "column_sums.npy", "column_energy": "column_energy.npy",
         "layout": doc["layout"].replace("reflectance factor", "reflectance factor less the analytic layer"),
-        "analytic": {"model": model, "maps": maps_names, "appearance": str(root), "fit_columns": min(columns, cols),
+        "analytic": {"model": model, "normal_map": bool(normal_map), "maps": maps_names, "appearance": str(root), "fit_columns": min(columns, cols),
                      "steps": reports},
     })
     with atomic_file(out / MATRICES_NAME, overwrite=True) as tmp:
@@ -225,8 +229,9 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
     return result
 
 
-def check_finished_fit(folder, coat: str | None) -> None:
-    """TvbtfError unless the finished fit in `folder` is of `coat`'s model (default DEFAULT_COAT)."""
+def check_finished_fit(folder, coat: str | None, normal_map: bool = False) -> None:
+    """TvbtfError unless the finished fit in `folder` is of `coat`'s model (default DEFAULT_COAT),
+    with a normal map or without as asked."""
     from .layer import DEFAULT_COAT, coat_model
 
     wanted = coat_model(coat)
@@ -235,11 +240,16 @@ def check_finished_fit(folder, coat: str | None) -> None:
     if model != wanted:
         raise TvbtfError(folder, f"holds a finished fit of the analytic model {model!r}, not --coat "
                                  f"{coat or DEFAULT_COAT}'s ({wanted!r}); remove it to fit again")
+    fitted = bool(doc.get("analytic", {}).get("normal_map", False))
+    if fitted != bool(normal_map):
+        raise TvbtfError(folder, f"holds a finished fit {'with' if fitted else 'without'} a normal map, not "
+                                 f"{'with' if normal_map else 'without'} as asked; remove it to fit again")
 
 
 def load_layer(doc: dict) -> list[np.ndarray]:
-    """The (H, W, 10) maps of a fitted matrices folder's steps (doc from load_matrices), checked."""
-    from ..format.schema import ANALYTIC_MODELS, analytic_map_problem
+    """The (H, W, 12) maps of a fitted matrices folder's steps (doc from load_matrices), checked;
+    a folder fitted before the normal map (10 channels) has the surface's normal."""
+    from ..format.schema import ANALYTIC_CHANNELS_FLAT, ANALYTIC_MODELS, analytic_map_problem, padded_analytic
 
     root = Path(doc["root"])
     if doc["analytic"].get("model") not in ANALYTIC_MODELS:
@@ -248,7 +258,7 @@ def load_layer(doc: dict) -> list[np.ndarray]:
     r = doc["resolution"][0]
     maps = []
     for name in doc["analytic"]["maps"]:
-        m = _load_npy(root / name, (r, r, 10))
+        m = padded_analytic(_load_npy(root / name, (r, r, MAPS), (r, r, len(ANALYTIC_CHANNELS_FLAT))))
         problem = analytic_map_problem(m, (r, r))
         if problem:
             raise TvbtfError(root / name, problem)

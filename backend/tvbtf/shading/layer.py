@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..format.schema import ANALYTIC_CHANNELS as MAP_CHANNELS
+from ..format.schema import FLAT_NORMAL_CHANNEL, normal_from_channels, padded_analytic
 from ..format.schema import ANALYTIC_MODEL, ANALYTIC_MODELS, SCHLICK_COAT_MODEL
 from .principled import MODELS, Principled
 
@@ -42,7 +43,8 @@ def coat_model(coat: str | None) -> str:
         raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
     return COATS[coat]
 
-SCALARS = MAP_CHANNELS[3:]
+SCALARS = MAP_CHANNELS[3:10]  # the node's scalar inputs
+NORMAL_CHANNELS = MAP_CHANNELS[10:12]  # the Normal input's x, y (schema.normal_from_channels)
 # a fit sees at most this many (view, light) columns: its cost grows with them, and a full
 # dome's 22,801 add little over a couple of thousand (half of them nearest the mirror
 # direction, where the narrow lobes are, the rest spread over the dome)
@@ -50,17 +52,24 @@ FIT_COLUMNS = 2000
 
 
 def params_to_maps(params: dict[str, np.ndarray], height: int, width: int) -> np.ndarray:
-    """(H, W, 10) float32 map of fitted inputs (tvbtf.shading.fit.PrincipledFit.params, texels row-major)."""
+    """(H, W, 12) float32 map of fitted inputs (tvbtf.shading.fit.PrincipledFit.params, texels
+    row-major); without a "normal" (N, 3) the surface's normal."""
     columns = [params["base_color"][:, k] for k in range(3)] + [params[name] for name in SCALARS]
+    normal = params.get("normal")
+    flat = np.full(len(columns[0]), FLAT_NORMAL_CHANNEL)
+    columns += [flat, flat] if normal is None else [0.5 + 0.5 * normal[:, 0], 0.5 + 0.5 * normal[:, 1]]
     return np.stack(columns, -1).reshape(height, width, len(MAP_CHANNELS)).astype(np.float32)
 
 
 def maps_to_principled(maps: np.ndarray) -> Principled:
-    """Principled inputs of map values (..., 10); the held inputs keep their defaults (IOR 1.5,
-    Coat IOR 1.5, white tints)."""
-    maps = np.asarray(maps, np.float64)
+    """Principled inputs of map values (..., 12, or 10 before the normal map); the held inputs
+    keep their defaults (IOR 1.5, Coat IOR 1.5, white tints). A map whose normals are all the
+    surface's gives no Normal input, which evaluates the same (and faster)."""
+    maps = padded_analytic(np.asarray(maps, np.float64))
     scalars = {name: maps[..., 3 + k] for k, name in enumerate(SCALARS)}
-    return Principled(base_color=maps[..., 0:3], **scalars)
+    nx, ny = maps[..., 10], maps[..., 11]
+    flat = bool(np.all(nx == FLAT_NORMAL_CHANNEL) and np.all(ny == FLAT_NORMAL_CHANNEL))
+    return Principled(base_color=maps[..., 0:3], **scalars, normal=None if flat else normal_from_channels(nx, ny))
 
 
 def model_of(model: str):
@@ -71,12 +80,12 @@ def model_of(model: str):
 
 
 def evaluate_maps(maps: np.ndarray, view: np.ndarray, light: np.ndarray, model: str) -> np.ndarray:
-    """Reflectance factors pi f cos (..., 3) of map values (..., 10) at unit directions (..., 3)."""
+    """Reflectance factors pi f cos (..., 3) of map values (..., 12) at unit directions (..., 3)."""
     return np.pi * model_of(model)(maps_to_principled(maps), view, light)
 
 
 def tabulate(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, model: str) -> np.ndarray:
-    """(N, V, L, 3) float32: the layer of N texels' map values (N, 10) at every (view, light) pair."""
+    """(N, V, L, 3) float32: the layer of N texels' map values (N, 12) at every (view, light) pair."""
     evaluate = model_of(model)
     maps = np.asarray(maps).reshape(-1, len(MAP_CHANNELS))
     out = np.empty((len(maps), len(views), len(lights), 3), np.float32)
@@ -103,11 +112,11 @@ def fit_columns(views: np.ndarray, lights: np.ndarray, count: int = FIT_COLUMNS,
 
 def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measured: np.ndarray | None = None,
               columns: int = FIT_COLUMNS, device: str = "cpu", batch: int = 128,
-              model: str = DEFAULT_MODEL) -> tuple[np.ndarray, dict]:
+              model: str = DEFAULT_MODEL, normal_map: bool = False) -> tuple[np.ndarray, dict]:
     """Fit the layer to N texels' reflectance factors values (N, V * L, 3) at the dome's
     views (V, 3) and lights (L, 3); measured (V * L,) False at columns that are not
-    measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS). Returns the
-    (N, 10) map values and a report (columns seen, median and worst relative RMSE of the fit
+    measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS); normal_map: fit the
+    Normal input too (else the surface's normal). Returns the (N, 12) map values and a report (columns seen, median and worst relative RMSE of the fit
     over those columns)."""
     from .fit import fit_principled
 
@@ -115,7 +124,7 @@ def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measure
     cols = fit_columns(views, lights, columns)
     vi, li = cols // len(lights), cols % len(lights)
     fit = fit_principled(values[:, cols], views[vi], lights[li], None if measured is None else measured[cols],
-                         batch=batch, device=device, model=model)
+                         batch=batch, device=device, model=model, normal_map=normal_map)
     maps = params_to_maps(fit.params, len(values), 1).reshape(len(values), -1)
     return maps, {"fit_columns": int(len(cols)), "fit_rel_rmse_median": float(np.median(fit.rel_rmse)),
                   "fit_rel_rmse_worst": float(np.max(fit.rel_rmse))}
@@ -123,7 +132,7 @@ def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measure
 
 def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, columns: np.ndarray,
                      model: str) -> np.ndarray:
-    """(H, W, len(columns), 3) float64: the layer of an (H, W, 10) map at flat (view * L + light)
+    """(H, W, len(columns), 3) float64: the layer of an (H, W, 12) map at flat (view * L + light)
     columns of the dome's views (V, 3) and lights (L, 3)."""
     h, w, k = maps.shape
     columns = np.asarray(columns)
@@ -133,8 +142,9 @@ def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, co
 
 
 # the inputs' ranges where Cycles' float32 GGX is exact to 1e-3 (roughness and coat roughness
-# >= 0.2, docs/principled.md) and the rotation's own period
-RENDERABLE_RANGES = (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5))
+# >= 0.2, docs/principled.md), the rotation's own period, and normals tilted by up to 23 degrees
+RENDERABLE_RANGES = (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5),
+                     ("normal_x", 0.36, 0.64), ("normal_y", 0.36, 0.64))
 
 
 def random_maps(height: int, width: int, rng: np.random.Generator, ranges=RENDERABLE_RANGES) -> np.ndarray:

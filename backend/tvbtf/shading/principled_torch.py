@@ -140,14 +140,67 @@ def _scalar(x, like):
     return x[..., None] if x.ndim else x
 
 
+def _unit(v):
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-300)
+
+
+def valid_specular_normal(view: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    """tvbtf.shading.principled.valid_specular_normal: the normal Cycles' glossy lobes use."""
+    iz = view[..., 2:3]
+    mirror_z = 2.0 * (normal * view).sum(-1, keepdim=True) * normal[..., 2:3] - iz
+    threshold = torch.clamp(0.9 * iz, max=0.01)
+    side = torch.cat([normal[..., 0:2], torch.zeros_like(normal[..., 2:3])], -1)
+    side_len = torch.linalg.vector_norm(side, dim=-1, keepdim=True)
+    x_axis = torch.where(side_len > 1e-12, side / side_len.clamp_min(1e-300), normal)
+    ix = (view * x_axis).sum(-1, keepdim=True)
+    a = ix * ix + iz * iz
+    b = 2.0 * (a + iz * threshold)
+    c = (threshold + iz) ** 2
+    root = torch.sqrt((b * b - 4.0 * a * c).clamp_min(0.0))
+    nz2 = 0.25 * torch.where(ix < 0, b + root, b - root) / a.clamp_min(1e-300)
+    up = torch.zeros_like(x_axis)
+    up[..., 2] = 1.0
+    raised = torch.sqrt((1.0 - nz2).clamp_min(0.0)) * x_axis + torch.sqrt(nz2.clamp_min(0.0)) * up
+    return torch.where(mirror_z >= threshold, normal, raised)
+
+
+def bump_shadowing(normal: torch.Tensor, light: torch.Tensor) -> torch.Tensor:
+    """tvbtf.shading.principled.bump_shadowing: the diffuse's shadowing for a Normal input."""
+    cos_d = normal[..., 2:3].abs().clamp(0.0, 1.0)
+    alpha2 = (0.125 * (1.0 - cos_d * cos_d) / (cos_d * cos_d).clamp_min(1e-300)).clamp(0.0, 1.0)
+    cos_i = light[..., 2:3].abs()
+    tan2_i = (1.0 - cos_i * cos_i) / (cos_i * cos_i).clamp_min(1e-12)
+    g = 2.0 / (1.0 + torch.sqrt(1.0 + alpha2 * tan2_i))
+    return torch.where((cos_d >= 1.0) | (cos_i >= 1.0), torch.ones_like(g),
+                       torch.where(cos_i < 1e-6, torch.zeros_like(g), g))
+
+
+def turned_tangent(normal: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """tvbtf.shading.principled.turned_tangent: +x turned by `angle` (..., 1) about `normal`."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    x = torch.zeros_like(normal)
+    x[..., 0] = 1.0
+    return x * c + torch.linalg.cross(normal, x) * s + normal * normal[..., 0:1] * (1.0 - c)
+
+
+def in_frame(d: torch.Tensor, normal: torch.Tensor, tangent: torch.Tensor) -> torch.Tensor:
+    """tvbtf.shading.principled.in_frame: d in the frame about `normal` with `tangent` as x."""
+    x_axis = _unit(tangent - normal * (normal * tangent).sum(-1, keepdim=True))
+    y_axis = torch.linalg.cross(normal, x_axis)
+    return torch.cat([(d * x_axis).sum(-1, keepdim=True), (d * y_axis).sum(-1, keepdim=True),
+                      (d * normal).sum(-1, keepdim=True)], -1)
+
+
 def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, roughness=0.5, ior=1.5,
              specular_ior_level=0.5, specular_tint=1.0, anisotropic=0.0, anisotropic_rotation=0.0,
-             coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5, coat_tint=1.0) -> torch.Tensor:
+             coat_weight=0.0, coat_roughness=0.03, coat_ior=1.5, coat_tint=1.0, normal=None) -> torch.Tensor:
     """f * cos(theta_light), (..., 3); scalar inputs (...,) or floats, colours (..., 3) or
     floats. Lobes are always evaluated (no weight cutoff): a zero weight gives zero. A coat_weight
     of the number 0 (not a tensor) skips the coat, which then adds nothing and dims nothing: the
     Schlick-coat model's base, evaluated at every step of a fit. The result then does not
-    depend on the coat's other inputs (torch.autograd.grad of them needs allow_unused=True)."""
+    depend on the coat's other inputs (torch.autograd.grad of them needs allow_unused=True).
+    normal: the Normal input (..., 3), unit, in the surface's frame, or None for the surface's
+    own (tvbtf.shading.principled: what Cycles does with it); Coat Normal stays the surface's."""
     t = lambda x: _as(x, view)  # noqa: E731
     e_table, eavg_table, s_table = tables(view.device, view.dtype)
     mu = view[..., 2:3].clamp(0.0, 1.0)
@@ -160,8 +213,20 @@ def evaluate(view: torch.Tensor, light: torch.Tensor, base_color, metallic=0.0, 
     if not (isinstance(coat_weight, (int, float)) and coat_weight == 0):
         total, weight = _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness, coat_ior,
                                          coat_tint, e_table, eavg_table, s_table)
+    diffuse_cos, rotation = light[..., 2:3].clamp_min(0.0), anisotropic_rotation
+    if normal is not None:  # the layers below the coat about the Normal input
+        normal = _unit(_as(normal, view))
+        glossy = valid_specular_normal(view, normal)
+        cos_n = (normal * light).sum(-1, keepdim=True)
+        same_side = (light[..., 2:3] * normal[..., 2:3] * cos_n) >= 0.0
+        diffuse_cos = torch.where(same_side, cos_n.clamp_min(0.0) * bump_shadowing(normal, light),
+                                  torch.zeros_like(cos_n))
+        tangent = turned_tangent(normal, _scalar(anisotropic_rotation, view) * (2.0 * math.pi))
+        view, light = in_frame(view, glossy, tangent), in_frame(light, glossy, tangent)
+        mu = view[..., 2:3].clamp(0.0, 1.0)
+        rotation = 0.0  # the tangent above is turned already
     return _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior, specular_ior_level,
-                        specular_tint, anisotropic, anisotropic_rotation, s_table)
+                        specular_tint, anisotropic, rotation, s_table, diffuse_cos)
 
 
 def _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness, coat_ior, coat_tint,
@@ -192,7 +257,7 @@ def _principled_coat(view, light, mu, weight, total, coat_weight, coat_roughness
 
 
 def _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior, specular_ior_level, specular_tint,
-                 anisotropic, anisotropic_rotation, s_table):
+                 anisotropic, anisotropic_rotation, s_table, diffuse_cos):
     """Metal, dielectric specular and diffuse under the coat's weight, added to total."""
     t = lambda x: _as(x, view)  # noqa: E731
     scalar = lambda x: _scalar(x, view)  # noqa: E731
@@ -229,7 +294,7 @@ def _base_layers(view, light, mu, base, weight, total, metallic, roughness, ior,
     s = lookup(s_table, z, mu, torch.sqrt(torch.sqrt(ax * ay)))
     weight = torch.where(has_spec, _layering(weight * (tinted + (1.0 - tinted) * s), weight), weight)
 
-    out = total + base * weight * light[..., 2:3].clamp_min(0.0) / math.pi
+    out = total + base * weight * diffuse_cos / math.pi
     shape = torch.broadcast_shapes(view.shape, light.shape, out.shape)
     return out if out.shape == shape else out.expand(shape).clone()
 

@@ -27,13 +27,13 @@ def material_btf(material: Material, age: float, views: DirectionSet, lights: Di
 
 def synth_content(material: Material, ages, views: DirectionSet, lights: DirectionSet, components: int,
                   progress=None, analytic: bool = False, fit_columns: int | None = None, device: str = "cpu",
-                  report: list | None = None, coat: str | None = None) -> PackageContent:
+                  report: list | None = None, coat: str | None = None, normal_map: bool = False) -> PackageContent:
     """PackageContent of `material` at `ages`, exact rank-`components` PCA per step and channel.
 
     analytic: fit a Principled BSDF per texel and step (tvbtf.shading.layer) and compress the
     residual instead (format version 4); the time warp is still estimated from the whole
     appearance's PCA; coat: the analytic model's coat (tvbtf.shading.layer.COATS, default
-    DEFAULT_COAT). `report`, when given, gets one dict per step (the fit's figures and the
+    DEFAULT_COAT); normal_map: fit the Normal input too. `report`, when given, gets one dict per step (the fit's figures and the
     residual's share of the step's energy)."""
     from ..compression.compress import factorize_dense
     from ..compression.warp import estimate_warps
@@ -51,7 +51,7 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
             _, h, w, nv, nl = btf.shape
             values = btf.reshape(3, h * w, nv * nl).transpose(1, 2, 0)
             maps, fitted = fit_layer(values, views.vectors, lights.vectors, columns=fit_columns or FIT_COLUMNS,
-                                     device=device, model=model)
+                                     device=device, model=model, normal_map=normal_map)
             layer = tabulate(maps, views.vectors, lights.vectors, model)
             residual = btf - layer.transpose(3, 0, 1, 2).reshape(btf.shape)
             fitted["residual_energy_share"] = float(np.sum(residual.astype(np.float64) ** 2)
