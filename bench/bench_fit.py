@@ -11,7 +11,9 @@ the same so the ratio compares work, not cores). Two PCAs:
 
 Cases: a material model's BTF at one aged step on the full 151-direction dome (the fit sees its
 2,000 columns, the PCAs all 22,801) and on the 25-camera tiny dome (the demo's: all 625 columns
-each). Seeds are validation seeds (nothing of the fit was chosen on them). The fit's Cycles
+each). Seeds are validation seeds (nothing of the fit was chosen on them). Each case also times the
+fit with a normal map (`--normal-map`: the same fit, then 20 iterations with the Normal free),
+reported against the fit without. The fit's Cycles
 lookup tables are built once per process before anything is timed (about 0.7 s, then cached).
 
     python bench/bench_fit.py [--quick] [--json]
@@ -66,11 +68,15 @@ def case(material: str, seed: int, resolution: int, dome: str, components: int) 
         t0 = time.perf_counter()
         _, report = fit_layer(values, d.vectors, d.vectors)
         fit = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        _, mapped = fit_layer(values, d.vectors, d.vectors, normal_map=True)
+        fit_normal = time.perf_counter() - t0
     return {"material": material, "seed": seed, "texels": h * w, "dome": dome, "columns": nv * nl, "age": float(age),
             "fit_columns": report["fit_columns"], "pca_components": components, "pca_dense_s": dense,
             "pca_stage_s": stage, "pca_stage_method": method, "fit_s": fit,
             "fit_over_pca_dense": fit / dense, "fit_over_pca_stage": fit / stage, "fit_ms_per_texel": 1e3 * fit / (h * w),
-            "fit_rel_rmse_median": report["fit_rel_rmse_median"]}
+            "fit_rel_rmse_median": report["fit_rel_rmse_median"], "fit_normal_map_s": fit_normal,
+            "fit_normal_map_over_fit": fit_normal / fit, "fit_normal_map_rel_rmse_median": mapped["fit_rel_rmse_median"]}
 
 
 def main() -> None:
@@ -91,7 +97,8 @@ def main() -> None:
             print(f"{material:8s} {dome:4s} {r['texels']:5d} texels x {r['columns']:5d} columns: fit {r['fit_s']:.1f} s "
                   f"({r['fit_ms_per_texel']:.0f} ms per texel) = {r['fit_over_pca_dense']:.0f} x the dense PCA "
                   f"({r['pca_dense_s']:.2f} s), {r['fit_over_pca_stage']:.0f} x the stage's "
-                  f"({r['pca_stage_method']}, {r['pca_stage_s']:.2f} s)", flush=True)
+                  f"({r['pca_stage_method']}, {r['pca_stage_s']:.2f} s); with a normal map "
+                  f"{r['fit_normal_map_s']:.1f} s ({r['fit_normal_map_over_fit']:.2f} x the fit)", flush=True)
     if args.json:
         print(json.dumps({"cases": rows, "quick": args.quick}, indent=1))
 

@@ -71,10 +71,10 @@ def main() -> None:
     write_package(pkg, content, overwrite=True)
     import numpy as np
 
-    from tvbtf.shading.layer import random_maps
+    from tvbtf.shading.layer import FLAT_RANGES, random_maps
 
     rng = np.random.default_rng(6)
-    content.analytic = [random_maps(32, 32, rng) for _ in content.steps]
+    content.analytic = [random_maps(32, 32, rng, FLAT_RANGES) for _ in content.steps]  # no normal map: the default fit's
     layered_pkg = work / "rust-layered.tvbtf"
     write_package(layered_pkg, content, overwrite=True)
     from tvbtf.format.schema import SCHLICK_COAT_MODEL
@@ -258,7 +258,7 @@ def layer_cost(args) -> None:
     from tvbtf.format.schema import ANALYTIC_MODELS
     from tvbtf.package.io import write_package
     from tvbtf.render.blender_render import _assign, blender_output_to_stderr, import_package
-    from tvbtf.shading.layer import random_maps
+    from tvbtf.shading.layer import FLAT_RANGES, random_maps
     from tvbtf.simulation.materials import make_material
     from tvbtf.simulation.synth import synth_content
 
@@ -266,7 +266,8 @@ def layer_cost(args) -> None:
     d = dome_subset("small")
     content = synth_content(make_material("rust", 32, seed=1, ages=(0.0, 10.0)), (0.0, 10.0), d, d, 4)
     rng = np.random.default_rng(6)
-    content.analytic = [random_maps(32, 32, rng) for _ in content.steps]  # cost does not depend on values
+    # cost does not depend on the values, but on whether there is a normal map (not by default)
+    content.analytic = [random_maps(32, 32, rng, FLAT_RANGES) for _ in content.steps]
     packages = {}
     for model in ANALYTIC_MODELS:
         content.analytic_model = model

@@ -150,6 +150,36 @@ def test_novel_directions_gain_over_the_btf(tmp_path, material, coat, most, shar
     assert row["package"]["rel_rmse"] < share * row["btf_only"]["rel_rmse"], row
     assert row["btf_only"]["rel_rmse"] > 0.02, row
     assert row["package"]["de2000_mean"] < row["btf_only"]["de2000_mean"], row
+    # the layer alone (world light, Detail 0): the Lambertian exactly; on "ggx" the residual adds
+    # to it (measured 3.0 / 8.0 % alone against 2.1 / 7.8 % with it), and both beat the BTF
+    assert row["layer_only"]["rel_rmse"] >= row["package"]["rel_rmse"] - 1e-9, row
+    assert row["layer_only"]["rel_rmse"] < (most if material == "lambert" else 0.6 * row["btf_only"]["rel_rmse"]), row
+
+
+def test_synth_with_a_normal_map(tmp_path, capsys):
+    """`synth --analytic --normal-map` writes the fitted normals (car paint's flakes are tilted);
+    without it the map's normals are the surface's; the package decodes to its appearance at
+    the measured directions either way (the residual takes the rest)."""
+    from tvbtf.simulation.synth import material_btf
+
+    tilts = {}
+    for flag in ([], ["--normal-map"]):
+        out = tmp_path / f"cp{len(flag)}"
+        assert main(["synth", str(out), "--material", "carpaint", "--dome", "tiny", "--resolution", "4",
+                     "--components", "25", "--steps", "2", "--analytic", *flag]) == 0
+        with open_package(out) as pkg:
+            m = pkg.manifest
+            maps = pkg.analytic(1)
+            tilts[bool(flag)] = np.degrees(np.arcsin(np.clip(np.hypot(2 * maps[..., 10] - 1, 2 * maps[..., 11] - 1), 0, 1)))
+            btf = material_btf(make_material("carpaint", 4, seed=0, ages=list(m.ages)), m.ages[1], m.views, m.lights)
+            texel = (1, 2)
+            uv = np.array([[(texel[1] + 0.5) / 4, 1 - (texel[0] + 0.5) / 4]])
+            got = Decoder(pkg).decode(np.repeat(uv, 5, 0), m.views.vectors[[0, 3, 7, 11, 20]],
+                                      m.lights.vectors[[2, 3, 9, 0, 24]], m.ages[1])
+            want = btf[:, texel[0], texel[1], [0, 3, 7, 11, 20], [2, 3, 9, 0, 24]].T
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    capsys.readouterr()
+    assert np.all(tilts[False] == 0) and np.median(tilts[True]) > 2, tilts
 
 
 def test_eval_novel_cli_and_without_a_layer(tmp_path, capsys):
@@ -164,6 +194,7 @@ def test_eval_novel_cli_and_without_a_layer(tmp_path, capsys):
     assert [r["measured"] for r in report["ages"]] == [True, True, False]
     for r in report["ages"]:
         assert r["package"] == r["btf_only"]
+        assert "layer_only" not in r  # no layer to show alone
         assert np.isfinite(r["package"]["rel_rmse"]) and r["package"]["rel_rmse"] > 0 and r["package"]["de2000_mean"] > 0
     assert main(["eval", str(out), "--reference", "model:nothing:0", "--novel", "5"]) == 2
     assert "model:NAME:SEED" in capsys.readouterr().err

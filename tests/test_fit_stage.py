@@ -151,3 +151,7 @@ def test_a_finished_fit_of_another_coat_is_not_reused_and_a_bad_coat_is_refused(
         assert pkg.analytic_model == COATS[DEFAULT_COAT]
     out = tvbtf_cli("fit", str(root / "matrices"), str(tmp_path / "f"), "--coat", "lacquer")
     assert out.returncode != 0 and "--coat" in out.stderr and "lacquer" in out.stderr and not (tmp_path / "f").exists()
+    # nor is one without a normal map when one is asked for (process --analytic --normal-map)
+    assert doc["analytic"]["normal_map"] is False
+    with pytest.raises(TvbtfError, match="without a normal map"):
+        check_finished_fit(root / "residual", DEFAULT_COAT, normal_map=True)

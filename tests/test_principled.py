@@ -281,3 +281,29 @@ def test_the_fit_recovers_a_normal_map_of_its_own_model():
     assert angle.max() < 0.2, angle
     flat = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL)  # without: the tilt is the fit's error
     assert flat.rel_rmse.min() > 100 * fit.rel_rmse.max(), (flat.rel_rmse, fit.rel_rmse)
+
+
+def test_a_normal_map_fit_goes_on_from_the_flat_fits_basin():
+    """With --normal-map the fit first finds each texel's basin with the surface's normal and
+    then frees the normal from there, so its error on the fitted pairs is never above the flat
+    fit's (Levenberg-Marquardt takes only steps that lower it): car paint (flakes tilted by
+    about 12 degrees under a coat), 16 texels on 600 full-dome pairs. Seeds 3, 4, 5 measured a
+    median loss ratio of 0.28-0.30 and median tilts of 8.5-11 degrees."""
+    from tvbtf.common.directions import dome_subset
+    from tvbtf.format.schema import SCHLICK_COAT_MODEL
+    from tvbtf.shading.fit import fit_principled
+    from tvbtf.simulation.materials import make_material, reflectance
+
+    d = dome_subset("full")
+    rng = np.random.default_rng(14)
+    cols = np.sort(rng.choice(len(d) ** 2, 600, replace=False))
+    state = make_material("carpaint", 4, seed=3).state(0.0)
+    values = np.stack([reflectance(state, d.vectors[c // len(d)], d.vectors[c % len(d)][None])[0].reshape(-1, 3)
+                       for c in cols], 1)  # (16, 600, 3)
+    v, l = d.vectors[cols // len(d)], d.vectors[cols % len(d)]
+    flat = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL)
+    mapped = fit_principled(values, v, l, model=SCHLICK_COAT_MODEL, normal_map=True)
+    assert np.all(mapped.loss <= flat.loss * (1 + 1e-12)), (mapped.loss, flat.loss)
+    tilt = np.degrees(np.arccos(np.clip(mapped.params["normal"][:, 2], -1, 1)))
+    assert np.median(tilt) > 4.0, tilt
+    assert np.median(mapped.loss / flat.loss) < 0.5, (mapped.loss, flat.loss)

@@ -757,7 +757,7 @@ def evaluate(
         for r in report["ages"]:
             _console().print(f"  age {r['age']:g}{'' if r['measured'] else ' (half-way)'}: " + "; ".join(
                 f"{name} rel {100 * r[name]['rel_rmse']:.2f} %, far {100 * r[name]['far_rel_rmse']:.2f} %, "
-                f"dE2000 {r[name]['de2000_mean']:.2f}" for name in ("package", "btf_only")))
+                f"dE2000 {r[name]['de2000_mean']:.2f}" for name in ("package", "btf_only", "layer_only") if name in r))
         return
 
     if holdout is not None:

@@ -15,7 +15,8 @@ ages and half-way between them, and compared with the material model's exact ref
 Both for the package's decode and for its BTF-only decode (Decoder(analytic="tabulated"):
 the analytic layer, if any, interpolated between the measured directions like the residual,
 i.e. the same data without the layer's help); for a package without an analytic layer the
-two are the same.
+two are the same. A layered package also reports `layer_only`: the analytic layer alone
+(Decoder(residual=False)), which is what world light and the node group's Detail 0 show.
 """
 
 from __future__ import annotations
@@ -117,6 +118,8 @@ def novel_eval(package_path, reference: str, count: int, seed: int = 0, mode: st
         uv = np.stack([(xs.ravel() + 0.5) / w, 1.0 - (ys.ravel() + 0.5) / h], -1)  # row 0 at the top
         decoders = {"package": Decoder(pkg, components, mode), "btf_only": Decoder(pkg, components, mode,
                                                                                    analytic="tabulated")}
+        if pkg.has_analytic:
+            decoders["layer_only"] = Decoder(pkg, components, mode, residual=False)
         ages = list(m.ages)
         between = [0.5 * (a + b) for a, b in zip(ages, ages[1:])]
         rows = []

@@ -145,6 +145,8 @@ def layer_at_columns(maps: np.ndarray, views: np.ndarray, lights: np.ndarray, co
 # >= 0.2, docs/principled.md), the rotation's own period, and normals tilted by up to 23 degrees
 RENDERABLE_RANGES = (("roughness", 0.2, 0.8), ("coat_roughness", 0.2, 0.6), ("anisotropic_rotation", 0.0, 0.5),
                      ("normal_x", 0.36, 0.64), ("normal_y", 0.36, 0.64))
+# the same with the surface's normal (what a fit without a normal map writes)
+FLAT_RANGES = RENDERABLE_RANGES + (("normal_x", 0.5, 0.5), ("normal_y", 0.5, 0.5))
 
 
 def random_maps(height: int, width: int, rng: np.random.Generator, ranges=RENDERABLE_RANGES) -> np.ndarray:
