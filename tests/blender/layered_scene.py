@@ -10,7 +10,7 @@ import numpy as np
 from tvbtf.common.directions import dome_subset
 from tvbtf.package.io import write_package
 from tvbtf.render.blender_render import _assign, _bpy, build_scene, import_package, reset_blender
-from tvbtf.shading.layer import random_maps
+from tvbtf.shading.layer import FLAT_RANGES, random_maps
 from tvbtf.simulation.materials import make_material
 from tvbtf.simulation.synth import synth_content
 
@@ -19,7 +19,8 @@ def layered_sphere(work: Path, package_name: str, slots: int, extra_lights=()):
     """(bpy, scene, objects, material); extra_lights: (x, y) of point lights added at z 4."""
     d = dome_subset("small")
     content = synth_content(make_material("rust", 16, seed=1, ages=(0.0, 10.0)), (0.0, 10.0), d, d, 8)
-    content.analytic = [random_maps(16, 16, np.random.default_rng(6)) for _ in content.steps]
+    # without a normal map (the default fit's; the tolerances of the scripts here were measured so)
+    content.analytic = [random_maps(16, 16, np.random.default_rng(6), FLAT_RANGES) for _ in content.steps]
     pkg = write_package(work / package_name, content, overwrite=True)
     bpy = _bpy()
     scene = reset_blender("cycles", 4, (48, 48))
