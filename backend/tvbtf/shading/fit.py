@@ -4,7 +4,8 @@ Each texel's row of reflectance factors (pi f cos) over the measured (view, ligh
 fitted by the node's inputs that a texel's appearance needs: Base Color, Metallic, Roughness,
 Specular IOR Level, Anisotropic, Anisotropic Rotation, Coat Weight and Coat Roughness. IOR and
 Coat IOR stay 1.5 and the tints white, since Specular IOR Level and the weights already
-scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart. The same inputs
+scale the Fresnel and a 25- or 151-direction dome cannot tell the rest apart. With
+`normal_map` the Normal is fitted too, from the basin found without it. The same inputs
 fit either analytic model (`model`: the BSDF's own coat, or the Schlick coat beside it, where
 Coat Weight and Coat Roughness are that coat's; tvbtf.shading.layer).
 
@@ -103,13 +104,13 @@ def model(raw: torch.Tensor, views: torch.Tensor, lights: torch.Tensor,
     return math.pi * principled_torch.MODELS[analytic_model](views[None], lights[None], **_texel_inputs(raw))
 
 
-def _start(values: torch.Tensor, lights: torch.Tensor, start, parameters: int = FLAT_PARAMETERS) -> torch.Tensor:
-    """(B, parameters) raw parameters: the start's shape, the base colour from the data's diffuse
-    level (the median over columns of value / cos(light)), the surface's normal."""
+def _start(values: torch.Tensor, lights: torch.Tensor, start) -> torch.Tensor:
+    """(B, 10) raw parameters: the start's shape, the base colour from the data's diffuse level
+    (the median over columns of value / cos(light))."""
     rough, metal, coat_w, coat_r, aniso, rotation = start
     cos_l = lights[:, 2].clamp_min(0.1)
     level = torch.nanmedian(values / cos_l[None, :, None], dim=1).values  # (B, 3)
-    raw = torch.zeros(values.shape[0], parameters, dtype=values.dtype, device=values.device)
+    raw = torch.zeros(values.shape[0], FLAT_PARAMETERS, dtype=values.dtype, device=values.device)
     raw[:, 0:3] = torch.logit(level.clamp(0.02, 0.95))
     raw[:, 3] = _logit(metal)
     raw[:, 4] = _logit((rough - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN))

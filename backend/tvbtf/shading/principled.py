@@ -1,8 +1,9 @@
 """Blender 5.0's Principled BSDF, reflection only, evaluated as Cycles evaluates it (numpy).
 
 The configuration (docs/principled.md): distribution GGX (not Multiscatter GGX), no
-transmission, subsurface, sheen, emission or thin film, Diffuse Roughness 0, Alpha 1, and
-Normal / Coat Normal the surface's own normal. Inputs: Base Color, Metallic, Roughness, IOR,
+transmission, subsurface, sheen, emission or thin film, Diffuse Roughness 0, Alpha 1, Coat
+Normal the surface's own normal and Normal that or a normal map's (Principled.normal; what
+Cycles does with it is below, "a normal map"). Inputs: Base Color, Metallic, Roughness, IOR,
 Specular IOR Level, Specular Tint, Anisotropic, Anisotropic Rotation (about the normal, from
 an explicit tangent), Coat Weight, Coat Roughness, Coat IOR, Coat Tint.
 
