@@ -41,7 +41,9 @@ FITTED = ("base_color", "metallic", "roughness", "specular_ior_level", "anisotro
 # and y in the surface's frame, NORMAL_MAX tanh of each (raw 0: the surface's normal)
 FLAT_PARAMETERS, NORMAL_PARAMETERS = 10, 12
 NORMAL_MAX = 0.7  # per axis: a tilt of up to 44 degrees along one, 81 along both
-NORMAL_ITERATIONS = 20  # after the fit with the surface's normal, with the normal map's two
+# after the fit with the surface's normal, with the normal map's two: on car paint seed 6 (0 washes)
+# 5 / 10 / 20 / 40 gave the layer alone 14.5 / 12.0 / 11.5 / 11.5 % at unmeasured directions
+NORMAL_ITERATIONS = 20
 ROUGHNESS_MIN = 0.03  # below it Cycles' float32 eval is itself noisy (docs/principled.md)
 EPS_SHARE = 0.02  # of the texel's mean reflectance: the log error's floor while starts are chosen and descended
 # The fit then goes on with the floor at the texel's mean (REFINE_EPS_SHARE) for REFINE_ITERATIONS: a floor of 2 %
