@@ -754,8 +754,10 @@ ENV_DRAWS = 60000  # the Monte Carlo's draws per age: 0.1-0.2 % standard error o
 
 
 def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city", resolution: int = 64,
-                      samples: int = 64, components: int = 8, seed: int = ENV_MATERIAL_SEED) -> dict:
-    """A flat rust sample (4 x 4 texels, `tvbtf synth` on the 52-direction dome) under an HDRI
+                      samples: int = 64, components: int = 8, seed: int = ENV_MATERIAL_SEED, material: str = "rust",
+                      normal_map: bool = False) -> dict:
+    """A flat rust sample (4 x 4 texels, `tvbtf synth` on the 52-direction dome; `material` another
+    model at its first and middle default ages, `normal_map` its layer fitted with one) under an HDRI
     bpy ships, no lamps, against the Monte Carlo integral of the material model under the same
     map (tvbtf.quality.environment): the layered package (format version 4) and the BTF-only
     one of the same model, side by side. env_rel_err is the relative RMSE over channels of the
@@ -771,23 +773,25 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
     from ..package.io import write_package
     from ..quality.environment import ENV_SEED, model_radiance, read_environment, sample_environment
     from ..quality.evaluate import texel_area_average
-    from ..simulation.materials import make_material
+    from ..simulation.materials import make_material, material_ages
     from ..simulation.synth import synth_content
 
     bpy = _bpy()
     workdir.mkdir(parents=True, exist_ok=True)
-    model = make_material("rust", 4, seed=seed, ages=ENV_AGES)
+    default = material_ages(material, None)
+    env_ages = ENV_AGES if material == "rust" else (default[0], default[len(default) // 2])
+    model = make_material(material, 4, seed=seed, ages=env_ages)
     d = dome_subset("small")
     packages = {"layered": workdir / f"env_layered_seed{seed}.tvbtf", "btf_only": workdir / f"env_btf_seed{seed}.tvbtf"}
     for kind, path in packages.items():  # made afresh: packages kept from an older fit would be measured instead
-        write_package(path, synth_content(model, ENV_AGES, d, d, components, analytic=kind == "layered"),
-                      overwrite=True)
+        write_package(path, synth_content(model, env_ages, d, d, components, analytic=kind == "layered",
+                                          normal_map=normal_map and kind == "layered"), overwrite=True)
     env_file = hdri_path(hdri)
     env = read_environment(env_file)
     view = spherical_to_vectors(*ENV_VIEW)[0]
-    truth = {age: model_radiance(model, age, view, env, ENV_DRAWS, seed=ENV_SEED) for age in ENV_AGES}
+    truth = {age: model_radiance(model, age, view, env, ENV_DRAWS, seed=ENV_SEED) for age in env_ages}
     report = {"hdri": str(env_file.name), "view": list(ENV_VIEW), "samples": samples, "draws": ENV_DRAWS,
-              "seed": seed, "cases": []}
+              "seed": seed, "material": material, "normal_map": bool(normal_map), "cases": []}
     for kind, path in packages.items():
         scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, path)
         bpy.data.objects.remove(sun)  # no lamps: the map alone
@@ -809,7 +813,7 @@ def environment_check(workdir: Path, engine: str = "cycles", hdri: str = "city",
         h, w = model.resolution, model.resolution
         col = np.clip((uv[..., 0] * w).astype(int), 0, w - 1)
         row = np.clip(((1.0 - uv[..., 1]) * h).astype(int), 0, h - 1)  # row 0 at the sample's top
-        for age in ENV_AGES:
+        for age in env_ages:
             mat["tvbtf_age"] = float(age)
             bpy.ops.tvbtf.update_lights()
             want_texels, spread = truth[age]
