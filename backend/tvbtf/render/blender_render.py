@@ -655,6 +655,11 @@ def analytic_model_check(workdir: Path, engine: str, model: str, resolution: int
     # Cycles lights a Principled BSDF under a sun of angle 0 deterministically (one light sample,
     # every closure evaluated); EEVEE's soft shadows and light sampling need samples
     scene, sun, cam, mat, _ = _flat_sample_rig(workdir, engine, resolution, components, pkg_path, samples)
+    if scene.render.engine != "CYCLES" and samples > 1:
+        # EEVEE's samples jitter only within its pixel filter: at 0 (sharp pixels) every sample
+        # of a pixel meets the same point, keeps the same Dither pick, and the image is the picks'
+        # pattern (32-132 % off the blend at 32 samples); at Blender's 1.5 px they average
+        scene.render.filter_size = 1.5
     if engine == "osl":  # one render thread: with two the OSL band hit 2 of 8 runs, with one 0 of 14
         scene.render.threads_mode = "FIXED"
         scene.render.threads = 1
