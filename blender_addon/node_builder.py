@@ -277,7 +277,8 @@ def _principled(g: Graph, T, N, inputs: dict, constants=(), coat_normal=None):
         bsdf.inputs[socket].default_value = value
     for socket in ("Specular Tint", "Coat Tint"):
         bsdf.inputs[socket].default_value = (1.0, 1.0, 1.0, 1.0)
-    for socket, src in (*inputs.items(), ("Tangent", T), ("Normal", N), ("Coat Normal", N if coat_normal is None else coat_normal)):
+    coat_normal = N if coat_normal is None else coat_normal
+    for socket, src in (*inputs.items(), ("Tangent", T), ("Normal", N), ("Coat Normal", coat_normal)):
         g.link(src, bsdf.inputs[socket])
     return bsdf.outputs[0]
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .interp import SphericalInterpolator, normalize, ramp_weight
-from .schema import FLAT_NORMAL_CHANNEL, padded_analytic
+from .schema import has_normal_map
 
 ID_MAP_SIZE = 512
 
@@ -246,9 +246,8 @@ def build_atlas(manifest, load_factors, components: int, width: int | None = Non
             layout["time_warp"] = True
         items.append((("warp",), np.pad(flip_rows(warp), ((1, 1), (1, 1), (0, 0)), mode="wrap")))
         if load_analytic is not None:
-            maps = np.zeros((H, W, 12), np.float32)
-            maps[...] = padded_analytic(np.asarray(load_analytic(s), np.float32))  # 12 channels
-            normal_map = normal_map or bool(np.any(maps[:, :, 10:12] != FLAT_NORMAL_CHANNEL))
+            maps = np.asarray(load_analytic(s), np.float32)
+            normal_map = normal_map or has_normal_map(maps)
             for b in range(3):
                 tex = flip_rows(maps[:, :, 4 * b:4 * b + 4])
                 items.append((("analytic", b), np.pad(tex, ((1, 1), (1, 1), (0, 0)), mode="wrap")))

@@ -178,6 +178,18 @@ def normal_from_channels(x, y) -> np.ndarray:
     return np.stack([nx, ny, np.sqrt(np.maximum(1.0 - nx * nx - ny * ny, 0.0))], -1)
 
 
+def channels_from_normal(normal) -> np.ndarray:
+    """(..., 2) the map's normal_x, normal_y of unit Normal inputs (..., 3): normal_from_channels'
+    inverse."""
+    normal = np.asarray(normal, np.float64)
+    return FLAT_NORMAL_CHANNEL + 0.5 * normal[..., 0:2]
+
+
+def has_normal_map(maps: np.ndarray) -> bool:
+    """Whether analytic maps (..., 12) hold a normal other than the surface's anywhere."""
+    return bool(np.any(maps[..., 10:12] != FLAT_NORMAL_CHANNEL))
+
+
 def padded_analytic(maps: np.ndarray) -> np.ndarray:
     """An analytic map of ANALYTIC_CHANNELS_FLAT (an older package's) with the normal map's
     channels added at the surface's normal; a map of ANALYTIC_CHANNELS as it is."""

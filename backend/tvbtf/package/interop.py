@@ -39,7 +39,7 @@ def whole_appearance(package: Package, step: int, components: int | None = None)
         return [package.factors(step, ch) for ch in range(len(m.channels))], 0.0
     from ..shading.layer import tabulate
 
-    layer = tabulate(package.analytic(step).reshape(-1, package.analytic(step).shape[-1]), m.views.vectors, m.lights.vectors,
+    layer = tabulate(package.analytic(step), m.views.vectors, m.lights.vectors,
                      package.analytic_model)  # (N, V, L, 3)
     out, err, total = [], 0.0, 0.0
     for ch in range(3):

@@ -23,9 +23,9 @@ from ..common.images import read_rgba, write_rgba
 from ..format.container import PACKAGE_SUFFIX, PackageSource, open_source, read_manifest
 from ..format.errors import PackageError, TvbtfError
 from ..format.schema import (
-    ANALYTIC_CHANNELS, ANALYTIC_MODEL, ANALYTIC_MODELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry,
-    FileRef, Manifest, TimeStep, WarpEntry, analytic_map_problem, padded_analytic, component_stack_shape, manifest_to_dict,
-    pack_components, packed_image_size, parse_manifest, unpack_components, warp_map_problem,
+    ANALYTIC_MODEL, ANALYTIC_MODELS, MANIFEST_NAME, ROLES, AnalyticEntry, DirectionSet, FactorEntry, FileRef,
+    Manifest, TimeStep, WarpEntry, analytic_map_problem, component_stack_shape, manifest_to_dict, pack_components,
+    packed_image_size, padded_analytic, parse_manifest, unpack_components, warp_map_problem,
 )
 
 # Zip members keep a fixed timestamp so that the same content gives the same bytes.
@@ -271,7 +271,8 @@ class Package:
 
     def analytic(self, step: int) -> np.ndarray:
         """(H, W, 12) float64 Principled inputs of step `step` (schema.ANALYTIC_CHANNELS, format
-        version 4; a package written before the normal map has the surface's normal); PackageError if the package has no analytic layer."""
+        version 4; a package written before the normal map has the surface's normal);
+        PackageError if the package has no analytic layer."""
         key = (step, "analytic")
         if key not in self._cache:
             self._cache[key] = self._load_analytic(step)

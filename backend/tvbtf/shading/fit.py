@@ -213,7 +213,8 @@ class _SchlickModel(_Model):
 
     def columns(self, raw, parts, step):
         base, lobe = parts
-        base_groups = ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1]) if k not in (8, 9))
+        coat = (self.COAT_WEIGHT, self.COAT_ROUGHNESS)
+        base_groups = ((0, 1, 2),) + tuple((k,) for k in range(3, raw.shape[1]) if k not in coat)
         out = [(g, self.values(raw, (self._base(_moved(raw, g, step)), lobe))) for g in base_groups]
         rough = (self.COAT_ROUGHNESS,)
         out.append((rough, self.values(raw, (base, self._lobe(_moved(raw, rough, step))))))
@@ -383,16 +384,17 @@ def _fit(values, views, lights, measured, iterations, batch, device, analytic_mo
             # from that basin, the error relative to the texel's level (see REFINE_EPS_SHARE); where the
             # model is exact it stays where it is
             eps_level = (REFINE_EPS_SHARE * mean + EPS_FLOOR)[:, None, None]
-            chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
-                                                REFINE_ITERATIONS, analytic_model)
+            log_level = _log_data(data, eps_level)
+            chosen, loss = _levenberg_marquardt(chosen, log_level, weight, eps_level, v_t, l_t, REFINE_ITERATIONS,
+                                                analytic_model)
             if parameters == NORMAL_PARAMETERS:
                 # the normal map from the basin the surface's normal found: with the normal free from
                 # the start, a texel could trade the coat's highlight for a tilted base lobe that
                 # matches the measured pairs and misses between them (car paint seed 6: one texel
                 # held 87 % of the error at unmeasured directions)
                 chosen = torch.cat([chosen, torch.zeros_like(chosen[:, :2])], 1)
-                chosen, loss = _levenberg_marquardt(chosen, _log_data(data, eps_level), weight, eps_level, v_t, l_t,
-                                                    NORMAL_ITERATIONS, analytic_model)
+                chosen, loss = _levenberg_marquardt(chosen, log_level, weight, eps_level, v_t, l_t, NORMAL_ITERATIONS,
+                                                    analytic_model)
             fitted = model(chosen, v_t, l_t, analytic_model)
             err = ((fitted - data) * weight).pow(2).sum(dim=(1, 2))
             ref = (data * weight).pow(2).sum(dim=(1, 2)).clamp_min(1e-30)

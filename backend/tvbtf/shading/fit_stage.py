@@ -220,8 +220,8 @@ def _finish(doc: dict, root: Path, out: Path, blocks, columns: int, model: str, 
         "generator": f"tvbtf {__version__} fit", "chunk_rows": FIT_TEXELS,
         "column_sums": "column_sums.npy", "column_energy": "column_energy.npy",
         "layout": doc["layout"].replace("reflectance factor", "reflectance factor less the analytic layer"),
-        "analytic": {"model": model, "normal_map": bool(normal_map), "maps": maps_names, "appearance": str(root), "fit_columns": min(columns, cols),
-                     "steps": reports},
+        "analytic": {"model": model, "normal_map": bool(normal_map), "maps": maps_names, "appearance": str(root),
+                     "fit_columns": min(columns, cols), "steps": reports},
     })
     with atomic_file(out / MATRICES_NAME, overwrite=True) as tmp:
         tmp.write_text(json.dumps(result, indent=1) + "\n")

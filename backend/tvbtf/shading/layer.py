@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..format.schema import ANALYTIC_CHANNELS as MAP_CHANNELS
-from ..format.schema import FLAT_NORMAL_CHANNEL, normal_from_channels, padded_analytic
+from ..format.schema import (FLAT_NORMAL_CHANNEL, channels_from_normal, has_normal_map, normal_from_channels,
+                             padded_analytic)
 from ..format.schema import ANALYTIC_MODEL, ANALYTIC_MODELS, SCHLICK_COAT_MODEL
 from .principled import MODELS, Principled
 
@@ -43,8 +44,7 @@ def coat_model(coat: str | None) -> str:
         raise TvbtfError("--coat", f"{coat!r} is not one of {', '.join(COATS)}")
     return COATS[coat]
 
-SCALARS = MAP_CHANNELS[3:10]  # the node's scalar inputs
-NORMAL_CHANNELS = MAP_CHANNELS[10:12]  # the Normal input's x, y (schema.normal_from_channels)
+SCALARS = MAP_CHANNELS[3:10]  # the node's scalar inputs (then the normal map's two, schema.normal_from_channels)
 # a fit sees at most this many (view, light) columns: its cost grows with them, and a full
 # dome's 22,801 add little over a couple of thousand (half of them nearest the mirror
 # direction, where the narrow lobes are, the rest spread over the dome)
@@ -56,8 +56,8 @@ def params_to_maps(params: dict[str, np.ndarray], height: int, width: int) -> np
     row-major); without a "normal" (N, 3) the surface's normal."""
     columns = [params["base_color"][:, k] for k in range(3)] + [params[name] for name in SCALARS]
     normal = params.get("normal")
-    flat = np.full(len(columns[0]), FLAT_NORMAL_CHANNEL)
-    columns += [flat, flat] if normal is None else [0.5 + 0.5 * normal[:, 0], 0.5 + 0.5 * normal[:, 1]]
+    xy = np.full((len(columns[0]), 2), FLAT_NORMAL_CHANNEL) if normal is None else channels_from_normal(normal)
+    columns += [xy[:, 0], xy[:, 1]]
     return np.stack(columns, -1).reshape(height, width, len(MAP_CHANNELS)).astype(np.float32)
 
 
@@ -67,9 +67,8 @@ def maps_to_principled(maps: np.ndarray) -> Principled:
     surface's gives no Normal input, which evaluates the same (and faster)."""
     maps = padded_analytic(np.asarray(maps, np.float64))
     scalars = {name: maps[..., 3 + k] for k, name in enumerate(SCALARS)}
-    nx, ny = maps[..., 10], maps[..., 11]
-    flat = bool(np.all(nx == FLAT_NORMAL_CHANNEL) and np.all(ny == FLAT_NORMAL_CHANNEL))
-    return Principled(base_color=maps[..., 0:3], **scalars, normal=None if flat else normal_from_channels(nx, ny))
+    normal = normal_from_channels(maps[..., 10], maps[..., 11]) if has_normal_map(maps) else None
+    return Principled(base_color=maps[..., 0:3], **scalars, normal=normal)
 
 
 def model_of(model: str):
@@ -116,8 +115,8 @@ def fit_layer(values: np.ndarray, views: np.ndarray, lights: np.ndarray, measure
     """Fit the layer to N texels' reflectance factors values (N, V * L, 3) at the dome's
     views (V, 3) and lights (L, 3); measured (V * L,) False at columns that are not
     measurements; model: the analytic model fitted (schema.ANALYTIC_MODELS); normal_map: fit the
-    Normal input too (else the surface's normal). Returns the (N, 12) map values and a report (columns seen, median and worst relative RMSE of the fit
-    over those columns)."""
+    Normal input too (else the surface's normal). Returns the (N, 12) map values and a report
+    (columns seen, median and worst relative RMSE of the fit over those columns)."""
     from .fit import fit_principled
 
     model_of(model)  # a clear error before any work

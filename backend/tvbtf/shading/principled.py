@@ -332,10 +332,9 @@ def bump_shadowing(normal: np.ndarray, light: np.ndarray) -> np.ndarray:
     return np.where((cos_d >= 1.0) | (cos_i >= 1.0), 1.0, np.where(cos_i < 1e-6, 0.0, g))
 
 
-def in_frame(d: np.ndarray, normal: np.ndarray, tangent: np.ndarray | None = None) -> np.ndarray:
+def in_frame(d: np.ndarray, normal: np.ndarray, tangent: np.ndarray) -> np.ndarray:
     """Directions d (..., 3) of the surface's frame in the frame about `normal` whose x axis is
-    `tangent` (default the surface's, +x) made orthogonal to it, as Cycles makes a closure's."""
-    tangent = np.array([1.0, 0.0, 0.0]) if tangent is None else tangent
+    `tangent` made orthogonal to it, as Cycles makes a closure's."""
     x_axis = _unit(tangent - normal * np.sum(normal * tangent, -1, keepdims=True))
     y_axis = np.cross(normal, x_axis)
     return np.stack([np.sum(d * x_axis, -1), np.sum(d * y_axis, -1), np.sum(d * normal, -1)], -1)

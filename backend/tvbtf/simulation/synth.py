@@ -33,8 +33,8 @@ def synth_content(material: Material, ages, views: DirectionSet, lights: Directi
     analytic: fit a Principled BSDF per texel and step (tvbtf.shading.layer) and compress the
     residual instead (format version 4); the time warp is still estimated from the whole
     appearance's PCA; coat: the analytic model's coat (tvbtf.shading.layer.COATS, default
-    DEFAULT_COAT); normal_map: fit the Normal input too. `report`, when given, gets one dict per step (the fit's figures and the
-    residual's share of the step's energy)."""
+    DEFAULT_COAT); normal_map: fit the Normal input too. `report`, when given, gets one dict per
+    step (the fit's figures and the residual's share of the step's energy)."""
     from ..compression.compress import factorize_dense
     from ..compression.warp import estimate_warps
 
