@@ -180,6 +180,13 @@ def test_synth_with_a_normal_map(tmp_path, capsys):
             np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     capsys.readouterr()
     assert np.all(tilts[False] == 0) and np.median(tilts[True]) > 2, tilts
+    # without --analytic there is no layer to give a normal map: refused before any work
+    for command in (["synth", str(tmp_path / "no"), "--material", "carpaint", "--dome", "tiny"],
+                    ["process", str(tmp_path / "footage"), str(tmp_path / "no.tvbtf")]):
+        assert main(command + ["--normal-map"]) == 2, command
+        err = capsys.readouterr().err
+        assert "--normal-map" in err and "--analytic" in err, err
+        assert not (tmp_path / "no").exists() and not (tmp_path / "no.tvbtf").exists()
 
 
 def test_eval_novel_cli_and_without_a_layer(tmp_path, capsys):

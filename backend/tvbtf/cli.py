@@ -200,6 +200,12 @@ def convert(
     _console().print(f"wrote {out}")
 
 
+def _check_normal_map(normal_map: bool, analytic: bool) -> None:
+    """--normal-map is the analytic layer's: without --analytic it would be dropped silently."""
+    if normal_map and not analytic:
+        raise TvbtfError("--normal-map", "fits the analytic layer's normal map; add --analytic")
+
+
 def _check_coat(coat: str | None) -> None:
     from .shading.layer import coat_model
 
@@ -266,6 +272,7 @@ def synth(
     if dome not in DOME_SUBSETS:
         raise TvbtfError("--dome", f"{dome!r} is not one of {', '.join(DOME_SUBSETS)}")
     _check_coat(coat)
+    _check_normal_map(normal_map, analytic)
     ages = material_ages(material, steps)
     model = _material_with_lobes(material, lobes, resolution, seed=seed, size_mm=size_mm, albedo=albedo,
                                  roughness=roughness, ages=ages)
@@ -689,6 +696,7 @@ def process(
 
     budget = _memory(memory_budget, "--memory-budget")
     _check_coat(coat)
+    _check_normal_map(normal_map, analytic)
     columns = (TextColumn("{task.description:>10}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"))
     with Progress(*columns, console=_console()) as progress:
         tasks = {name: progress.add_task(name, total=1, state="waiting") for name in STAGES
